@@ -1,0 +1,73 @@
+"""``pcnormal benchmark``: accuracy on a PCPNet-layout folder, in the paper's table layout."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..datasets import read_list
+from ..errors import InputError
+from ..estimate import METHODS, estimate
+from ..evaluate import format_pgp, format_shapes, format_table, run_benchmark
+from ..progress import progress_bar
+from . import options
+
+
+@click.command("benchmark")
+@click.argument("data_dir", metavar="DIR", type=click.Path(file_okay=False))
+@click.option("--list", "list_file", default="testset_all.txt", show_default=True,
+              help="List of shape names, relative to DIR (or a path).")
+@click.option("--method", "methods", type=click.Choice(METHODS), multiple=True,
+              help="Method(s) to evaluate; repeat for a comparison [default: pca and jet].")
+@click.option("-k", "k", type=click.IntRange(1), default=None, help="Neighbours for pca/jet.")
+@click.option("--max-queries", type=click.IntRange(1), default=None,
+              help="Use only the first K .pidx points of each shape [default: all, 5000].")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
+              help="Also write the full results (per shape, per category, PGP) as JSON.")
+@click.option("--per-shape", is_flag=True, help="Also print per-shape RMSE.")
+@options.model
+@options.weights
+@options.device
+@options.batch_size
+@options.precision
+@options.threads
+@options.quiet
+@options.user_errors
+def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, per_shape, model,
+                  weights, device, batch_size, precision, threads, quiet):
+    """Unoriented RMSE (degrees) per shape and per category (None, Low, Med, High, Stripe, Grad,
+    Avg) and PGP at 5–30°, on a PCPNet-layout DIR (NAME.xyz, NAME.normals, NAME.pidx, lists)."""
+    list_path = Path(list_file) if Path(list_file).is_file() else Path(data_dir) / list_file
+    if not list_path.is_file():
+        raise InputError(f"{list_path}: list file not found")
+    names = read_list(list_path)
+    results = []
+    for method in methods or ("pca", "jet"):
+        opts = {"k": k, "max_queries": max_queries}
+        if method == "mambahfit":
+            opts.update(model=model, weights=weights, precision=precision)
+
+        def estimator(points, query, method=method):
+            return estimate(points, method=method, k=k, query_indices=query,
+                            model=model, weights=weights,
+                            device=device, batch_size=batch_size, precision=precision,
+                            threads=threads)
+
+        with progress_bar(f"{method} benchmark", total=len(names), quiet=quiet) as bar:
+            res = run_benchmark(data_dir, names, estimator, method=method, options=opts,
+                                max_queries=max_queries,
+                                on_shape=(lambda _s: bar(1)) if bar else None)
+        results.append(res)
+    click.echo(format_table(results))
+    for res in results:
+        click.echo("")
+        click.echo(format_pgp(res))
+        if per_shape:
+            click.echo("")
+            click.echo(format_shapes(res))
+    if json_path:
+        import json
+        payload = [json.loads(r.to_json()) for r in results]
+        tmp = Path(json_path).with_suffix(".tmp")
+        tmp.write_text(json.dumps(payload, indent=2))
+        tmp.replace(json_path)

@@ -1,0 +1,102 @@
+"""``pcnormal estimate``: read a cloud, estimate (and orient) normals, write the result."""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import click
+
+from .. import io
+from ..errors import InputError
+from ..estimate import METHODS, ORIENTATIONS, default_method, estimate
+from ..progress import progress_bar, stderr_console
+from . import options
+
+FORMATS = ["ply", "xyz", "pcd"]
+
+
+def _same_file(a: str, b: str) -> bool:
+    if a == "-" or b == "-":
+        return False
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
+
+
+@click.command("estimate")
+@click.argument("input_path", metavar="INPUT", type=str)
+@click.option("-o", "--output", type=str, default=None,
+              help="Output file, or - for stdout [default: INPUT's folder, NAME_normals.EXT]. "
+                   "The format follows the extension unless --format is given.")
+@click.option("--method", type=click.Choice(METHODS), default=None,
+              help="Estimator [default: mambahfit with the shipped Ours-L weights; pca while "
+                   "none are shipped].")
+@click.option("-k", "k", type=click.IntRange(1), default=None,
+              help="Neighbours for pca/jet [default: pca 30... see README; each method's own].")
+@click.option("--order", type=click.IntRange(1, 4), default=None, help="Jet order [default: 2].")
+@click.option("--query-indices", type=click.Path(dir_okay=False), default=None,
+              help="File of 0-based point indices, one per line (PCPNet .pidx): estimate and "
+                   "write only those points, in the file's order.")
+@click.option("--orient", type=click.Choice(ORIENTATIONS), default="none", show_default=True,
+              help="none: signs as the estimator left them (arbitrary); viewpoint: towards "
+                   "--viewpoint; up: towards +z (terrain, aerial LiDAR); mst: consistent "
+                   "propagation over a neighbour graph, outward on closed surfaces.")
+@click.option("--viewpoint", type=str, default=None,
+              help="X,Y,Z for --orient viewpoint [default: 0,0,0, the scanner for most scans].")
+@click.option("--input-format", type=click.Choice(FORMATS), default=None,
+              help="Format of INPUT (required when INPUT is -).")
+@click.option("--format", "output_format", type=click.Choice(FORMATS), default=None,
+              help="Output format (required when --output is -) [default: from the extension].")
+@click.option("--drop-invalid", is_flag=True,
+              help="Skip points with non-finite coordinates instead of failing.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
+@options.model
+@options.weights
+@options.device
+@options.batch_size
+@options.precision
+@options.threads
+@options.quiet
+@options.user_errors
+def estimate_cmd(input_path, output, method, k, order, query_indices, orient, viewpoint,
+                 input_format, output_format, drop_invalid, overwrite, model, weights, device,
+                 batch_size, precision, threads, quiet):
+    """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, or - for stdin)."""
+    if input_path == "-" and input_format is None:
+        raise click.UsageError("reading from stdin (-) needs --input-format")
+    if output == "-" and output_format is None:
+        raise click.UsageError("writing to stdout (-o -) needs --format")
+    vp = None if viewpoint is None else options.parse_vector(viewpoint, "--viewpoint")
+    if vp is not None and orient != "viewpoint":
+        options.warn("--viewpoint has no effect unless --orient viewpoint", quiet)
+    if input_path != "-" and output is None:
+        output = str(io.default_output_path(input_path, output_format))
+    if _same_file(input_path, output):
+        raise InputError(f"{output}: output would overwrite the input; choose another -o")
+    if output != "-" and Path(output).exists() and not overwrite:
+        raise InputError(f"{output}: already exists (use --overwrite to replace it)")
+
+    cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
+    query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
+    method = method or default_method()
+    if method == "mambahfit" and k is not None:
+        options.warn("-k applies to pca and jet only; MambaH-Fit uses its own patch size", quiet)
+    n_query = len(cloud) if query is None else len(query)
+    if k is not None and k > len(cloud):
+        options.warn(f"{input_path}: {len(cloud)} points, fewer than k = {k}; using all of them",
+                     quiet)
+
+    t0 = time.perf_counter()
+    with progress_bar(f"{method} normals", total=n_query, quiet=quiet) as progress:
+        normals = estimate(cloud.points, method=method, k=k, order=order, query_indices=query,
+                           orient=orient, viewpoint=vp, model=model, weights=weights,
+                           device=device, batch_size=batch_size, precision=precision,
+                           threads=threads, progress=progress)
+    seconds = time.perf_counter() - t0
+    result = cloud if query is None else cloud.take(query)
+    io.write(result, normals, output, output_format, overwrite=overwrite)
+    if output != "-":
+        stderr_console(quiet).print(
+            f"wrote {n_query} normals ({method}, orient {orient}) to {output} in {seconds:.1f} s")

@@ -1,0 +1,22 @@
+"""The ``pcnormal`` command group: wires the subcommands and ``--version``; nothing else."""
+from __future__ import annotations
+
+import click
+
+from .. import __version__
+from .benchmark import benchmark_cmd
+from .estimate import estimate_cmd
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "--version", prog_name="pcnormal")
+def cli():
+    """Surface normals for point clouds: MambaH-Fit (learned), PCA and n-jet, with orientation."""
+
+
+cli.add_command(estimate_cmd)
+cli.add_command(benchmark_cmd)
+
+
+def main():
+    cli(prog_name="pcnormal")

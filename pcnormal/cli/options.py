@@ -1,0 +1,54 @@
+"""Click options shared by several subcommands, and the error boundary of the CLI."""
+from __future__ import annotations
+
+import functools
+import sys
+
+import click
+
+from ..errors import PcnormalError
+
+quiet = click.option("--quiet", "-q", is_flag=True, help="No progress bars or summaries on stderr.")
+threads = click.option("--threads", type=click.IntRange(1), default=None,
+                       help="CPU threads for neighbour search and the network [default: all cores].")
+device = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+                      show_default=True, help="Where the network runs.")
+precision = click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
+                         show_default=True,
+                         help="Network arithmetic; auto = bf16 where the hardware has fast bf16 "
+                              "(AMX/AVX512-BF16 CPUs, recent GPUs), else fp32.")
+model = click.option("--model", type=click.Choice(["ours-l", "ours"]), default=None,
+                     help="MambaH-Fit variant [default: ours-l, or the variant stored in --weights].")
+weights = click.option("--weights", type=click.Path(dir_okay=False), default=None,
+                       help="MambaH-Fit weights file (.safetensors) [default: the shipped weights].")
+batch_size = click.option("--batch-size", type=click.IntRange(1), default=None,
+                          help="Patches per network batch [default: chosen for the device].")
+
+
+def warn(message: str, quiet_flag: bool = False) -> None:
+    """One line on stderr (never stdout, which may carry data)."""
+    if not quiet_flag:
+        click.echo(f"pcnormal: warning: {message}", err=True)
+
+
+def user_errors(fn):
+    """Turn a PcnormalError into a one-line message and exit status 1, without a traceback."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except PcnormalError as err:
+            click.echo(f"pcnormal: error: {err}", err=True)
+            sys.exit(1)
+    return wrapper
+
+
+def parse_vector(value: str, option: str) -> tuple[float, float, float]:
+    """Parse "X,Y,Z" into three floats, or raise a usage error naming the option."""
+    try:
+        parts = [float(v) for v in value.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) != 3:
+        raise click.BadParameter(f"expected X,Y,Z, got {value!r}", param_hint=option)
+    return parts[0], parts[1], parts[2]

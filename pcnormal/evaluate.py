@@ -1,0 +1,174 @@
+"""Accuracy measures and the PCPNet-layout benchmark (spec section 1, "Evaluation").
+
+Conventions:
+- Angles are in **degrees**. The default error is **unoriented**: ang = degrees(arccos(|n̂·n|)),
+  after normalising both vectors, so a flipped normal counts as correct.
+- Per shape: RMSE = sqrt(mean ang²) over the evaluated points, PGP(α) = fraction with ang < α.
+- Categories follow PCPNet's file names: clean ("None"), white noise at 0.12% / 0.6% / 1.2% of
+  the bounding-box diagonal ("Low"/"Med"/"High"), striped and gradient density ("Stripe"/"Grad").
+  The table's "Avg" is the mean of the six category means, as in the paper.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+CATEGORIES = ("None", "Low", "Med", "High", "Stripe", "Grad")
+PGP_ANGLES = (5, 10, 15, 20, 25, 30)
+
+# PCPNet name suffix -> category. Order matters: "_ddist_minmax_layers" before "_ddist_minmax".
+_SUFFIXES = (("_noise_white_1.00e-02", "Low"), ("_noise_white_5.00e-02", "Med"),
+             ("_noise_white_1.00e-01", "High"), ("_ddist_minmax_layers", "Stripe"),
+             ("_ddist_minmax", "Grad"))
+
+
+def angle_errors(pred: np.ndarray, gt: np.ndarray, oriented: bool = False) -> np.ndarray:
+    """Per-point angle in degrees between (Q,3) predicted and (Q,3) true normals.
+
+    Unoriented by default (|cos|); ``oriented=True`` keeps the sign. Zero vectors give 90°.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    pn = np.linalg.norm(pred, axis=1)
+    gn = np.linalg.norm(gt, axis=1)
+    cos = np.einsum("qd,qd->q", pred, gt) / np.maximum(pn * gn, 1e-300)
+    if not oriented:
+        cos = np.abs(cos)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def rmse(errors_deg: np.ndarray) -> float:
+    """Root mean square of angle errors (degrees)."""
+    return float(np.sqrt(np.mean(np.square(errors_deg))))
+
+
+def pgp(errors_deg: np.ndarray, angles: Sequence[float] = PGP_ANGLES) -> dict[str, float]:
+    """Percentage of good points: fraction of errors below each angle (degrees), as 0..1."""
+    return {str(a): float(np.mean(errors_deg < a)) for a in angles}
+
+
+def category_of(name: str) -> str:
+    """The paper's table column for a PCPNet-layout shape name."""
+    for suffix, cat in _SUFFIXES:
+        if name.endswith(suffix):
+            return cat
+    return "None"
+
+
+@dataclass
+class ShapeResult:
+    name: str
+    category: str
+    n_queries: int
+    rmse: float
+    rmse_oriented: float
+    pgp: dict
+    seconds: float
+
+
+@dataclass
+class BenchmarkResult:
+    method: str
+    options: dict
+    shapes: list = field(default_factory=list)
+
+    def category_means(self) -> dict[str, float]:
+        """Mean per-shape RMSE in each category present, plus "Avg" over those categories."""
+        out: dict[str, float] = {}
+        for cat in CATEGORIES:
+            vals = [s.rmse for s in self.shapes if s.category == cat]
+            if vals:
+                out[cat] = float(np.mean(vals))
+        if out:
+            out["Avg"] = float(np.mean(list(out.values())))
+        return out
+
+    def category_pgp(self) -> dict[str, dict[str, float]]:
+        """Mean per-shape PGP in each category, and "Avg" (mean of the category means)."""
+        out: dict[str, dict[str, float]] = {}
+        for cat in CATEGORIES:
+            rows = [s.pgp for s in self.shapes if s.category == cat]
+            if rows:
+                out[cat] = {a: float(np.mean([r[a] for r in rows])) for a in rows[0]}
+        if out:
+            keys = next(iter(out.values())).keys()
+            out["Avg"] = {a: float(np.mean([out[c][a] for c in out])) for a in keys}
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps({"method": self.method, "options": self.options,
+                           "table": self.category_means(), "pgp": self.category_pgp(),
+                           "shapes": [asdict(s) for s in self.shapes]}, indent=2)
+
+
+def run_benchmark(data_dir: str | Path, names: Sequence[str],
+                  estimator: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                  method: str = "", options: Optional[dict] = None,
+                  max_queries: Optional[int] = None,
+                  on_shape: Optional[Callable[[ShapeResult], None]] = None) -> BenchmarkResult:
+    """Evaluate ``estimator(points, query_idx) -> (Q,3) normals`` on PCPNet-layout shapes.
+
+    Each shape is evaluated at its ``.pidx`` points (the first ``max_queries`` of them if given).
+    ``on_shape`` is called after each shape, e.g. to advance a progress bar.
+    """
+    from .datasets import load_shape
+    from .errors import InputError
+
+    result = BenchmarkResult(method=method, options=dict(options or {}))
+    for name in names:
+        shape = load_shape(data_dir, name)
+        if shape.pidx is None:
+            raise InputError(f"{Path(data_dir) / (name + '.pidx')}: missing query index file")
+        query = shape.pidx if max_queries is None else shape.pidx[:max_queries]
+        t0 = time.perf_counter()
+        pred = estimator(shape.points, query)
+        seconds = time.perf_counter() - t0
+        err = angle_errors(pred, shape.normals[query])
+        err_or = angle_errors(pred, shape.normals[query], oriented=True)
+        res = ShapeResult(name=name, category=category_of(name), n_queries=int(len(query)),
+                          rmse=rmse(err), rmse_oriented=rmse(err_or), pgp=pgp(err),
+                          seconds=seconds)
+        result.shapes.append(res)
+        if on_shape is not None:
+            on_shape(res)
+    return result
+
+
+def format_table(results: Sequence[BenchmarkResult]) -> str:
+    """The paper's RMSE table (markdown): one row per method, None..Grad and Avg in degrees."""
+    head = "| method | " + " | ".join(CATEGORIES) + " | Avg |"
+    rule = "|---" * (len(CATEGORIES) + 2) + "|"
+    rows = [head, rule]
+    for r in results:
+        means = r.category_means()
+        cells = [f"{means[c]:.2f}" if c in means else "—" for c in (*CATEGORIES, "Avg")]
+        rows.append(f"| {r.method} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def format_pgp(result: BenchmarkResult) -> str:
+    """PGP table (markdown, percent) for one method: rows = categories, columns = α."""
+    table = result.category_pgp()
+    if not table:
+        return ""
+    angles = list(next(iter(table.values())).keys())
+    rows = [f"| {result.method} PGP | " + " | ".join(f"{a}°" for a in angles) + " |",
+            "|---" * (len(angles) + 1) + "|"]
+    for cat, vals in table.items():
+        rows.append(f"| {cat} | " + " | ".join(f"{100 * vals[a]:.1f}" for a in angles) + " |")
+    return "\n".join(rows)
+
+
+def format_shapes(result: BenchmarkResult) -> str:
+    """Per-shape RMSE (markdown)."""
+    rows = ["| shape | category | queries | RMSE (°) | oriented RMSE (°) | s |", "|---|---|---|---|---|---|"]
+    for s in result.shapes:
+        rows.append(f"| {s.name} | {s.category} | {s.n_queries} | {s.rmse:.2f} | "
+                    f"{s.rmse_oriented:.2f} | {s.seconds:.1f} |")
+    return "\n".join(rows)
+
