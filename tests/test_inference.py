@@ -1,0 +1,96 @@
+"""Running MambaH-Fit over whole clouds."""
+
+import numpy as np
+import pytest
+import torch
+
+from pcnormal.errors import PcnormalError
+from pcnormal.inference import cpu_has_bf16, mambahfit_normals, resolve_device, resolve_precision
+from pcnormal.models import build_model, load_weights, save_weights
+from pcnormal.neighbours import build_tree
+from pcnormal.patches import extract_patches, to_world
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return build_model("ours-l", patch_size=64, n_blocks=2).eval()
+
+
+def _sphere(n=600, seed=0):
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_end_to_end_small_cloud(model, tmp_path):
+    pts = _sphere(200)
+    calls = []
+    normals = mambahfit_normals(pts, model, batch_size=64, device="cpu", precision="fp32",
+                                progress=calls.append)
+    assert normals.shape == (200, 3) and normals.dtype == np.float64
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
+    assert calls == [64, 64, 64, 8]
+    # equal to running the pieces by hand
+    p = extract_patches(pts, build_tree(pts), np.arange(200), patch_size=64)
+    with torch.no_grad():
+        n, _ = model(torch.from_numpy(p.pos))
+    ref = to_world(n.numpy(), p.rot)
+    np.testing.assert_allclose(normals, ref / np.linalg.norm(ref, axis=1, keepdims=True),
+                               atol=1e-5)
+    # batching does not change the result (eval mode), nor does a reused index
+    again = mambahfit_normals(pts, model, batch_size=100, index=build_tree(pts), device="cpu",
+                              precision="fp32")
+    np.testing.assert_allclose(again, normals, atol=1e-5)
+    # through a weights file
+    net = load_weights(save_weights(model, tmp_path / "m.safetensors"), variant="ours-l")
+    np.testing.assert_allclose(mambahfit_normals(pts, net, device="cpu", precision="fp32"),
+                               normals, atol=1e-6)
+
+
+def test_query_subset_and_patch_size_override(model):
+    pts = _sphere(300, seed=1)
+    q = np.array([5, 0, 299, 5])
+    sub = mambahfit_normals(pts, model, query_idx=q, device="cpu", precision="fp32")
+    full = mambahfit_normals(pts, model, device="cpu", precision="fp32")
+    np.testing.assert_allclose(sub, full[q], atol=1e-6)
+    small = mambahfit_normals(pts, model, query_idx=q, patch_size=32, device="cpu")
+    assert small.shape == (4, 3) and np.isfinite(small).all()
+    assert mambahfit_normals(pts, model, query_idx=np.array([], dtype=int)).shape == (0, 3)
+
+
+def test_cloud_smaller_than_patch(model):
+    pts = _sphere(20, seed=2)
+    out = mambahfit_normals(pts, model, device="cpu", precision="fp32")
+    assert out.shape == (20, 3) and np.isfinite(out).all()
+
+
+def test_bf16_close_to_fp32(model):
+    pts = _sphere(200, seed=3)
+    a = mambahfit_normals(pts, model, device="cpu", precision="fp32")
+    b = mambahfit_normals(pts, model, device="cpu", precision="bf16")
+    ang = np.degrees(np.arccos(np.clip(np.abs((a * b).sum(1)), 0, 1)))
+    assert np.median(ang) < 2.0
+
+
+def test_leaves_model_in_eval_mode_and_restores_nothing_else(model):
+    model.train()
+    mambahfit_normals(_sphere(50), model, device="cpu", precision="fp32")
+    assert not model.training
+
+
+def test_device_and_precision_resolution():
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device(None).type in ("cpu", "cuda")
+    assert resolve_precision(None, torch.device("cpu")) in ("fp32", "bf16")
+    assert resolve_device("auto").type in ("cpu", "cuda")
+    if not torch.cuda.is_available():
+        with pytest.raises(PcnormalError):
+            resolve_device("cuda")
+    with pytest.raises(PcnormalError):
+        resolve_device("tpu")
+    cpu = torch.device("cpu")
+    assert resolve_precision("fp32", cpu) == "fp32"
+    assert resolve_precision("bf16", cpu) == "bf16"
+    assert resolve_precision("auto", cpu) == ("bf16" if cpu_has_bf16() else "fp32")
+    with pytest.raises(PcnormalError):
+        resolve_precision("fp8", cpu)
