@@ -1,7 +1,6 @@
 """``pcnormal estimate``: read a cloud, estimate (and orient) normals, write the result."""
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -14,15 +13,6 @@ from ..progress import progress_bar, stderr_console
 from . import options
 
 FORMATS = ["ply", "xyz", "pcd"]
-
-
-def _same_file(a: str, b: str) -> bool:
-    if a == "-" or b == "-":
-        return False
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return os.path.abspath(a) == os.path.abspath(b)
 
 
 @click.command("estimate")
@@ -73,8 +63,7 @@ def estimate_cmd(input_path, output, method, k, order, query_indices, orient, vi
         options.warn("--viewpoint has no effect unless --orient viewpoint", quiet)
     if input_path != "-" and output is None:
         output = str(io.default_output_path(input_path, output_format))
-    if _same_file(input_path, output):
-        raise InputError(f"{output}: output would overwrite the input; choose another -o")
+    io.check_not_same(input_path, output)
     if output != "-" and Path(output).exists() and not overwrite:
         raise InputError(f"{output}: already exists (use --overwrite to replace it)")
 

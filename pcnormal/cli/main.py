@@ -6,6 +6,8 @@ import click
 from .. import __version__
 from .benchmark import benchmark_cmd
 from .estimate import estimate_cmd
+from .make_dataset import make_dataset_cmd
+from .train import train_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -16,6 +18,8 @@ def cli():
 
 cli.add_command(estimate_cmd)
 cli.add_command(benchmark_cmd)
+cli.add_command(train_cmd)
+cli.add_command(make_dataset_cmd)
 
 
 def main():

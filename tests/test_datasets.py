@@ -1,0 +1,296 @@
+"""PCPNet-layout reading and mesh sampling (pcnormal.datasets)."""
+from __future__ import annotations
+
+import os
+import stat
+
+import numpy as np
+import pytest
+
+from pcnormal import datasets as ds
+from pcnormal.errors import InputError
+
+
+def write_cloud(folder, name, points, normals, pidx=None):
+    np.savetxt(folder / f"{name}.xyz", points, fmt="%.6f")
+    np.savetxt(folder / f"{name}.normals", normals, fmt="%.6f")
+    if pidx is not None:
+        np.savetxt(folder / f"{name}.pidx", pidx, fmt="%d")
+
+
+def sphere_cloud(n, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return p * 0.5, p
+
+
+@pytest.fixture()
+def pcpnet_dir(tmp_path):
+    p, n = sphere_cloud(300)
+    write_cloud(tmp_path, "ball", p, 2.0 * n, pidx=np.arange(0, 300, 3))
+    write_cloud(tmp_path, "ball2", p[:200], n[:200])
+    (tmp_path / "list.txt").write_text("# a comment\nball\n\n  ball2  \n")
+    return tmp_path
+
+
+# ----------------------------------------------------------------------------------- reading
+
+def test_read_list_skips_blanks_and_comments(pcpnet_dir):
+    assert ds.read_list(pcpnet_dir / "list.txt") == ["ball", "ball2"]
+
+
+def test_load_shape_roundtrip(pcpnet_dir):
+    s = ds.load_shape(pcpnet_dir, "ball")
+    p, n = sphere_cloud(300)
+    assert s.points.dtype == np.float64 and s.points.shape == (300, 3)
+    np.testing.assert_allclose(s.points, p, atol=1e-6)
+    assert s.normals.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(s.normals, axis=1), 1.0, atol=1e-6)  # rescaled
+    np.testing.assert_allclose(s.normals, n, atol=1e-5)
+    assert s.pidx.dtype == np.int64 and list(s.pidx[:3]) == [0, 3, 6]
+    assert ds.load_shape(pcpnet_dir, "ball2").pidx is None
+    assert not s.points.flags.writeable
+
+
+def test_load_dataset_list_inside_folder_or_path(pcpnet_dir):
+    a = ds.load_dataset(pcpnet_dir, "list.txt")
+    b = ds.load_dataset(pcpnet_dir, pcpnet_dir / "list.txt")
+    assert [s.name for s in a] == [s.name for s in b] == ["ball", "ball2"]
+
+
+def test_cache_dir_is_used_and_data_folder_untouched(pcpnet_dir, tmp_path_factory):
+    cache = tmp_path_factory.mktemp("cache")
+    before = sorted(os.listdir(pcpnet_dir))
+    ds.set_memory_cache_bytes(0)  # force a real read
+    try:
+        s1 = ds.load_shape(pcpnet_dir, "ball", cache_dir=cache)
+        assert any(f.endswith(".npy") for f in os.listdir(cache))
+        s2 = ds.load_shape(pcpnet_dir, "ball", cache_dir=cache)   # from the sidecar
+        np.testing.assert_array_equal(s1.points, s2.points)
+    finally:
+        ds.set_memory_cache_bytes(1 << 30)
+    assert sorted(os.listdir(pcpnet_dir)) == before
+
+
+def test_read_only_folder(pcpnet_dir):
+    os.chmod(pcpnet_dir, stat.S_IRUSR | stat.S_IXUSR)
+    try:
+        assert len(ds.load_shape(pcpnet_dir, "ball2")) == 200
+    finally:
+        os.chmod(pcpnet_dir, stat.S_IRWXU)
+
+
+@pytest.mark.parametrize("case, message", [
+    ("no_folder", "dataset folder not found"),
+    ("no_list", "list file not found"),
+    ("empty_list", "names no shapes"),
+    ("no_xyz", "ghost.xyz: missing"),
+    ("no_normals", "ball.normals: missing"),
+    ("count", "99 normals for 100 points"),
+    ("nan", "non-finite"),
+    ("token", "is not a number"),
+    ("columns", "has 2 values, expected 3"),
+    ("zero_normal", "zero-length normal"),
+    ("pidx_range", "index out of range"),
+    ("twice", "listed twice"),
+])
+def test_bad_datasets_give_clear_errors(tmp_path, case, message):
+    p, n = sphere_cloud(100)
+    folder = tmp_path / "data"
+    folder.mkdir()
+    names = "ball\n"
+    if case == "no_folder":
+        folder = tmp_path / "nowhere"
+    elif case == "no_xyz":
+        names = "ghost\n"
+    elif case == "no_normals":
+        np.savetxt(folder / "ball.xyz", p)
+    elif case == "count":
+        write_cloud(folder, "ball", p, n[:99])
+    elif case == "nan":
+        p[5, 1] = np.nan
+        write_cloud(folder, "ball", p, n)
+    elif case == "token":
+        write_cloud(folder, "ball", p, n)
+        text = (folder / "ball.xyz").read_text().splitlines()
+        text[3] = "0.1 abc 0.3"
+        (folder / "ball.xyz").write_text("\n".join(text) + "\n")
+    elif case == "columns":
+        write_cloud(folder, "ball", p, n)
+        text = (folder / "ball.normals").read_text().splitlines()
+        text[7] = "0.1 0.2"
+        (folder / "ball.normals").write_text("\n".join(text) + "\n")
+    elif case == "zero_normal":
+        n[10] = 0
+        write_cloud(folder, "ball", p, n)
+    elif case == "pidx_range":
+        write_cloud(folder, "ball", p, n, pidx=[0, 100])
+    elif case == "twice":
+        write_cloud(folder, "ball", p, n)
+        names = "ball\nball\n"
+    else:
+        write_cloud(folder, "ball", p, n)
+    if case == "empty_list":
+        names = "# nothing\n\n"
+    if case != "no_list" and folder.exists():
+        (folder / "list.txt").write_text(names)
+    with pytest.raises(InputError, match=message):
+        ds.load_dataset(folder, "list.txt")
+
+
+# ----------------------------------------------------------------------------------- meshes
+
+CUBE_V = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float) * 2.0
+CUBE_QUADS = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]]
+
+
+def write_ply(path, vertices, faces):
+    from plyfile import PlyData, PlyElement
+
+    v = np.array([tuple(x) for x in vertices], dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    f = np.empty(len(faces), dtype=[("vertex_indices", "O")])
+    f["vertex_indices"] = [np.asarray(x, dtype=np.int32) for x in faces]
+    PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(f, "face")]).write(str(path))
+
+
+def icosphere(levels=2):
+    t = (1 + 5 ** 0.5) / 2
+    v = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t],
+         [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
+    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
+         [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    v = [np.array(x, float) / np.linalg.norm(x) for x in v]
+    def mid(a, b, cache):
+        key = (min(a, b), max(a, b))
+        if key not in cache:
+            m = v[a] + v[b]
+            v.append(m / np.linalg.norm(m))
+            cache[key] = len(v) - 1
+        return cache[key]
+
+    for _ in range(levels):
+        cache, nf = {}, []
+        for a, b, c in f:
+            ab, bc, ca = mid(a, b, cache), mid(b, c, cache), mid(c, a, cache)
+            nf += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+        f = nf
+    return np.array(v), np.array(f)
+
+
+@pytest.fixture()
+def mesh_dir(tmp_path):
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    write_ply(folder / "cube.ply", CUBE_V, CUBE_QUADS)           # quads: fanned into triangles
+    v, f = icosphere(3)
+    write_ply(folder / "ball.ply", v * 3 + 1, f)
+    return folder
+
+
+def test_read_mesh_formats_agree(tmp_path):
+    v = CUBE_V
+    obj = tmp_path / "c.obj"
+    obj.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in v)
+                   + "".join("f " + " ".join(str(i + 1) for i in q) + "\n" for q in CUBE_QUADS))
+    off = tmp_path / "c.off"
+    off.write_text("OFF\n8 6 0\n" + "".join(f"{a} {b} {c}\n" for a, b, c in v)
+                   + "".join("4 " + " ".join(map(str, q)) + "\n" for q in CUBE_QUADS))
+    write_ply(tmp_path / "c.ply", v, CUBE_QUADS)
+    meshes = [ds.read_mesh(tmp_path / f"c.{ext}") for ext in ("ply", "obj", "off")]
+    for verts, faces in meshes:
+        assert faces.shape == (12, 3)
+        np.testing.assert_array_equal(verts, v)
+        np.testing.assert_array_equal(faces, meshes[0][1])
+
+
+def test_cube_normals_stay_sharp_and_sphere_smooth(mesh_dir):
+    rng = np.random.default_rng(0)
+    v, f = ds.read_mesh(mesh_dir / "cube.ply")
+    p, n = ds.MeshSampler(v, f).sample(5000, rng)
+    # Every sample's normal is exactly a face's axis, even right at the edges.
+    np.testing.assert_allclose(np.abs(n).max(axis=1), 1.0, atol=1e-9)
+    axis = np.abs(n).argmax(axis=1)
+    on_face = np.abs(np.abs(p[np.arange(len(p)), axis]) - 0.5 / np.sqrt(3)) < 1e-9
+    assert on_face.all()  # and the normal's axis is the face the point lies on
+    v, f = ds.read_mesh(mesh_dir / "ball.ply")
+    p, n = ds.MeshSampler(v, f).sample(5000, rng)
+    radial = p / np.linalg.norm(p, axis=1, keepdims=True)
+    cos = np.abs(np.einsum("nd,nd->n", n, radial))
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 3.0     # smooth, close to exact
+
+
+def test_make_dataset_layout(mesh_dir, tmp_path):
+    out = tmp_path / "out"
+    calls = []
+    names = ds.make_dataset(mesh_dir, out, points=3000, seed=1, density_variants=True,
+                            progress=calls.append)
+    assert calls == [1, 1]
+    base = ["ball", "ball_noise_white_1.00e-02", "ball_noise_white_5.00e-02",
+            "ball_noise_white_1.00e-01", "ball_ddist_minmax", "ball_ddist_minmax_layers"]
+    assert names[:6] == base and len(names) == 12
+    assert ds.read_list(out / "trainingset_all.txt") == names
+    assert ds.read_list(out / "trainingset_no_noise.txt") == ["ball", "cube"]
+    assert len(ds.read_list(out / "trainingset_whitenoise.txt")) == 8
+    shapes = {s.name: s for s in ds.load_dataset(out, "trainingset_all.txt", require_pidx=True)}
+    clean = shapes["ball"]
+    assert len(clean) == 3000 and len(np.unique(clean.pidx)) == 3000  # min(5000, P)
+    lo, hi = clean.points.min(0), clean.points.max(0)
+    assert abs(np.linalg.norm(hi - lo) - 1.0) < 0.02 and np.abs((lo + hi) / 2).max() < 0.01
+    for suffix, sigma in ds.NOISE_LEVELS:
+        noisy = shapes["ball" + suffix]
+        np.testing.assert_array_equal(noisy.normals, clean.normals)
+        assert abs(np.std(noisy.points - clean.points) / sigma - 1.0) < 0.05
+    for suffix, _ in ds.DENSITY_VARIANTS:
+        assert len(shapes["ball" + suffix]) == 3000
+    import json
+    manifest = json.loads((out / "make_dataset.json").read_text())
+    assert manifest["shapes"]["ball"]["centre"] == pytest.approx([1, 1, 1], abs=1e-9)
+    assert manifest["shapes"]["ball"]["diagonal"] == pytest.approx(6 * np.sqrt(3), rel=1e-3)
+
+
+def test_density_gradient_is_a_gradient(mesh_dir):
+    v, f = ds.read_mesh(mesh_dir / "ball.ply")
+    sampler = ds.MeshSampler(v, f)
+    rng = np.random.default_rng(3)
+    p, _ = sampler.sample_density(20000, "gradient", rng)
+    uniform, _ = sampler.sample(20000, np.random.default_rng(4))
+    # Somewhere along an axis the density is far from uniform: compare octant-ish halves.
+    best = max(abs(np.mean(p @ d > 0) - np.mean(uniform @ d > 0))
+               for d in np.eye(3).tolist() + (-np.eye(3)).tolist())
+    assert best > 0.1
+
+
+def test_make_dataset_deterministic_and_variant_independent(mesh_dir, tmp_path):
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    ds.make_dataset(mesh_dir, a, points=500, seed=7)
+    ds.make_dataset(mesh_dir, b, points=500, seed=7, density_variants=True)
+    ds.make_dataset(mesh_dir, c, points=500, seed=8)
+    for name in ("cube.xyz", "cube_noise_white_1.00e-01.xyz", "ball.normals", "ball.pidx"):
+        assert (a / name).read_bytes() == (b / name).read_bytes()
+    assert (a / "cube.xyz").read_bytes() != (c / "cube.xyz").read_bytes()
+    mem = {s.name: s for s in ds.sample_mesh_shapes(mesh_dir, points=500, seed=7)}
+    np.testing.assert_allclose(mem["cube"].points, ds.load_shape(a, "cube").points, atol=6e-7)
+
+
+def test_make_dataset_errors(tmp_path):
+    with pytest.raises(InputError, match="mesh folder not found"):
+        ds.make_dataset(tmp_path / "none", tmp_path / "out")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("hi")
+    with pytest.raises(InputError, match="no .ply, .obj or .off meshes"):
+        ds.make_dataset(empty, tmp_path / "out")
+    cloud = tmp_path / "cloud"
+    cloud.mkdir()
+    from plyfile import PlyData, PlyElement
+    v = np.array([(0.0, 0.0, 0.0), (1.0, 0.0, 0.0)], dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    PlyData([PlyElement.describe(v, "vertex")]).write(str(cloud / "pts.ply"))
+    with pytest.raises(InputError, match="pts.ply: mesh has no faces"):
+        ds.make_dataset(cloud, tmp_path / "out")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    write_ply(bad / "tri.ply", CUBE_V[:3], [[0, 1, 7]])
+    with pytest.raises(InputError, match="vertex that does not exist"):
+        ds.make_dataset(bad, tmp_path / "out")

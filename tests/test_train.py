@@ -1,0 +1,288 @@
+"""The training loop (pcnormal.train): loss goes down, exact resume, clean stops, clear errors.
+
+Everything runs on a tiny synthetic PCPNet-layout set (planes and spheres with exact normals),
+with the real network at small N, fp32 and one thread so that runs are bit-reproducible.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+
+from pcnormal import train as tr
+from pcnormal.datasets import load_dataset
+from pcnormal.errors import InputError
+
+N = 32   # patch size for the tests (multiple of 4, > K + 1)
+
+
+def _write(folder, name, p, n, pidx=None):
+    np.savetxt(folder / f"{name}.xyz", p, fmt="%.6f")
+    np.savetxt(folder / f"{name}.normals", n, fmt="%.6f")
+    if pidx is not None:
+        np.savetxt(folder / f"{name}.pidx", pidx, fmt="%d")
+
+
+def synthetic_set(folder, points=600, seed=0):
+    """Two tilted planes and two spheres, exact normals; list file ``train.txt``."""
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    names = []
+    for i in range(2):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        uv = rng.random((points, 2)) - 0.5
+        p = uv @ q[:, :2].T
+        n = np.repeat(q[:, 2][None], points, axis=0)
+        _write(folder, f"plane{i}", p, n, pidx=np.arange(0, points, 7))
+        names.append(f"plane{i}")
+        s = rng.normal(size=(points, 3))
+        s /= np.linalg.norm(s, axis=1, keepdims=True)
+        _write(folder, f"sphere{i}", s * (0.3 + 0.2 * i), s, pidx=np.arange(0, points, 7))
+        names.append(f"sphere{i}")
+    (folder / "train.txt").write_text("".join(f"{x}\n" for x in names))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return synthetic_set(tmp_path_factory.mktemp("synthetic"))
+
+
+def config(data_dir, out, **kw):
+    base = dict(data=[str(data_dir)], lists=["train.txt"], out=str(out), model="ours-l",
+                model_overrides={"n_blocks": 1}, patch_size=N, batch_size=8, patches_per_shape=4,
+                epochs=50, lr=1e-3, precision="fp32", device="cpu", num_threads=1, log_every=1,
+                seed=5)
+    base.update(kw)
+    return tr.TrainConfig(**base)
+
+
+def params(run_dir):
+    return tr.load_checkpoint(run_dir)["model"]
+
+
+def test_recipe_defaults():
+    c = tr.TrainConfig()
+    assert (c.batch_size, c.lr, c.weight_decay, c.epochs, c.patch_size, c.seed) == \
+        (100, 5e-4, 0.0, 900, 700, 2022)
+    assert c.milestones == [200, 400, 600, 800] and c.gamma == 0.2 and c.patches_per_shape == 1000
+    lrs = [tr.lr_at(c, e) for e in (0, 199, 200, 400, 600, 799, 800, 899)]
+    assert lrs == pytest.approx([5e-4, 5e-4, 1e-4, 2e-5, 4e-6, 4e-6, 1e-6, 1e-6])  # floor at 800
+    assert tr.patch_size_at(c, 0) == 700
+
+
+def test_patch_schedule():
+    c = tr.TrainConfig(patch_schedule="0:256, 30:448,60:700")
+    assert c.schedule() == [(0, 256), (30, 448), (60, 700)]
+    assert [tr.patch_size_at(c, e) for e in (0, 29, 30, 59, 60, 500)] == [256, 256, 448, 448, 700, 700]
+    for bad, msg in (("5:256", "must start at epoch 0"), ("0:250", "multiple of 4"),
+                     ("0-256", "EPOCH:N"), ("0:256,0:448", "twice")):
+        with pytest.raises(InputError, match=msg):
+            tr.parse_patch_schedule(bad)
+
+
+def test_epoch_centres_union_without_replacement(data_dir):
+    ts = tr.TrainingSet(load_dataset(data_dir, "train.txt"), min_points=N)
+    c = ts.epoch_centres(3, seed=1, per_shape=50)
+    assert len(c) == 200 == len(np.unique(c)) and c.max() < ts.total
+    np.testing.assert_array_equal(c, ts.epoch_centres(3, seed=1, per_shape=50))
+    assert not np.array_equal(c, ts.epoch_centres(4, seed=1, per_shape=50))
+    pos, nrm = ts.build_batch(c[:8], N)
+    assert pos.shape == (8, N, 3) and pos.dtype == np.float32 and nrm.shape == (8, 3)
+    np.testing.assert_allclose(pos[:, 0], 0.0, atol=1e-7)                  # query at the origin
+    np.testing.assert_allclose(np.linalg.norm(pos, axis=2).max(1), 1.0, atol=1e-5)
+
+
+def test_process_loader_matches_thread_loader(data_dir):
+    ts = tr.TrainingSet(load_dataset(data_dir, "train.txt"), min_points=N)
+    cfg = tr.TrainConfig(batch_size=8, patches_per_shape=8, epochs=2, patch_size=N, seed=3)
+    out = []
+    for workers in (0, 2):
+        loader = tr.BatchLoader(ts, tr._tasks(ts, cfg, 4, 0, 1), workers=workers, depth=2)
+        try:
+            out.append([(t.epoch, t.step, pos) for t, pos, _, _, _ in loader])
+        finally:
+            loader.close()
+    assert [(e, s) for e, s, _ in out[0]] == [(0, 1), (0, 2), (0, 3), (1, 0), (1, 1), (1, 2), (1, 3)]
+    for (_, _, a), (_, _, b) in zip(*out):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_training_lowers_the_loss(data_dir, tmp_path):
+    seen = []
+    res = tr.train(config(data_dir, tmp_path / "run", max_steps=24, lr=2e-3, patches_per_shape=16,
+                          val_data=str(data_dir), val_list="train.txt", val_queries=8),
+                   progress=seen.append)
+    assert res.stop_reason == "max_steps" and res.global_step == 24
+    losses = [r["loss"] for r in seen if r["kind"] == "train"]
+    assert len(losses) == 24
+    assert np.mean(losses[-6:]) < 0.8 * np.mean(losses[:6])
+    epochs = [r for r in seen if r["kind"] == "epoch"]
+    assert epochs and all(0 <= r["val_rmse"] <= 90 for r in epochs)
+    assert set(epochs[0]["val_per_shape"]) == {"plane0", "sphere0", "plane1", "sphere1"}
+    run = tmp_path / "run"
+    for name in ("checkpoint.pt", "model.safetensors", "config.json", "log.jsonl"):
+        assert (run / name).is_file()
+    rec = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    train_recs = [r for r in rec if r["kind"] == "train"]
+    assert {"step", "epoch", "loss", "loss_sin", "loss_weight", "lr", "patches_per_s",
+            "patch_size"} <= set(train_recs[0])
+    assert rec[0]["kind"] == "start" and rec[-1]["kind"] == "stop"
+    from pcnormal.models import load_weights, read_weights_metadata
+    model = load_weights(run / "model.safetensors")
+    assert model.cfg.n_blocks == 1
+    meta = read_weights_metadata(run / "model.safetensors")["metadata"]["training"]
+    assert meta["steps"] == 24 and meta["patches_seen"] == 24 * 8
+
+
+def test_resume_continues_exactly(data_dir, tmp_path):
+    # 2 steps per epoch and a patch-size change at epoch 1, so the 3 steps cross both.
+    kw = dict(patches_per_shape=4, patch_schedule="0:24,1:32")
+    full = tr.train(config(data_dir, tmp_path / "full", max_steps=3, **kw))
+    assert (full.epoch, full.step_in_epoch) == (1, 1)
+    part = tr.train(config(data_dir, tmp_path / "part", max_steps=2, **kw))
+    assert (part.epoch, part.step_in_epoch) == (1, 0)
+    more = tr.train(tr.resume_config(tmp_path / "part", max_steps=1))
+    assert more.global_step == 3 and (more.epoch, more.step_in_epoch) == (1, 1)
+    a, b = params(tmp_path / "full"), params(tmp_path / "part")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    oa = tr.load_checkpoint(tmp_path / "full")["optimizer"]["state"]
+    ob = tr.load_checkpoint(tmp_path / "part")["optimizer"]["state"]
+    for k in oa:
+        torch.testing.assert_close(oa[k]["exp_avg_sq"], ob[k]["exp_avg_sq"], rtol=1e-6, atol=1e-12)
+    log = [json.loads(x) for x in (tmp_path / "part" / "log.jsonl").read_text().splitlines()]
+    assert [r["kind"] for r in log].count("resume") == 1
+    assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2, 3]
+
+
+def test_train_from_args_resume_overrides(data_dir, tmp_path):
+    run = tmp_path / "run"
+    tr.train(config(data_dir, run, max_steps=1))
+    res = tr.train_from_args({"resume": str(run), "max-steps": 2, "epochs": None, "list": []})
+    assert res.global_step == 3
+    assert tr.load_checkpoint(run)["config"]["max_steps"] == 2
+    with pytest.raises(InputError, match="already holds a training run"):
+        tr.train(config(data_dir, run, max_steps=1))
+    with pytest.raises(InputError, match="no training checkpoint"):
+        tr.train_from_args({"resume": str(tmp_path / "nothing")})
+
+
+def test_max_minutes_stops_with_a_checkpoint(data_dir, tmp_path):
+    res = tr.train(config(data_dir, tmp_path / "run", max_minutes=1e-4))
+    assert res.stop_reason == "max_minutes" and res.global_step == 1
+    ckpt = tr.load_checkpoint(tmp_path / "run")
+    assert ckpt["state"]["global_step"] == 1
+
+
+def test_sigint_stops_cleanly(data_dir, tmp_path):
+    def progress(rec):
+        if rec["kind"] == "step" and rec["step"] == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    before = signal.getsignal(signal.SIGINT)
+    res = tr.train(config(data_dir, tmp_path / "run"), progress=progress)
+    assert res.stop_reason == "signal" and res.global_step == 2
+    assert tr.load_checkpoint(tmp_path / "run")["state"]["global_step"] == 2
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_checkpoint_is_weights_only_loadable(data_dir, tmp_path):
+    tr.train(config(data_dir, tmp_path / "run", max_steps=1))
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert {"model", "optimizer", "scheduler", "state", "rng", "config"} <= set(ckpt)
+    assert ckpt["scheduler"]["floor"] == 1e-6
+
+
+def test_transfer_roundtrip(data_dir, tmp_path):
+    run = tmp_path / "run"
+    tr.train(config(data_dir, run, max_steps=1))
+    size = (run / "checkpoint.pt").stat().st_size
+    out = tmp_path / "out"
+    names = tr.export_for_transfer(run, out, part_bytes=size // 3, total_bytes=10 * size)
+    parts = [n for n in names if n.startswith("checkpoint.pt.part-")]
+    assert len(parts) >= 3 and all((out / n).stat().st_size <= size // 3 for n in names)
+    assert "model-fp16.safetensors" in names
+    back = tmp_path / "back"
+    tr.import_transfer(out, back)
+    a, b = params(run), params(back)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    # Too little room for the full checkpoint: Adam's moments travel in bf16, and still resume.
+    small = tmp_path / "small"
+    tr.export_for_transfer(run, small, part_bytes=size, total_bytes=int(0.8 * size))
+    tr.import_transfer(small, tmp_path / "back2")
+    assert tr.load_checkpoint(tmp_path / "back2")["compacted"] is True
+    res = tr.train(tr.resume_config(tmp_path / "back2", max_steps=1))
+    assert res.global_step == 2
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(data=["/nonexistent/folder"]), "dataset folder not found"),
+    (dict(lists=["missing.txt"]), "list file not found"),
+    (dict(lists=[]), "one --list per --data"),
+    (dict(data=[], lists=[]), "no training data"),
+    (dict(patch_size=30), "multiple of 4"),
+    (dict(precision="fp8"), "--precision"),
+    (dict(val_data="/x"), "--val and --val-list together"),
+])
+def test_bad_configs_give_clear_errors(data_dir, tmp_path, change, message):
+    with pytest.raises(InputError, match=message):
+        tr.train(config(data_dir, tmp_path / "run", **change))
+
+
+def test_listed_shape_without_normals(tmp_path):
+    folder = synthetic_set(tmp_path / "d", points=100)
+    (folder / "plane1.normals").unlink()
+    with pytest.raises(InputError, match="plane1.normals: missing"):
+        tr.train(config(folder, tmp_path / "run"))
+
+
+def test_too_small_shape(tmp_path):
+    folder = synthetic_set(tmp_path / "d", points=20)
+    with pytest.raises(InputError, match="fewer than the patch size"):
+        tr.train(config(folder, tmp_path / "run"))
+
+
+def test_curve_png_when_matplotlib_is_installed(data_dir, tmp_path):
+    pytest.importorskip("matplotlib")
+    tr.train(config(data_dir, tmp_path / "run", max_steps=2))
+    assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
+
+
+def test_train_on_a_mesh_folder_and_cli_style_args(tmp_path):
+    from plyfile import PlyData, PlyElement
+
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    v = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)],
+                 dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    f = np.empty(6, dtype=[("vertex_indices", "O")])
+    f["vertex_indices"] = [np.array(q, np.int32) for q in
+                           ([0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4],
+                            [1, 5, 7, 3])]
+    PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(f, "face")]).write(
+        str(meshes / "cube.ply"))
+    res = tr.train_from_args({
+        "meshes": (str(meshes),), "mesh-points": 300, "data": (), "list": (), "out": str(tmp_path / "r"),
+        "model": "ours-l", "model-overrides": {"n_blocks": 1}, "patch-size": N, "batch-size": 8,
+        "milestones": "1,2", "max-steps": 2, "num-threads": 1, "precision": "fp32", "epochs": None})
+    assert res.global_step == 2
+    cfg = tr.load_checkpoint(tmp_path / "r")["config"]
+    assert cfg["milestones"] == [1, 2] and cfg["epochs"] == 900
+    log = [json.loads(x) for x in (tmp_path / "r" / "log.jsonl").read_text().splitlines()]
+    assert log[0]["n_shapes"] == 4   # clean + three noise levels
+
+
+def test_invocation_limits_are_not_inherited_on_resume(data_dir, tmp_path):
+    run = tmp_path / "run"
+    tr.train(config(data_dir, run, max_steps=1, epochs=1, patches_per_shape=8))
+    cfg = tr.resume_config(run)
+    assert cfg.max_steps is None and cfg.max_minutes is None and cfg.epochs == 1
+    res = tr.train(cfg)   # runs to the end of the (single) epoch
+    assert res.stop_reason == "done" and res.global_step == 4
