@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from .. import io
+from ..classical import DEFAULT_PCA_K
 from ..errors import InputError
 from ..estimate import METHODS, ORIENTATIONS, default_method, estimate
 from ..progress import progress_bar, stderr_console
@@ -24,7 +25,8 @@ FORMATS = ["ply", "xyz", "pcd"]
               help="Estimator [default: mambahfit with the shipped Ours-L weights; pca while "
                    "none are shipped].")
 @click.option("-k", "k", type=click.IntRange(1), default=None,
-              help="Neighbours for pca/jet [default: pca 30... see README; each method's own].")
+              help=f"Neighbours for pca/jet [default: {DEFAULT_PCA_K}, chosen on the dev benchmark; "
+                   f"about 20 suits clean, sharp-featured data].")
 @click.option("--order", type=click.IntRange(1, 4), default=None, help="Jet order [default: 2].")
 @click.option("--query-indices", type=click.Path(dir_okay=False), default=None,
               help="File of 0-based point indices, one per line (PCPNet .pidx): estimate and "

@@ -1,0 +1,213 @@
+"""The command line, run through click's CliRunner: formats, pipelines, errors, benchmark."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from pcnormal import io
+from pcnormal.cli.main import cli
+from pcnormal.evaluate import angle_errors
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def sphere(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return p, p.copy()
+
+
+def write_xyz(path: Path, points: np.ndarray) -> Path:
+    np.savetxt(path, points, fmt="%.9f")
+    return path
+
+
+def run(*args, input=None):
+    return CliRunner().invoke(cli, [str(a) for a in args], input=input, catch_exceptions=False)
+
+
+@pytest.fixture
+def sphere_xyz(tmp_path):
+    points, normals = sphere(3000)
+    return write_xyz(tmp_path / "ball.xyz", points), normals
+
+
+def test_version_and_module_entry_point():
+    res = run("--version")
+    assert res.exit_code == 0 and "pcnormal" in res.output
+    out = subprocess.run([sys.executable, "-m", "pcnormal", "--help"], capture_output=True,
+                         text=True, cwd=REPO)
+    assert out.returncode == 0 and "estimate" in out.stdout
+
+
+def test_estimate_default_output_beside_input_and_outward_mst(sphere_xyz):
+    path, gt = sphere_xyz
+    res = run("estimate", path, "--method", "pca", "-k", "20", "--orient", "mst", "--quiet")
+    assert res.exit_code == 0, res.output
+    out = path.with_name("ball_normals.xyz")
+    cloud = io.read(out)
+    assert np.allclose(cloud.points, np.loadtxt(path))
+    cos = np.einsum("ij,ij->i", cloud.normals, gt)
+    assert (cos > 0).mean() == 1.0          # outward, consistently
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).mean() < 2.0
+    # A second run refuses to overwrite; --overwrite replaces.
+    again = run("estimate", path, "--method", "pca", "--quiet")
+    assert again.exit_code == 1 and "already exists" in again.output
+    assert run("estimate", path, "--method", "pca", "--quiet", "--overwrite").exit_code == 0
+
+
+def test_estimate_ply_keeps_properties_and_viewpoint(tmp_path):
+    from plyfile import PlyData, PlyElement
+    points, gt = sphere(2000, seed=1)
+    v = np.empty(len(points), dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("red", "u1"),
+                                     ("label", "i4")])
+    v["x"], v["y"], v["z"] = points.T
+    v["red"] = np.arange(len(points)) % 256
+    v["label"] = np.arange(len(points))
+    src = tmp_path / "in.ply"
+    PlyData([PlyElement.describe(v, "vertex")]).write(str(src))
+    out = tmp_path / "out.ply"
+    res = run("estimate", src, "-o", out, "--method", "jet", "-k", "30", "--orient",
+              "viewpoint", "--viewpoint", "0,0,0", "--quiet")
+    assert res.exit_code == 0, res.output
+    ply = PlyData.read(str(out))["vertex"]
+    assert ply["label"].tolist() == v["label"].tolist() and ply["red"].tolist() == v["red"].tolist()
+    assert ply["nx"].dtype == np.float32
+    n = np.stack([ply["nx"], ply["ny"], ply["nz"]], 1)
+    assert (np.einsum("ij,ij->i", n, gt) < 0).all()   # towards the centre: inward
+
+
+def test_stdin_stdout_pipeline_and_query_indices(tmp_path):
+    points, gt = sphere(2500, seed=2)
+    text = "\n".join(" ".join(f"{c:.9f}" for c in p) for p in points) + "\n"
+    idx = np.array([7, 3, 2000, 11])
+    (tmp_path / "q.pidx").write_text("\n".join(map(str, idx)) + "\n")
+    res = CliRunner().invoke(cli, ["estimate", "-", "--input-format", "xyz", "-o", "-",
+                                   "--format", "xyz", "--method", "pca", "-k", "20",
+                                   "--query-indices", str(tmp_path / "q.pidx")],
+                             input=text, catch_exceptions=False)
+    assert res.exit_code == 0
+    rows = np.array([[float(x) for x in line.split()] for line in res.stdout.splitlines()])
+    assert rows.shape == (4, 6)                        # only the queried points, in file order
+    assert np.allclose(rows[:, :3], points[idx], atol=1e-8)
+    assert angle_errors(rows[:, 3:], gt[idx]).max() < 3.0
+
+
+def test_stdin_needs_a_format():
+    res = CliRunner().invoke(cli, ["estimate", "-", "--method", "pca"], input="0 0 0\n")
+    assert res.exit_code != 0 and "--input-format" in res.output
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "no such file"),
+    ("", "empty"),
+    ("1 2 3\n4 5\n", "column"),
+    ("1 2 3\nnan 0 0\n1 1 1\n", "non-finite"),
+    ("hello world foo\n", ""),
+])
+def test_bad_inputs_exit_1_with_one_line_and_no_output(tmp_path, content, message):
+    src = tmp_path / "bad.xyz"
+    if content is not None:
+        src.write_text(content)
+    res = run("estimate", src, "--method", "pca")
+    assert res.exit_code == 1
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("pcnormal: error:")
+    assert "bad.xyz" in lines[0] and message in lines[0]
+    assert "Traceback" not in res.output
+    assert not (tmp_path / "bad_normals.xyz").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ([] if content is None else ["bad.xyz"])
+
+
+def test_drop_invalid_skips_non_finite_points(tmp_path):
+    points, _ = sphere(500, seed=3)
+    rows = [" ".join(map(str, p)) for p in points] + ["inf 0 0"]
+    src = tmp_path / "c.xyz"
+    src.write_text("\n".join(rows) + "\n")
+    res = run("estimate", src, "--method", "pca", "-k", "10", "--drop-invalid", "--quiet")
+    assert res.exit_code == 0, res.output
+    assert len(io.read(tmp_path / "c_normals.xyz")) == 500
+
+
+def test_unknown_extension_and_same_file(tmp_path, sphere_xyz):
+    path, _ = sphere_xyz
+    weird = tmp_path / "cloud.abc"
+    weird.write_text("1 2 3\n")
+    res = run("estimate", weird, "--method", "pca")
+    assert res.exit_code == 1 and "cloud.abc" in res.output
+    res = run("estimate", path, "-o", path, "--method", "pca", "--overwrite")
+    assert res.exit_code == 1 and "input" in res.output
+    assert np.loadtxt(path).shape == (3000, 3)        # the input is untouched
+
+
+def test_fewer_points_than_k_warns_and_works(tmp_path):
+    points, _ = sphere(12, seed=4)
+    src = write_xyz(tmp_path / "tiny.xyz", points)
+    res = run("estimate", src, "--method", "pca", "-k", "50")
+    assert res.exit_code == 0
+    assert "fewer than k" in res.output
+    normals = io.read(tmp_path / "tiny_normals.xyz").normals
+    assert np.isfinite(normals).all() and np.allclose(np.linalg.norm(normals, axis=1), 1)
+
+
+def test_mambahfit_needs_weights_and_runs_with_saved_ones(tmp_path):
+    import torch
+
+    from pcnormal.models import build_model, save_weights
+
+    path = write_xyz(tmp_path / "small.xyz", sphere(200, seed=7)[0])
+    res = run("estimate", path, "--method", "mambahfit", "--weights", tmp_path / "nope.safetensors")
+    assert res.exit_code == 1 and "nope.safetensors" in res.output
+
+    torch.manual_seed(0)
+    net = build_model("ours-l", patch_size=64)
+    wfile = tmp_path / "tiny.safetensors"
+    save_weights(net, wfile)
+    for out in ("out.ply", "out.xyz"):
+        res = run("estimate", path, "-o", tmp_path / out, "--method", "mambahfit", "--weights",
+                  wfile, "--precision", "fp32", "--batch-size", "256", "--quiet")
+        assert res.exit_code == 0, res.output
+        n = io.read(tmp_path / out).normals
+        assert n.shape == (200, 3) and np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-5)
+    res = run("estimate", path, "-o", tmp_path / "x.ply", "--method", "mambahfit", "--weights",
+              wfile, "--model", "ours")
+    assert res.exit_code == 1 and "tiny.safetensors" in res.output
+    assert not (tmp_path / "x.ply").exists()
+
+
+def _pcpnet_folder(root: Path) -> Path:
+    rng = np.random.default_rng(5)
+    names = ["ball", "ball_noise_white_1.00e-02"]
+    for name, sigma in zip(names, (0.0, 0.01)):
+        p, n = sphere(1500, seed=6)
+        np.savetxt(root / f"{name}.xyz", p + rng.normal(scale=sigma, size=p.shape))
+        np.savetxt(root / f"{name}.normals", n)
+        np.savetxt(root / f"{name}.pidx", np.arange(0, 1500, 7), fmt="%d")
+    (root / "testset_all.txt").write_text("\n".join(names) + "\n")
+    return root
+
+
+def test_benchmark_prints_paper_table_and_json(tmp_path):
+    data = _pcpnet_folder(tmp_path)
+    res = run("benchmark", data, "--method", "pca", "--method", "jet", "-k", "20",
+              "--max-queries", "50", "--json", tmp_path / "r.json", "--quiet", "--per-shape")
+    assert res.exit_code == 0, res.output
+    assert "| method | None | Low | Med | High | Stripe | Grad | Avg |" in res.output
+    import json
+    payload = json.loads((tmp_path / "r.json").read_text())
+    assert [r["method"] for r in payload] == ["pca", "jet"]
+    pca = payload[0]
+    assert pca["shapes"][0]["n_queries"] == 50
+    assert pca["table"]["None"] < 2.0 and pca["table"]["None"] < pca["table"]["Low"]
+    assert abs(pca["table"]["Avg"] - (pca["table"]["None"] + pca["table"]["Low"]) / 2) < 1e-9
+
+
+def test_benchmark_missing_list(tmp_path):
+    res = run("benchmark", tmp_path, "--list", "nope.txt")
+    assert res.exit_code == 1 and "nope.txt" in res.output
