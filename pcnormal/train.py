@@ -599,10 +599,13 @@ def plot_curve(run_dir) -> bool:
 
 def _weights_metadata(config: TrainConfig, state: "_State") -> Dict[str, Any]:
     """What a weights file records about its training (the model card's numbers)."""
+    # The epoch of the last step taken: at an epoch boundary that is the previous epoch.
+    last_epoch = state.epoch - 1 if state.step_in_epoch == 0 and state.epoch > 0 else state.epoch
     return {"training": {
         "variant": config.model, "epochs_completed": state.epoch, "step_in_epoch": state.step_in_epoch,
         "steps": state.global_step, "patches_seen": state.patches_seen, "seed": config.seed,
         "patch_size": config.patch_size, "patch_schedule": config.schedule(),
+        "trained_patch_size": patch_size_at(config, last_epoch),
         "lr": config.lr, "milestones": config.milestones, "gamma": config.gamma,
         "lr_floor": config.lr_floor, "batch_size": config.batch_size,
         "patches_per_shape": config.patches_per_shape, "train_seconds": round(state.train_seconds, 1),
@@ -612,10 +615,17 @@ def _weights_metadata(config: TrainConfig, state: "_State") -> Dict[str, Any]:
 
 
 def export_weights(model, path: Path, metadata: Dict[str, Any], half: bool = False) -> None:
-    """Weights via :func:`pcnormal.models.save_weights` (atomic), in fp16 when ``half``."""
+    """Weights via :func:`pcnormal.models.save_weights` (atomic), in fp16 when ``half``.
+
+    The file's inference patch size is the N the run last trained at (``metadata``'s
+    ``training.trained_patch_size``), so a run stopped early on a progressive schedule is used
+    at the scale it learned.
+    """
     from .models import save_weights
 
-    save_weights(model, path, metadata=metadata, dtype=torch.float16 if half else None)
+    n = metadata.get("training", {}).get("trained_patch_size")
+    save_weights(model, path, metadata=metadata, dtype=torch.float16 if half else None,
+                 patch_size=n)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -159,6 +159,9 @@ def test_resume_continues_exactly(data_dir, tmp_path):
     log = [json.loads(x) for x in (tmp_path / "part" / "log.jsonl").read_text().splitlines()]
     assert [r["kind"] for r in log].count("resume") == 1
     assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2, 3]
+    # The exported weights are used at the N the run last trained at (32 from epoch 1 on).
+    from pcnormal.models import load_weights
+    assert load_weights(tmp_path / "full" / "model.safetensors").cfg.patch_size == 32
 
 
 def test_train_from_args_resume_overrides(data_dir, tmp_path):

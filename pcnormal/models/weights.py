@@ -41,8 +41,11 @@ def build_model(variant: str = "ours-l", **overrides: Any) -> MambaHFit:
 
 
 def save_weights(model: MambaHFit, path: PathLike, metadata: Optional[Dict[str, Any]] = None,
-                 dtype: Optional[torch.dtype] = None) -> Path:
+                 dtype: Optional[torch.dtype] = None, patch_size: Optional[int] = None) -> Path:
     """Write ``model``'s state dict and config to a safetensors file (atomically); returns the path.
+
+    ``patch_size`` records the N that inference with this file should use (default: the model's
+    own ``cfg.patch_size``); a run trained on a progressive schedule stores the N it last trained at.
 
     ``dtype=torch.float16`` stores the floating-point tensors in half precision (integer buffers
     such as BatchNorm's ``num_batches_tracked`` stay as they are).
@@ -61,7 +64,9 @@ def save_weights(model: MambaHFit, path: PathLike, metadata: Optional[Dict[str, 
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "variant": cfg.variant,
-        "config": json.dumps(cfg.to_dict(), sort_keys=True),
+        "config": json.dumps({**cfg.to_dict(), **({} if patch_size is None else
+                                                   {"patch_size": int(patch_size)})},
+                             sort_keys=True),
         "metadata": json.dumps(metadata if metadata is not None else {}, sort_keys=True,
                                default=str),
     }
