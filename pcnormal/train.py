@@ -1156,14 +1156,23 @@ def import_transfer(src_dir, run_dir, force: bool = False) -> Path:
         _atomic_write_text(run_dir / LOG, (src_dir / LOG).read_text())
     ckpt = load_checkpoint(run_dir)
     _atomic_write_text(run_dir / CONFIG, json.dumps(ckpt["config"], indent=1) + "\n")
+    export_run_weights(run_dir)
+    return run_dir / CHECKPOINT
+
+
+def export_run_weights(run_dir, path=None, half: bool = False) -> Path:
+    """Write the weights of a run's latest checkpoint (default ``RUN_DIR/model.safetensors``),
+    with its training metadata; returns the path. This is how shipped weights are made."""
     from .models import build_model
 
+    run_dir = Path(run_dir)
+    ckpt = load_checkpoint(run_dir)
     cfg = TrainConfig.from_dict(ckpt["config"])
     model = build_model(cfg.model, patch_size=cfg.patch_size, **cfg.model_overrides)
     model.load_state_dict(ckpt["model"])
-    state = _State(**ckpt["state"])
-    export_weights(model, run_dir / WEIGHTS, _weights_metadata(cfg, state))
-    return run_dir / CHECKPOINT
+    path = run_dir / WEIGHTS if path is None else Path(path)
+    export_weights(model, path, _weights_metadata(cfg, _State(**ckpt["state"])), half=half)
+    return path
 
 
 def _serialise(obj) -> bytes:

@@ -1,0 +1,369 @@
+"""Normal orientation, a separate step after estimation.
+
+Modes of :func:`orient`:
+
+``none``
+    signs left as the estimator produced them (arbitrary for PCA and jet).
+``viewpoint``
+    each normal flipped to face ``viewpoint`` (default: the origin, i.e. the scanner for most scans).
+``up``
+    each normal flipped to have n_z >= 0 (terrain, aerial LiDAR).
+``mst``
+    consistent propagation over a neighbourhood graph (Hoppe et al. 1992), with a defined global
+    sign: outward for closed surfaces.
+
+How ``mst`` works (all steps vectorised; no Python loop over points):
+
+1. **Graph.** kNN graph (k = :data:`DEFAULT_MST_K`); an edge joins i and j when either is among
+   the other's k nearest (the MST treats the directed kNN lists as undirected edges).
+2. **Guide normals.** A sign-free smoothing of the input normals over the (symmetrised) graph:
+   passes of g_i <- unit(sum_{j in N(i)+i} (g_j . g_i) g_j), one power-iteration step of the
+   local normal tensor sum_j g_j g_j^T, so it does not depend on the signs. Relative signs and
+   weights are taken from the guide, which tames the odd wild normal that would otherwise flip a
+   whole subtree. ``smooth="auto"``: 2 passes, more (up to 12) while neighbouring guide normals
+   disagree (mean |g_i . g_j| over the edges below 0.95), so clean normals cost 2 passes and very
+   noisy ones get a wider effective neighbourhood.
+3. **MST.** Edge weight ``1 - |g_i . g_j|`` (Hoppe's), ``scipy.sparse.csgraph.minimum_spanning_tree``.
+   The kNN graph already keeps edges short; adding an edge-length term to the weight only hurt
+   (on a noisy torus with poor normals, 0.3 x length / mean length dropped 95.8% to 66.5%).
+4. **Propagation.** One breadth-first traversal of the spanning forest (a virtual root joins one
+   node per connected component); the sign of every node relative to its component's root is the
+   product of the relative signs ``sign(g_i . g_parent)`` along its tree path, computed for all
+   nodes at once by pointer jumping (log2(depth) vectorised steps).
+5. **Global sign, per connected component.** Outward: for 26 directions d, the points within 2% of
+   the component's extent from its extreme along d lie on the convex hull, where an outward normal
+   has n . d > 0; each direction casts a vote sum(n . d) / sum|n . d| over its band and the
+   component is flipped when the votes sum to less than zero. With ``viewpoint`` given, the sign is
+   instead the one that makes most normals face the viewpoint.
+6. **Output.** Each *input* normal keeps its direction and takes the sign that agrees with its
+   oriented guide normal.
+
+Exact duplicate points are collapsed before all this (copies take their representative's sign).
+Each connected component of the graph is treated as its own closed surface: the inner wall of a
+hollow shell, if it is a separate component, is oriented away from its own centre, and a small
+fragment (a sparse region the kNN graph does not reach) gets a weaker vote. For open surfaces
+(terrain, one-sided scans) outward is undefined; pass ``viewpoint`` or use ``up``/``viewpoint``.
+
+Measured (``python benchmarks/orient_bench.py``, 2 shared vCPUs, kd-tree build included): torus
+and box, clean and sigma = 0.6% of the bbox diagonal, PCA normals at the default k = 150:
+0.5-0.7 s at 100k and 5-11 s at 1M points, 100% outward-consistent clean and at 100k noisy,
+99.8% on the noisy 1M torus and box (CGAL's MST: 1-1.4 s / 15-19 s, 84.6% on a noisy 1M torus).
+With deliberately poor input normals (PCA k = 18, mean error 50 deg) the noisy 1M torus still
+gets 85.4% (about 15 s, the rough field takes 12 smoothing passes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Callable, Optional, Union
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import (
+    breadth_first_order,
+    connected_components,
+    minimum_spanning_tree,
+)
+
+from .neighbours import KNNIndex, batch_size_for, build_tree
+
+__all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "orient", "orient_mst"]
+
+ORIENT_MODES = ("none", "viewpoint", "up", "mst")
+DEFAULT_MST_K = 10
+DEFAULT_SMOOTH = "auto"
+#: "auto" smoothing: at least SMOOTH_MIN passes, more while the mean |g_i . g_j| over the graph's
+#: edges is below SMOOTH_TARGET (a rough normal field), at most SMOOTH_MAX
+SMOOTH_MIN, SMOOTH_TARGET, SMOOTH_MAX = 2, 0.95, 12
+
+Progress = Optional[Callable[[int], None]]
+
+
+def orient(
+    points: np.ndarray,
+    normals: np.ndarray,
+    mode: str = "none",
+    viewpoint: Optional[Sequence[float]] = None,
+    k: int = DEFAULT_MST_K,
+    index: Optional[KNNIndex] = None,
+    progress: Progress = None,
+    workers: int = -1,
+) -> np.ndarray:
+    """Orient unit normals.
+
+    Parameters
+    ----------
+    points : (P, 3) coordinates the normals belong to (world frame, any float dtype).
+    normals : (P, 3) normals, signs arbitrary.
+    mode : "none", "viewpoint", "up" or "mst" (see the module docstring).
+    viewpoint : (3,) world position; for "viewpoint" the normals face it (default the origin); for
+        "mst" it replaces the outward rule for the global sign of each component.
+    k : neighbours per point in the "mst" graph.
+    index : a prebuilt :class:`~pcnormal.neighbours.KNNIndex` of exactly ``points`` (for "mst").
+    progress : optional ``progress(n)`` callable; "mst" advances it over P points.
+    workers : kd-tree threads (-1: all cores).
+
+    Returns
+    -------
+    (P, 3) float64 normals: the input directions with signs chosen by ``mode``.
+    """
+    if mode not in ORIENT_MODES:
+        raise ValueError(f"unknown orientation mode {mode!r}; choose one of {', '.join(ORIENT_MODES)}")
+    normals = np.array(normals, dtype=np.float64, copy=True)
+    points = np.asarray(points, dtype=np.float64)
+    if normals.shape != points.shape or points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points {points.shape} and normals {normals.shape} must both be (P, 3)")
+    if mode == "none" or len(points) == 0:
+        return normals
+    if mode == "up":
+        normals[normals[:, 2] < 0] *= -1.0
+        return normals
+    if mode == "viewpoint":
+        vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
+        facing = np.einsum("ij,ij->i", normals, vp - points)
+        normals[facing < 0] *= -1.0
+        return normals
+    return orient_mst(points, normals, k=k, index=index, viewpoint=viewpoint, progress=progress,
+                      workers=workers)
+
+
+# --------------------------------------------------------------------------------------------------
+# mst
+
+
+def orient_mst(
+    points: np.ndarray,
+    normals: np.ndarray,
+    k: int = DEFAULT_MST_K,
+    index: Optional[KNNIndex] = None,
+    viewpoint: Optional[Sequence[float]] = None,
+    smooth: Union[int, str] = DEFAULT_SMOOTH,
+    progress: Progress = None,
+    workers: int = -1,
+) -> np.ndarray:
+    """Consistent orientation by MST propagation with an outward global sign (see module doc).
+
+    Exact duplicate points are collapsed first (a kNN graph over many copies of the same point
+    falls apart into small pieces, each with a guessed global sign); every copy then takes the
+    sign of its representative (the copy with the longest normal).
+    """
+    normals = np.array(normals, dtype=np.float64, copy=True)
+    points = np.asarray(points, dtype=np.float64)
+    P = len(points)
+    if P == 0:
+        return normals
+    if P == 1:
+        return orient(points, normals, "viewpoint" if viewpoint is not None else "none", viewpoint)
+    if index is None or index.n_points != P:
+        index = build_tree(points)
+    unit = _unit(normals)
+    guide = _oriented_guide(index, unit, k, viewpoint, smooth, progress, workers)
+    if guide is None:  # exact duplicates: orient the distinct points, then spread to the copies
+        first, inverse = _unique_rows(index.centred_points, -np.linalg.norm(normals, axis=1))
+        sub = points[first]
+        guide = _oriented_guide(build_tree(sub), unit[first], k, viewpoint, smooth, None, workers,
+                                allow_duplicates=True)[inverse]
+    normals[np.einsum("ij,ij->i", normals, guide) < 0] *= -1.0
+    return normals
+
+
+def _unique_rows(x: np.ndarray, tiebreak: np.ndarray):
+    """(first, inverse): one representative per distinct row of ``x`` (the one with the smallest
+    ``tiebreak``), and for every row the position of its representative in ``first``."""
+    order = np.lexsort((tiebreak, x[:, 2], x[:, 1], x[:, 0]))
+    xs = x[order]
+    new = np.ones(len(x), dtype=bool)
+    new[1:] = np.any(xs[1:] != xs[:-1], axis=1)
+    group = np.cumsum(new) - 1
+    inverse = np.empty(len(x), dtype=np.int64)
+    inverse[order] = group
+    return order[new], inverse
+
+
+def _oriented_guide(index: KNNIndex, unit: np.ndarray, k: int, viewpoint, smooth: int,
+                    progress: Progress, workers: int, allow_duplicates: bool = False):
+    """Steps 1-5 of the module doc: (P, 3) consistently oriented guide normals, in input order;
+    ``None`` when the cloud holds exact duplicate points (unless ``allow_duplicates``)."""
+    P = index.n_points
+    # Work in the index's spatial order (point r of the working arrays is cloud point perm[r]):
+    # neighbours are then close in memory, which makes every gather below 2-3x faster on
+    # shuffled clouds.
+    perm = index.order
+    pts = index.local_points
+    unit = unit[perm]
+
+    # 1. kNN graph: row i lists its k nearest other points; of a mutual pair only one entry is
+    #    kept, so every undirected edge appears once (CSR: indptr, cols; row of each edge: rows)
+    nbr, duplicates = _knn_graph(index, k, workers, progress)  # (P, k), bool
+    if duplicates and not allow_duplicates:
+        return None
+    keep = _first_of_pair(nbr)  # (P, k) bool
+    indptr = np.zeros(P + 1, dtype=np.int64)
+    np.cumsum(keep.sum(axis=1), out=indptr[1:])
+    cols = nbr[keep]  # (E,)
+    rows = np.repeat(np.arange(P, dtype=cols.dtype), np.diff(indptr))  # (E,)
+    del nbr, keep
+    # 2. guide normals
+    min_pass, max_pass = (SMOOTH_MIN, SMOOTH_MAX) if smooth == "auto" else (int(smooth), int(smooth))
+    guide = unit
+    dot = _edge_dot(guide, rows, cols)  # (E,) g_i . g_j on every edge
+    passes = 0
+    while passes < min_pass or (passes < max_pass and np.abs(dot).mean() < SMOOTH_TARGET):
+        guide = _smooth(guide, dot, cols, indptr)
+        dot = _edge_dot(guide, rows, cols)
+        passes += 1
+    # 3. spanning forest (the MST treats each stored entry as an undirected edge)
+    w = 1.0 - np.abs(dot)  # (E,)
+    w = np.maximum(w, 0.0) + 1e-9  # explicit zeros would be dropped as non-edges
+    graph = csr_matrix((w, cols, indptr), shape=(P, P))
+    del w, rows, cols
+    tree = minimum_spanning_tree(graph).tocoo()
+    del graph
+    n_comp, labels = connected_components(tree, directed=False)
+    # 4. propagation from one root per component through a virtual node P
+    roots = np.full(n_comp, P, dtype=np.int64)
+    np.minimum.at(roots, labels, np.arange(P))  # first node of each component
+    t_rows = np.concatenate([tree.row, np.full(len(roots), P)])
+    t_cols = np.concatenate([tree.col, roots])
+    forest = csr_matrix((np.ones(t_rows.size), (t_rows, t_cols)), shape=(P + 1, P + 1))
+    _, pred = breadth_first_order(forest, P, directed=False, return_predecessors=True)
+    parent = pred[:P].astype(np.int64)
+    is_root = parent == P
+    parent[is_root] = np.nonzero(is_root)[0]
+    rel = np.where(np.einsum("ij,ij->i", guide, guide[parent]) < 0, -1.0, 1.0)
+    sign = _path_products(parent, rel)
+    guide = guide * sign[:, None]
+    # 5. global sign per component
+    if viewpoint is not None:
+        vp = np.asarray(viewpoint, dtype=np.float64).reshape(3) - index.centre
+        vote = np.bincount(labels, weights=np.sign(np.einsum("ij,ij->i", guide, vp - pts)),
+                           minlength=n_comp)
+    else:
+        vote = _outward_votes(pts, guide, labels, n_comp)
+    guide[(vote < 0)[labels]] *= -1.0
+    oriented = np.empty_like(guide)
+    oriented[perm] = guide  # back in input order
+    return oriented
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)
+
+
+def _edge_dot(x: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """x[rows[e]] . x[cols[e]] for every edge e, (E,), in chunks of bounded memory."""
+    out = np.empty(rows.shape)
+    step = 1 << 20
+    for s in range(0, len(rows), step):
+        e = min(len(rows), s + step)
+        out[s:e] = np.einsum("ec,ec->e", x[rows[s:e]], x[cols[s:e]])
+    return out
+
+
+def _knn_graph(index: KNNIndex, k: int, workers: int, progress: Progress):
+    """(P, k') graph in local labels: row r holds the local positions of the k' = min(k, P - 1)
+    nearest other points of local point r; and whether any point has an exact duplicate."""
+    P = index.n_points
+    kk = index.effective_k(int(k) + 1)  # +1: the point itself comes back first
+    itype = np.int32 if P < 2**31 - 1 else np.int64
+    nbr = np.empty((P, kk - 1), dtype=itype)
+    duplicates = False
+    for s in range(0, P, batch_size_for(kk)):
+        e = min(P, s + batch_size_for(kk))
+        dist, idx = index.query_local(np.arange(s, e), kk, workers=workers)
+        nbr[s:e] = idx[:, 1:]
+        duplicates = duplicates or bool(np.any(dist[:, 1] == 0.0))
+        if progress is not None:
+            progress(e - s)
+    return nbr, duplicates
+
+
+_ROWS = 1 << 16  # rows per chunk (bounded temporary memory)
+
+
+def _first_of_pair(nbr: np.ndarray) -> np.ndarray:
+    """(P, k) bool: keep entry (i, j) unless j < i and i is also in j's list (then (j, i) is kept)."""
+    P = nbr.shape[0]
+    keep = np.ones(nbr.shape, dtype=bool)
+    for s in range(0, P, _ROWS):
+        e = min(P, s + _ROWS)
+        j = nbr[s:e]  # (B, k)
+        i = np.arange(s, e)[:, None]
+        mutual = (nbr[j] == i[:, :, None]).any(axis=2)  # (B, k): i in N(j)
+        keep[s:e] = ~((j < i) & mutual)
+    return keep
+
+
+def _smooth(g: np.ndarray, dot: np.ndarray, cols: np.ndarray, indptr: np.ndarray) -> np.ndarray:
+    """One sign-free smoothing pass over the undirected graph (each edge stored once, CSR).
+
+    g_i <- unit(g_i + sum_j (g_j . g_i) g_j) over every neighbour j of i: with D the sparse matrix
+    of the g_i . g_j on the stored edges (``dot``), g + D g + D^T g.
+    """
+    P = len(g)
+    D = csr_matrix((dot, cols, indptr), shape=(P, P))
+    out = g + D @ g + D.T @ g
+    res = _unit(out)
+    bad = ~np.any(res != 0, axis=1)
+    res[bad] = g[bad]
+    return res
+
+
+def _path_products(parent: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """Product of ``rel`` along each node's path to its root (roots: parent == self, rel == 1).
+
+    Pointer jumping: after step s, ``parent`` points 2**s levels up and ``acc`` holds the product
+    over those levels; about log2(depth) vectorised steps in all.
+    """
+    acc = rel.copy()
+    parent = parent.copy()
+    while True:
+        grand = parent[parent]
+        if np.array_equal(grand, parent):
+            return acc
+        acc *= acc[parent]
+        parent = grand
+
+
+def _path_products_reference(parent: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """Slow, obviously-correct reference for :func:`_path_products` (tests only)."""
+    out = np.empty_like(rel)
+    for i in range(len(parent)):
+        s, j = 1.0, i
+        while parent[j] != j:
+            s *= rel[j]
+            j = parent[j]
+        out[i] = s
+    return out
+
+
+def _directions() -> np.ndarray:
+    """The 26 unit directions of the 3x3x3 grid around the origin."""
+    g = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+                  if (x, y, z) != (0, 0, 0)], dtype=np.float64)
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
+def _outward_votes(pts: np.ndarray, n: np.ndarray, labels: np.ndarray, n_comp: int,
+                   band: float = 0.02) -> np.ndarray:
+    """Per-component outward vote (> 0: the normals already point outward)."""
+    vote = np.zeros(n_comp)
+    for d in _directions():
+        proj = pts @ d  # (P,)
+        nd = n @ d  # (P,)
+        if n_comp == 1:
+            hi, lo = proj.max(), proj.min()
+            sel = proj >= hi - band * (hi - lo)
+            den = np.abs(nd[sel]).sum()
+            vote[0] += nd[sel].sum() / den if den > 0 else 0.0
+            continue
+        hi = np.full(n_comp, -np.inf)
+        lo = np.full(n_comp, np.inf)
+        np.maximum.at(hi, labels, proj)
+        np.minimum.at(lo, labels, proj)
+        sel = proj >= (hi - band * (hi - lo))[labels]
+        num = np.bincount(labels[sel], weights=nd[sel], minlength=n_comp)
+        den = np.bincount(labels[sel], weights=np.abs(nd[sel]), minlength=n_comp)
+        vote += np.divide(num, den, out=np.zeros(n_comp), where=den > 0)
+    return vote
