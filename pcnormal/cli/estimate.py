@@ -36,7 +36,9 @@ FORMATS = ["ply", "xyz", "pcd"]
                    "--viewpoint; up: towards +z (terrain, aerial LiDAR); mst: consistent "
                    "propagation over a neighbour graph, outward on closed surfaces.")
 @click.option("--viewpoint", type=str, default=None,
-              help="X,Y,Z for --orient viewpoint [default: 0,0,0, the scanner for most scans].")
+              help="X,Y,Z for --orient viewpoint [default: 0,0,0, the scanner for most scans]; "
+                   "with --orient mst, each part's global sign faces it instead of outward "
+                   "(one-sided scans).")
 @click.option("--input-format", type=click.Choice(FORMATS), default=None,
               help="Format of INPUT (required when INPUT is -).")
 @click.option("--format", "output_format", type=click.Choice(FORMATS), default=None,
@@ -61,8 +63,8 @@ def estimate_cmd(input_path, output, method, k, order, query_indices, orient, vi
     if output == "-" and output_format is None:
         raise click.UsageError("writing to stdout (-o -) needs --format")
     vp = None if viewpoint is None else options.parse_vector(viewpoint, "--viewpoint")
-    if vp is not None and orient != "viewpoint":
-        options.warn("--viewpoint has no effect unless --orient viewpoint", quiet)
+    if vp is not None and orient not in ("viewpoint", "mst"):
+        options.warn("--viewpoint has no effect unless --orient is viewpoint or mst", quiet)
     if input_path != "-" and output is None:
         output = str(io.default_output_path(input_path, output_format))
     io.check_not_same(input_path, output)

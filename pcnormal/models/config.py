@@ -47,7 +47,7 @@ class MambaHFitConfig:
     dt_init_floor: float = 1e-4     # ... floored at dt_init_floor
     rescale_out_proj: bool = True   # MixerModel's init: out_proj.weight /= sqrt(n_blocks)
     norm_eps: float = 1e-5          # LayerNorm eps (blocks and final norm)
-    scan: str = "auto"              # selective scan: "auto" | "fast" | "ref" (see mamba.py)
+    scan: str = "auto"              # selective scan: "auto" | "cpp" | "fast" | "ref" (mamba.py)
     # --- heads (sec. 2, output head) -------------------------------------------------------------
     weight_offset: float = 0.01     # c: w_i = c + sigmoid(φ(F)), so w_i ∈ (c, 1 + c)
     # --- loss (sec. 3.3) -------------------------------------------------------------------------
@@ -59,8 +59,8 @@ class MambaHFitConfig:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
-        if self.scan not in ("auto", "fast", "ref"):
-            raise ValueError(f"scan must be 'auto', 'fast' or 'ref', got {self.scan!r}")
+        if self.scan not in ("auto", "cpp", "fast", "ref"):
+            raise ValueError(f"scan must be 'auto', 'cpp', 'fast' or 'ref', got {self.scan!r}")
         check_patch_size(self.patch_size, self.knn)
         if self.n_blocks < 0:
             raise ValueError("n_blocks must be >= 0")

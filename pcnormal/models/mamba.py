@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["MambaMixer", "MambaBlock", "selective_scan_ref", "selective_scan_fast",
-           "selective_scan", "HAVE_MAMBA_SSM", "DEFAULT_CHUNK"]
+           "selective_scan_cpp", "selective_scan", "HAVE_MAMBA_SSM", "DEFAULT_CHUNK"]
 
 try:  # the fused CUDA kernel, optional
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_selective_scan_fn
@@ -207,14 +207,52 @@ def selective_scan_fast(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B
     return y.to(dtype)
 
 
+def selective_scan_cpp(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
+                       C: torch.Tensor, D: Optional[torch.Tensor] = None,
+                       delta_bias: Optional[torch.Tensor] = None,
+                       delta_softplus: bool = True) -> torch.Tensor:
+    """The C++ CPU scan (:mod:`.kernels`, ``pcnormal::scan``), fp32; same result as the others.
+
+    Softplus, the bias and the D·u skip are plain torch ops around the kernel (so autograd and
+    ``torch.compile`` handle them); the kernel does the recurrence and its adjoint. Requires
+    :func:`pcnormal.models.kernels.available`.
+    """
+    from . import kernels
+
+    dtype = u.dtype
+    with torch.autocast(device_type=u.device.type, enabled=False):
+        wd = _work_dtype(dtype)
+        if wd != torch.float32:        # fp64 (gradient checks): the chunked scan
+            return selective_scan_fast(u, delta, A, B, C, D, delta_bias, delta_softplus)
+        u32 = u.float()
+        z = delta.float() if delta_bias is None else delta.float() + delta_bias.float()
+        dt = F.softplus(z) if delta_softplus else z
+        y = kernels.scan(u32, dt, A.float(), B.float(), C.float())
+        if D is not None:
+            y = torch.addcmul(y, u32, D.float())
+    return y.to(dtype)
+
+
+def _cpp_ok(u: torch.Tensor) -> bool:
+    if u.device.type != "cpu" or u.shape[-1] % 16 != 0:
+        return False
+    from . import kernels
+
+    return kernels.available()
+
+
 def selective_scan(u, delta, A, B, C, D=None, delta_bias=None, delta_softplus=True,
                    mode: str = "auto") -> torch.Tensor:
-    """Dispatch: mamba_ssm's CUDA kernel when available on CUDA, else the chunked CPU scan.
+    """Dispatch: mamba_ssm's CUDA kernel when available on CUDA; on the CPU the C++ kernel
+    (:func:`selective_scan_cpp`) when it builds, else the chunked scan.
 
-    ``mode`` = "auto" | "fast" | "ref". Shapes as in :func:`selective_scan_ref` (channels-last).
+    ``mode`` = "auto" | "cpp" | "fast" | "ref". Shapes as in :func:`selective_scan_ref`
+    (channels-last). "cpp" falls back to "fast" where the kernel is unavailable.
     """
     if mode == "ref":
         return selective_scan_ref(u, delta, A, B, C, D, delta_bias, delta_softplus)
+    if mode in ("auto", "cpp") and _cpp_ok(u):
+        return selective_scan_cpp(u, delta, A, B, C, D, delta_bias, delta_softplus)
     if mode == "auto" and HAVE_MAMBA_SSM and u.is_cuda:
         # mamba_ssm wants (B, D, L) for u/delta and (B, N, L) for B/C.
         y = _cuda_selective_scan_fn(
