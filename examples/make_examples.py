@@ -1,6 +1,6 @@
 """Write the example clouds shipped in examples/ (deterministic; run from the repo root).
 
-torus.ply: 20,000 points on a torus (ring radius 0.35, tube radius 0.12), Gaussian noise of
+torus.ply: 6,000 points on a torus (ring radius 0.35, tube radius 0.12), Gaussian noise of
 0.1% of the bounding-box diagonal, per-point RGB colours and a float "intensity", no normals.
 The exact normals are in torus_gt.xyz (x y z nx ny nz, outward) for checking results.
 """
@@ -8,7 +8,7 @@ import numpy as np
 from plyfile import PlyData, PlyElement
 
 rng = np.random.default_rng(2026)
-n, big, small = 20_000, 0.35, 0.12
+n, big, small = 6_000, 0.35, 0.12
 u, v = rng.random(4 * n) * 2 * np.pi, rng.random(4 * n) * 2 * np.pi
 keep = rng.random(4 * n) < (big + small * np.cos(v)) / (big + small)  # area-uniform
 u, v = u[keep][:n], v[keep][:n]
