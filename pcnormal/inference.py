@@ -4,11 +4,18 @@
 (:mod:`pcnormal.patches`), runs the network in eval mode under ``torch.inference_mode`` (optionally
 under bf16 autocast), rotates the predictions back to the world frame and writes them into the
 (Q, 3) result. Memory is that of one batch of patches plus the result, whatever the cloud size.
+
+On the CPU the network runs through the fast path (:mod:`pcnormal.fastpath`: BN folded, C++ kNN
+and scan, bf16 on AMX/AVX512-BF16 CPUs with ``precision="auto"``, ``torch.compile`` for large
+jobs with a silent eager fallback), and the next batch's patches are built in a background thread
+while the network works on the current one.
 """
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import functools
+import weakref
 from typing import Callable, Optional, Union
 
 import numpy as np
@@ -18,9 +25,11 @@ from .errors import PcnormalError
 from .patches import build_index, extract_patches, to_world
 
 __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_bf16",
-           "DEFAULT_BATCH_SIZE"]
+           "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES"]
 
 DEFAULT_BATCH_SIZE = 64
+# compile="auto" compiles (≈1 min, cached on disk by torch) only for jobs at least this large.
+COMPILE_MIN_QUERIES = 20_000
 
 
 @functools.lru_cache(maxsize=1)
@@ -74,7 +83,9 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
                       batch_size: int = DEFAULT_BATCH_SIZE,
                       device: Union[str, torch.device] = "auto", precision: str = "auto",
                       progress: Optional[Callable[[int], None]] = None,
-                      patch_size: Optional[int] = None, workers: int = -1) -> np.ndarray:
+                      patch_size: Optional[int] = None, workers: int = -1,
+                      fast: Optional[bool] = None,
+                      compile: Union[bool, str] = "auto") -> np.ndarray:
     """Unit, unoriented normals (Q, 3) float64 in the world frame at ``points[query_idx]``.
 
     Parameters
@@ -83,11 +94,14 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     model : a :class:`~pcnormal.models.MambaHFit` (moved to ``device`` and set to eval mode).
     query_idx : indices to estimate at (default: every point).
     index : a :class:`pcnormal.neighbours.KNNIndex` on ``points`` (built if None).
-    batch_size : patches per forward pass.
+    batch_size : patches built and run per step.
     device : "auto" | "cpu" | "cuda".
     precision : "auto" | "fp32" | "bf16" (autocast; see :func:`resolve_precision`).
     progress : called with the number of queries finished after each batch.
     patch_size : N (default: the model config's ``patch_size``).
+    fast : use :mod:`pcnormal.fastpath` (default: on the CPU).
+    compile : fast path only: True | False | "auto" (compile when there are at least
+        :data:`COMPILE_MIN_QUERIES` queries). A failed compile falls back to eager silently.
     """
     points = np.asarray(points)
     if index is None:
@@ -101,22 +115,66 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     prec = resolve_precision(precision, dev)
     batch_size = max(1, int(batch_size))
     model = model.to(dev).eval()
+    q = query_idx.shape[0]
+    out = np.empty((q, 3), dtype=np.float64)
+    if q == 0:
+        return out
 
-    out = np.empty((query_idx.shape[0], 3), dtype=np.float64)
-    with torch.inference_mode(), torch.autocast(device_type=dev.type, dtype=torch.bfloat16,
-                                                enabled=(prec == "bf16")):
-        for start in range(0, query_idx.shape[0], batch_size):
-            stop = min(start + batch_size, query_idx.shape[0])
-            patches = extract_patches(points, index, query_idx[start:stop], patch_size=n,
-                                      workers=workers)
+    use_fast = (dev.type == "cpu") if fast is None else bool(fast)
+    if use_fast:
+        do_compile = (q >= COMPILE_MIN_QUERIES) if compile == "auto" else bool(compile)
+        run = _fast_fn(model, prec, do_compile)
+    else:
+        def run(pos):
+            with torch.inference_mode(), torch.autocast(device_type=dev.type,
+                                                        dtype=torch.bfloat16,
+                                                        enabled=(prec == "bf16")):
+                return model(pos)[0]
+
+    def build(start):
+        stop = min(start + batch_size, q)
+        return start, stop, extract_patches(points, index, query_idx[start:stop], patch_size=n,
+                                            workers=workers)
+
+    starts = list(range(0, q, batch_size))
+    with cf.ThreadPoolExecutor(max_workers=1) as pool:   # next batch's patches, in background
+        nxt = pool.submit(build, starts[0])
+        for i in range(len(starts)):
+            start, stop, patches = nxt.result()
+            if i + 1 < len(starts):
+                nxt = pool.submit(build, starts[i + 1])
             pos = torch.from_numpy(patches.pos).to(dev, non_blocking=True)
-            pred, _ = model(pos)                                          # (b, 3) in the frame
+            pred = run(pos)                                               # (b, 3) in the frame
             pred = pred.float().cpu().numpy().astype(np.float64)
             out[start:stop] = to_world(_fix_degenerate(pred), patches.rot)
             if progress is not None:
                 progress(stop - start)
     norm = np.linalg.norm(out, axis=1, keepdims=True)
     return out / np.where(norm > 0.0, norm, 1.0)
+
+
+# One prepared fast-path function per (model, precision, compile); rebuilt when the model's
+# parameters or buffers change in place (their version counters move) or it is moved.
+_FAST_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _model_signature(model: torch.nn.Module):
+    ts = list(model.parameters()) + list(model.buffers())
+    return tuple((t.data_ptr(), t._version) for t in ts)
+
+
+def _fast_fn(model, prec: str, do_compile: bool):
+    from .fastpath import make_inference_fn
+
+    sig = _model_signature(model)
+    per_model = _FAST_CACHE.setdefault(model, {})
+    key = (prec, do_compile)
+    hit = per_model.get(key)
+    if hit is not None and hit[0] == sig:
+        return hit[1]
+    fn = make_inference_fn(model, precision=prec, compile=do_compile)
+    per_model[key] = (sig, fn)
+    return fn
 
 
 def _fix_degenerate(pred: np.ndarray) -> np.ndarray:

@@ -1,0 +1,219 @@
+"""Optional C++ CPU kernels (selective scan, in-patch kNN) as torch custom ops.
+
+The kernels live in ``_cpu_kernels.cpp`` next to this file and are compiled on first use with
+``torch.utils.cpp_extension.load_inline`` (needs a C++ compiler and ninja; the build, ~30-60 s, is
+cached under ``~/.cache/torch_extensions`` or ``$TORCH_EXTENSIONS_DIR``). When the build is not
+possible, :func:`available` is False and callers fall back to the pure-torch implementations; nothing
+is printed.
+
+Registered ops (opaque to ``torch.compile``, with fake-tensor shapes and autograd):
+
+- ``pcnormal::scan(u, dt, A, B, C) -> y``: y_t = h_t·C_t with h_t = exp(dt_t A) h_{t-1} + dt_t u_t B_t,
+  all fp32, channels-last (u, dt: (B, L, D); A: (D, N); B, C: (B, L, N)). No D·u skip, no softplus:
+  those are plain torch ops around it (see :func:`pcnormal.models.mamba.selective_scan_cpp`).
+- ``pcnormal::knn(pos, k) -> idx``: (B, N, k) int64, self first then nearest-first (no gradient).
+- ``pcnormal::bn_train(x, w, b, eps, relu) -> (y, mean, invstd, var_unbiased)``: training-mode
+  BatchNorm over the rows of a channels-last (R, C) fp32/bf16 tensor, optionally fused with ReLU
+  (:func:`bn_train`; the caller updates the running statistics).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+__all__ = ["available", "load", "scan", "knn", "bn_train", "build_error"]
+
+_SRC = Path(__file__).with_name("_cpu_kernels.cpp")
+_lock = threading.Lock()
+_ext = None
+_tried = False
+_error: Optional[str] = None
+_ops_registered = False
+
+_DECLS = r"""
+#include <torch/extension.h>
+at::Tensor scan_fwd(at::Tensor u, at::Tensor dt, at::Tensor A, at::Tensor Bm, at::Tensor Cm);
+std::vector<at::Tensor> scan_bwd(at::Tensor u, at::Tensor dt, at::Tensor A, at::Tensor Bm,
+                                 at::Tensor Cm, at::Tensor dy);
+at::Tensor knn_patch(at::Tensor pos, int64_t k);
+std::vector<at::Tensor> bn_train_fwd(at::Tensor x, at::Tensor w, at::Tensor b, double eps,
+                                     bool relu);
+std::vector<at::Tensor> bn_train_bwd(at::Tensor dy, at::Tensor x, at::Tensor mean,
+                                     at::Tensor invstd, at::Tensor w, at::Tensor b, bool relu);
+"""
+
+
+def _flags():
+    import platform
+
+    flags = ["-O3", "-fno-math-errno", "-fno-trapping-math", "-fopenmp"]
+    if platform.machine() in ("x86_64", "AMD64"):
+        flags += ["-march=native", "-mprefer-vector-width=512"]
+    else:
+        flags += ["-mcpu=native"]
+    return flags
+
+
+def load():
+    """The compiled extension module, or None when it cannot be built (reason: :func:`build_error`)."""
+    global _ext, _tried, _error
+    if _tried:
+        return _ext
+    with _lock:
+        if _tried:
+            return _ext
+        if os.environ.get("PCNORMAL_NO_CPP_KERNELS"):
+            _error = "disabled by PCNORMAL_NO_CPP_KERNELS"
+        else:
+            try:
+                import contextlib
+                import io
+
+                from torch.utils.cpp_extension import load_inline
+
+                src = _SRC.read_text(encoding="utf-8")
+                buf = io.StringIO()
+                with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+                    _ext = load_inline(name="pcnormal_cpu_kernels", cpp_sources=[_DECLS, src],
+                                       functions=["scan_fwd", "scan_bwd", "knn_patch",
+                                                  "bn_train_fwd", "bn_train_bwd"],
+                                       extra_cflags=_flags(), extra_ldflags=["-fopenmp"],
+                                       verbose=False)
+            except Exception as exc:  # noqa: BLE001 - no compiler, no ninja, build failure
+                _ext = None
+                _error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1:] or ''}"
+        _tried = True
+        if _ext is not None:
+            _register_ops()
+        return _ext
+
+
+def available() -> bool:
+    """True when the C++ kernels are built (building them now if needed)."""
+    return load() is not None
+
+
+def build_error() -> Optional[str]:
+    return _error
+
+
+# ------------------------------------------------------------------------------------------------
+# Custom ops
+# ------------------------------------------------------------------------------------------------
+def _register_ops() -> None:
+    global _ops_registered
+    if _ops_registered:
+        return
+    ext = _ext
+
+    @torch.library.custom_op("pcnormal::scan", mutates_args=())
+    def _scan(u: torch.Tensor, dt: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
+              C: torch.Tensor) -> torch.Tensor:
+        return ext.scan_fwd(u.contiguous(), dt.contiguous(), A.contiguous(), B.contiguous(),
+                            C.contiguous())
+
+    @_scan.register_fake
+    def _(u, dt, A, B, C):
+        return torch.empty_like(u)
+
+    @torch.library.custom_op("pcnormal::scan_bwd", mutates_args=())
+    def _scan_bwd(u: torch.Tensor, dt: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
+                  C: torch.Tensor, dy: torch.Tensor) -> list[torch.Tensor]:
+        return list(ext.scan_bwd(u.contiguous(), dt.contiguous(), A.contiguous(),
+                                 B.contiguous(), C.contiguous(), dy.contiguous()))
+
+    @_scan_bwd.register_fake
+    def _(u, dt, A, B, C, dy):
+        return [torch.empty_like(u), torch.empty_like(dt), torch.empty_like(A),
+                torch.empty_like(B), torch.empty_like(C)]
+
+    def _setup(ctx, inputs, output):
+        ctx.save_for_backward(*inputs)
+
+    def _backward(ctx, dy):
+        u, dt, A, B, C = ctx.saved_tensors
+        du, ddt, dA, dB, dC = torch.ops.pcnormal.scan_bwd(u, dt, A, B, C, dy)
+        return du, ddt, dA, dB, dC
+
+    torch.library.register_autograd("pcnormal::scan", _backward, setup_context=_setup)
+
+    @torch.library.custom_op("pcnormal::knn", mutates_args=())
+    def _knn(pos: torch.Tensor, k: int) -> torch.Tensor:
+        return ext.knn_patch(pos.detach().float().contiguous(), int(k))
+
+    @_knn.register_fake
+    def _(pos, k):
+        return pos.new_empty((pos.shape[0], pos.shape[1], k), dtype=torch.long)
+
+    @torch.library.custom_op("pcnormal::bn_train", mutates_args=())
+    def _bn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, eps: float,
+            relu: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        return tuple(ext.bn_train_fwd(x.contiguous(), w, b, float(eps), bool(relu)))
+
+    @_bn.register_fake
+    def _(x, w, b, eps, relu):
+        c = x.shape[1]
+        f = x.new_empty((c,), dtype=torch.float32)
+        return torch.empty_like(x), f, torch.empty_like(f), torch.empty_like(f)
+
+    @torch.library.custom_op("pcnormal::bn_train_bwd", mutates_args=())
+    def _bn_bwd(dy: torch.Tensor, x: torch.Tensor, mean: torch.Tensor, invstd: torch.Tensor,
+                w: torch.Tensor, b: torch.Tensor, relu: bool) -> list[torch.Tensor]:
+        return list(ext.bn_train_bwd(dy.contiguous(), x.contiguous(), mean, invstd, w, b,
+                                     bool(relu)))
+
+    @_bn_bwd.register_fake
+    def _(dy, x, mean, invstd, w, b, relu):
+        return [torch.empty_like(x), torch.empty_like(w), torch.empty_like(b)]
+
+    def _bn_setup(ctx, inputs, output):
+        x, w, b, eps, relu = inputs
+        ctx.relu = relu
+        ctx.save_for_backward(x, w, b, output[1], output[2])
+
+    def _bn_backward(ctx, dy, _dm, _di, _dv):
+        x, w, b, mean, invstd = ctx.saved_tensors
+        dx, dw, db = torch.ops.pcnormal.bn_train_bwd(dy, x, mean, invstd, w, b, ctx.relu)
+        return dx, dw, db, None, None
+
+    torch.library.register_autograd("pcnormal::bn_train", _bn_backward, setup_context=_bn_setup)
+
+    _ops_registered = True
+
+
+def scan(u: torch.Tensor, dt: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
+         C: torch.Tensor) -> torch.Tensor:
+    """``pcnormal::scan`` (requires :func:`available`); fp32 inputs."""
+    return torch.ops.pcnormal.scan(u, dt, A, B, C)
+
+
+def knn(pos: torch.Tensor, k: int) -> torch.Tensor:
+    """``pcnormal::knn`` (requires :func:`available`)."""
+    return torch.ops.pcnormal.knn(pos, k)
+
+
+def bn_train(x: torch.Tensor, bn: torch.nn.BatchNorm1d, relu: bool) -> torch.Tensor:
+    """Training-mode ``relu?(bn(x))`` over the last dim of x (fp32/bf16), running stats updated
+    like ``F.batch_norm`` (momentum, unbiased running variance; ``num_batches_tracked`` += 1).
+    Requires :func:`available`."""
+    c = x.shape[-1]
+    x2 = x.reshape(-1, c)
+    if not x2.is_contiguous():
+        x2 = x2.contiguous()
+    y, mean, _invstd, var = torch.ops.pcnormal.bn_train(x2, bn.weight, bn.bias, float(bn.eps),
+                                                        bool(relu))
+    with torch.no_grad():
+        if bn.num_batches_tracked is not None:
+            bn.num_batches_tracked.add_(1)
+        if bn.track_running_stats and bn.running_mean is not None:
+            mom = bn.momentum
+            if mom is None:
+                mom = 1.0 / float(bn.num_batches_tracked)
+            bn.running_mean.mul_(1 - mom).add_(mean, alpha=mom)
+            bn.running_var.mul_(1 - mom).add_(var, alpha=mom)
+    return y.view(x.shape)
