@@ -143,6 +143,8 @@ class FastMambaHFit(nn.Module):
         self.fit_chunk = fit_chunk
         self._part_fns: Dict[str, Callable] = {}
         self.part_errors: Dict[str, str] = {}
+        # per-part precision ("fp32" | "bf16"), None = inherit the caller's autocast state
+        self.part_precision: Optional[Dict[str, str]] = None
         if use_kernels is None:
             use_kernels = kernels.available()
         self.use_kernels = bool(use_kernels) and kernels.available()
@@ -241,6 +243,17 @@ class FastMambaHFit(nn.Module):
             self._part_fns[name] = _compile(getattr(self, "_" + name))
 
     def _part(self, name, *args):
+        prec = self.part_precision.get(name) if self.part_precision else None
+        if prec is None:
+            return self._part_call(name, *args)
+        bf16 = prec == "bf16"
+        if not bf16:
+            args = tuple(a.float() if torch.is_tensor(a) and a.is_floating_point() else a
+                         for a in args)
+        with torch.autocast(device_type=args[0].device.type, dtype=torch.bfloat16, enabled=bf16):
+            return self._part_call(name, *args)
+
+    def _part_call(self, name, *args):
         fn = self._part_fns.get(name)
         if fn is not None:
             try:
@@ -398,10 +411,37 @@ def reference_model(model: MambaHFit) -> MambaHFit:
 # ------------------------------------------------------------------------------------------------
 # Precision and compile helpers
 # ------------------------------------------------------------------------------------------------
-def resolve_fast_precision(precision: Optional[str], device: torch.device) -> str:
+# "mixed": bf16 autocast only where it keeps the fast path within the accuracy guard (mean angle
+# to the fp32 reference ≤ 0.1°, p99 ≤ 1°). Measured on patches of a real cloud with a trained
+# Ours-L, bf16 in one part at a time (mean / p99 degrees): EncodeNet 0.43 / 1.69, fusion 0.13 /
+# 0.44, fitting stack 0.17 / 0.57, PSSM 0.026 / 0.077, heads 0.10 / 0.25; everything 0.47 / 1.80.
+MIXED_PARTS = {"encode_net": "fp32", "fusion": "fp32", "fitting": "fp32", "pssm": "bf16",
+               "heads": "fp32"}
+PRECISIONS = ("auto", "fp32", "mixed", "bf16")
+
+
+def resolve_fast_precision(precision: Optional[str], device: torch.device,
+                           purpose: str = "inference") -> str:
+    """"auto" → "mixed" for inference / "bf16" for training where the hardware has fast bf16
+    (AMX / AVX512-BF16 CPU, bf16 GPU), else "fp32"; other values are checked and returned."""
+    from .errors import PcnormalError
     from .inference import resolve_precision
 
-    return resolve_precision(precision, device)
+    p = "auto" if precision is None else str(precision).lower()
+    if p not in PRECISIONS:
+        raise PcnormalError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if p != "auto":
+        return p
+    hw = resolve_precision("auto", device)                            # "bf16" | "fp32"
+    if hw == "bf16":
+        return "mixed" if purpose == "inference" else "bf16"
+    return "fp32"
+
+
+def _apply_precision(fast: "FastMambaHFit", precision: str) -> bool:
+    """Set ``fast``'s per-part precision; returns whether the outer autocast is bf16."""
+    fast.part_precision = dict(MIXED_PARTS) if precision == "mixed" else None
+    return precision == "bf16"
 
 
 @contextlib.contextmanager
@@ -446,10 +486,11 @@ class InferenceFn:
                  use_kernels: Optional[bool] = None):
         dev = next(model.parameters()).device
         self.device = dev
-        self.precision = resolve_fast_precision(precision, dev)
+        self.precision = resolve_fast_precision(precision, dev, "inference")
         self.micro_batch = max(1, int(micro_batch))
         self.net = optimize_for_inference(model, use_kernels=use_kernels)
         self.net.fit_chunk = fit_chunk
+        self._bf16 = _apply_precision(self.net, self.precision)
         self.want_compile = bool(compile) and dev.type == "cpu"
         self.compiled = False
         self.compile_seconds = 0.0
@@ -459,7 +500,7 @@ class InferenceFn:
 
     def _autocast(self):
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
-                              enabled=self.precision == "bf16")
+                              enabled=self._bf16)
 
     def _run(self, x: torch.Tensor) -> torch.Tensor:
         key = tuple(x.shape)
@@ -505,8 +546,9 @@ def make_inference_fn(model: MambaHFit, precision: str = "auto", compile: bool =
                       micro_batch: int = DEFAULT_MICRO_BATCH, **kw) -> InferenceFn:
     """The fast inference function for ``model`` (a copy is prepared; ``model`` is untouched).
 
-    precision: "auto" (bf16 where the CPU has AMX/AVX512-BF16 or on a bf16 GPU, else fp32) |
-    "bf16" | "fp32". compile: try ``torch.compile`` (inductor, weight freezing); any failure falls
+    precision: "auto" ("mixed" where the CPU has AMX/AVX512-BF16 or on a bf16 GPU, else "fp32")
+    | "mixed" (bf16 only in the PSSM: within the accuracy guard) | "bf16" (everything under bf16
+    autocast: fastest, ~0.5° from fp32) | "fp32". compile: try ``torch.compile`` (inductor, weight freezing); any failure falls
     back to the eager fast path silently (``fn.fallback_reason`` says why).
     """
     return InferenceFn(model, precision=precision, compile=compile, micro_batch=micro_batch, **kw)
@@ -548,9 +590,9 @@ class TrainStep:
         self.optimizer = optimizer
         dev = next(model.parameters()).device
         self.device = dev
-        self.precision = resolve_fast_precision(precision, dev)
+        self.precision = resolve_fast_precision(precision, dev, "training")
         self.fast = FastMambaHFit(model, use_kernels=use_kernels)
-        self.loss_module = _LossModule(self.fast, self.precision == "bf16")
+        self.loss_module = _LossModule(self.fast, _apply_precision(self.fast, self.precision))
         self.want_compile = bool(compile) and dev.type == "cpu"
         if self.want_compile:
             self.fast.compile_parts(compiled_parts)

@@ -96,7 +96,9 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     index : a :class:`pcnormal.neighbours.KNNIndex` on ``points`` (built if None).
     batch_size : patches built and run per step.
     device : "auto" | "cpu" | "cuda".
-    precision : "auto" | "fp32" | "bf16" (autocast; see :func:`resolve_precision`).
+    precision : "auto" | "fp32" | "bf16" (autocast; see :func:`resolve_precision`). On the fast
+        path "auto" means :func:`pcnormal.fastpath.resolve_fast_precision` ("mixed" on bf16 CPUs:
+        bf16 in the PSSM only, within 0.1° of fp32).
     progress : called with the number of queries finished after each batch.
     patch_size : N (default: the model config's ``patch_size``).
     fast : use :mod:`pcnormal.fastpath` (default: on the CPU).
@@ -123,7 +125,9 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     use_fast = (dev.type == "cpu") if fast is None else bool(fast)
     if use_fast:
         do_compile = (q >= COMPILE_MIN_QUERIES) if compile == "auto" else bool(compile)
-        run = _fast_fn(model, prec, do_compile)
+        # "auto" lets the fast path pick its accuracy-guarded mixed precision on bf16 CPUs
+        fprec = "auto" if (precision is None or str(precision).lower() == "auto") else prec
+        run = _fast_fn(model, fprec, do_compile)
     else:
         def run(pos):
             with torch.inference_mode(), torch.autocast(device_type=dev.type,
