@@ -269,7 +269,7 @@ def _angles(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
 def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 700,
                         infer_batches: Sequence[int] = (8, 64),
                         train_batches: Sequence[int] = (16, 32),
-                        precisions: Sequence[str] = ("fp32", "bf16"),
+                        precisions: Sequence[str] = ("fp32", "mixed", "bf16"),
                         threads: int = 2, repeats: int = 3, quick: bool = False,
                         compile: bool = True, cloud: Optional[str] = DEFAULT_CLOUD,
                         weights: Optional[str] = None, ref_batch: int = 8,
@@ -277,15 +277,17 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                         progress=None) -> Dict[str, Any]:
     """Measure; returns a JSON-serialisable dict (see the module docstring)."""
     say = progress or (lambda msg: None)
+    acc_n = 128
     if quick:
         infer_batches, train_batches, repeats = (32,), (16,), 2
-        precisions = tuple(p for p in precisions if p == "bf16") or ("fp32",)
+        precisions = tuple(p for p in precisions if p in ("mixed", "bf16")) or ("fp32",)
+        ref_batch, acc_n = min(ref_batch, 4), 64
     t_start = time.perf_counter()
     out: Dict[str, Any] = {
         "machine": {"threads": threads, "torch": torch.__version__,
                     "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
                     "bf16_hardware": fastpath.resolve_fast_precision("auto", torch.device("cpu"))
-                    == "bf16", "cpp_kernels": kernels.available(),
+                    != "fp32", "cpp_kernels": kernels.available(),
                     "cpp_kernels_error": kernels.build_error(),
                     "loadavg": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
         "n": n, "quick": quick, "variants": {}}
@@ -313,7 +315,7 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                        else _synthetic_patches(bmax, n))
 
             # -- accuracy ---------------------------------------------------------------------
-            acc_pos = (real if real is not None else _synthetic_patches(128, n, seed=7))[:128]
+            acc_pos = (real if real is not None else _synthetic_patches(acc_n, n, seed=7))[:acc_n]
             with torch.no_grad():
                 nref = torch.cat([ref(acc_pos[i:i + 16])[0] for i in range(0, len(acc_pos), 16)])
             fn_acc = fastpath.make_inference_fn(model, precision="auto", compile=compile,
@@ -333,9 +335,9 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                 f"compile {compile_s:.0f} s")
 
             # -- inference --------------------------------------------------------------------
-            def add_inf(impl, prec, b, fn):
+            def add_inf(impl, prec, b, fn, warmup=1, reps=None):
                 with _PeakRSS() as mem:
-                    tm = _timeit(fn, repeats)
+                    tm = _timeit(fn, repeats if reps is None else reps, warmup)
                 res["inference"].append({"impl": impl, "precision": prec, "batch": b,
                                          "wall_s": tm["wall"], "cpu_s": tm["cpu"],
                                          "patches_per_s": b / tm["wall"],
@@ -345,18 +347,20 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
 
             pr = pos_all[:ref_batch]
             with torch.no_grad():
-                add_inf("reference", "fp32", ref_batch, lambda: ref(pr))
+                add_inf("reference", "fp32", ref_batch, lambda: ref(pr), warmup=0 if quick else 1,
+                        reps=1 if quick else repeats)
             for prec in precisions:
                 eager = fastpath.optimize_for_inference(model)
                 eager.fit_chunk = 2
-                ac = torch.autocast("cpu", torch.bfloat16, enabled=prec == "bf16")
+                ac = torch.autocast("cpu", torch.bfloat16,
+                                    enabled=fastpath._apply_precision(eager, prec))
                 for b in infer_batches:
                     pb = pos_all[:b]
 
                     def run_eager(pb=pb, ac=ac):
                         with torch.inference_mode(), ac:
                             eager(pb)
-                    if not quick:
+                    if not quick or not compile:
                         add_inf("fast-eager", prec, b, run_eager)
                     if compile:
                         fn = fn_acc if prec == fn_acc.precision else fastpath.make_inference_fn(
@@ -371,7 +375,7 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                 res["breakdown_reference_s"] = _breakdown(lambda: _parts_reference(ref, pb), 1)
             fe = fastpath.optimize_for_inference(model)
             fe.fit_chunk = 2
-            bprec = fn_acc.precision
+            bprec = "bf16" if fn_acc.precision in ("mixed", "bf16") else "fp32"
             with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16,
                                                         enabled=bprec == "bf16"):
                 res["breakdown_fast_s"] = _breakdown(lambda: _parts_fast(fe, pb), repeats)
@@ -382,9 +386,9 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                 res["breakdown_fast_s"]["patching"] = patch_s * ref_batch
 
             # -- training -----------------------------------------------------------------------
-            def add_train(impl, prec, b, step, pos, gt):
+            def add_train(impl, prec, b, step, pos, gt, warmup=1, reps=None):
                 with _PeakRSS() as mem:
-                    tm = _timeit(lambda: step(pos, gt), repeats)
+                    tm = _timeit(lambda: step(pos, gt), repeats if reps is None else reps, warmup)
                 res["train"].append({"impl": impl, "precision": prec, "batch": b,
                                      "wall_s": tm["wall"], "cpu_s": tm["cpu"],
                                      "patches_per_s": b / tm["wall"],
@@ -402,9 +406,13 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                 loss, _ = ref_train.loss(nn_, w, pos, gt)
                 loss.backward()
                 opt_r.step()
-            tb = min(train_batches)
-            add_train("reference", "fp32", tb, ref_step, pos_all[:tb], gt_all[:tb])
-            for prec in (precisions if not quick else (fn_acc.precision,)):
+            tb = min(ref_batch, min(train_batches))
+            add_train("reference", "fp32", tb, ref_step, pos_all[:tb], gt_all[:tb],
+                      warmup=0 if quick else 1, reps=1 if quick else repeats)
+            train_precs = ("bf16",) if quick else tuple(p for p in precisions if p != "mixed")
+            if fn_acc.precision not in ("mixed", "bf16"):
+                train_precs = ("fp32",)
+            for prec in train_precs:
                 for b in train_batches:
                     mt = copy.deepcopy(model).train()
                     opt = torch.optim.Adam(mt.parameters(), lr=1e-6)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import logging
-import os
 import time
 from typing import Callable, Dict, Optional, Tuple
 
@@ -35,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .models import kernels
-from .models.mamba import MambaBlock, selective_scan
+from .models.mamba import selective_scan
 from .models.mambahfit import MambaHFit, knn_indices, mambahfit_loss
 
 __all__ = ["FastMambaHFit", "optimize_for_inference", "make_inference_fn", "make_train_step",

@@ -21,6 +21,10 @@ The tensors are channels-last: (B, L, D) rather than mamba_ssm's (B, D, L). Thre
   start; the backward pass recomputes a chunk's states from there and runs the reverse recurrence
   (the adjoint scan) the same way. Memory is O(B·L·D + B·T·D·N) instead of O(B·L·D·N), and nothing
   is padded to a power of two;
+- :func:`selective_scan_cpp`: the C++ CPU kernel of :mod:`.kernels` (``pcnormal::scan``, built on
+  first use; vectorised over 16 channels, states in registers, the backward recomputes each
+  16-channel block's states and runs the adjoint recurrence): ~15x faster than the chunked scan.
+  ``mode="auto"`` uses it on the CPU whenever it builds, else the chunked scan;
 - mamba_ssm's fused CUDA kernel ``selective_scan_fn`` when it is importable and the tensors are on
   CUDA.
 

@@ -1,0 +1,272 @@
+"""The fast CPU path (pcnormal.fastpath, pcnormal.models.kernels) against the plain model."""
+
+import contextlib
+import copy
+import io
+import os
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pcnormal import fastpath
+from pcnormal.models import build_model, kernels
+from pcnormal.models.mamba import selective_scan_cpp, selective_scan_ref
+from pcnormal.models.mambahfit import knn_indices
+from pcnormal.neighbours import build_tree
+from pcnormal.patches import extract_patches
+
+needs_kernels = pytest.mark.skipif(not kernels.available(),
+                                   reason=f"C++ kernels unavailable: {kernels.build_error()}")
+
+
+def _cloud(n=3000, seed=0):
+    """An analytic surface: a noisy torus (curvature of both signs), unit-ish scale."""
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(0, 2 * np.pi, (2, n))
+    R, r = 1.0, 0.4
+    pts = np.stack([(R + r * np.cos(v)) * np.cos(u), (R + r * np.cos(v)) * np.sin(u),
+                    r * np.sin(v)], 1)
+    return pts + rng.normal(scale=0.004, size=pts.shape)
+
+
+def _patches(n_patch, q=64, seed=0):
+    pts = _cloud(seed=seed)
+    idx = np.random.default_rng(seed + 1).choice(len(pts), q, replace=False)
+    return torch.from_numpy(extract_patches(pts, build_tree(pts), idx, patch_size=n_patch).pos)
+
+
+def _calibrated(variant, n_patch, seed=0, q=16, **kw):
+    """Random init + BN statistics from train-mode forwards on real patches (non-degenerate)."""
+    torch.manual_seed(seed)
+    m = build_model(variant, patch_size=n_patch, **kw)
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm1d):
+            mod.momentum = None
+    m.train()
+    with torch.no_grad():
+        for s in range(2):
+            m(_patches(n_patch, q=q, seed=10 + s))
+    return m.eval()
+
+
+def _angles(a, b):
+    a = F.normalize(a.double(), dim=-1)
+    b = F.normalize(b.double(), dim=-1)
+    return np.degrees(np.arccos(np.clip((a * b).sum(-1).abs().numpy(), 0.0, 1.0)))
+
+
+# ------------------------------------------------------------------------------------------------
+# kernels
+# ------------------------------------------------------------------------------------------------
+@needs_kernels
+def test_cpp_knn_matches_torch_knn_and_puts_self_first():
+    pos = _patches(128, q=4)
+    pos[:, 7] = pos[:, 9]                                  # a duplicate pair
+    a = kernels.knn(pos, 17)
+    b = knn_indices(pos, 17)
+    assert (a[:, :, 0] == torch.arange(128)).all()
+    d = torch.cdist(pos.double(), pos.double())
+    da = torch.gather(d, 2, a)[:, :, 1:]
+    db = torch.gather(d, 2, b)[:, :, 1:]
+    torch.testing.assert_close(da, db, atol=1e-6, rtol=0)
+    assert (da[:, :, 1:] >= da[:, :, :-1]).all()           # nearest first
+
+
+@needs_kernels
+@pytest.mark.parametrize("length", [1, 7, 64])
+def test_cpp_scan_matches_reference_forward_and_gradients(length):
+    torch.manual_seed(length)
+    b, d, n = 3, 32, 16
+    u = torch.randn(b, length, d, requires_grad=True)
+    delta = (0.5 * torch.randn(b, length, d)).requires_grad_()
+    A = (-torch.exp(torch.randn(d, n))).requires_grad_()
+    Bm = torch.randn(b, length, n, requires_grad=True)
+    Cm = torch.randn(b, length, n, requires_grad=True)
+    D = torch.randn(d, requires_grad=True)
+    bias = torch.randn(d, requires_grad=True)
+    args = (u, delta, A, Bm, Cm, D, bias)
+    y0 = selective_scan_ref(*args, delta_softplus=True)
+    y1 = selective_scan_cpp(*args, delta_softplus=True)
+    torch.testing.assert_close(y1, y0, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(y0)
+    g0 = torch.autograd.grad(y0, args, g)
+    g1 = torch.autograd.grad(y1, args, g)
+    for a, r in zip(g1, g0):
+        torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-4 * float(r.abs().max()))
+
+
+@needs_kernels
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("relu", [False, True])
+@pytest.mark.parametrize("shape", [(301, 12), (64, 128)])
+def test_bn_train_kernel_matches_batch_norm(dtype, relu, shape):
+    torch.manual_seed(0)
+    x = (3 * torch.randn(*shape) + 1).to(dtype).requires_grad_()
+    bn0 = torch.nn.BatchNorm1d(shape[1])
+    with torch.no_grad():
+        bn0.weight.uniform_(0.5, 1.5)
+        bn0.bias.uniform_(-0.5, 0.5)
+    bn1 = copy.deepcopy(bn0)
+    y0 = bn0(x.float())
+    y0 = F.relu(y0) if relu else y0
+    y1 = kernels.bn_train(x, bn1, relu)
+    assert y1.dtype == dtype
+    tol = dict(rtol=2e-2, atol=2e-2) if dtype == torch.bfloat16 else dict(rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(y1.float(), y0, **tol)
+    g = torch.randn_like(y0)
+    g0 = torch.autograd.grad(y0, (x, bn0.weight, bn0.bias), g)
+    g1 = torch.autograd.grad(y1, (x, bn1.weight, bn1.bias), g.to(dtype))
+    for a, r in zip(g1, g0):
+        scale = float(r.abs().max())
+        torch.testing.assert_close(a.float(), r.float(), rtol=0, atol=(2e-2 if dtype ==
+                                                                      torch.bfloat16 else 1e-4) * scale)
+    torch.testing.assert_close(bn1.running_mean, bn0.running_mean, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(bn1.running_var, bn0.running_var, rtol=1e-4, atol=1e-5)
+    assert int(bn1.num_batches_tracked) == int(bn0.num_batches_tracked) == 1
+
+
+# ------------------------------------------------------------------------------------------------
+# the restructured forward
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("variant", ["ours-l", "ours"])
+@pytest.mark.parametrize("use_kernels", [True, False])
+def test_fast_forward_equals_model_in_eval_fp32(variant, use_kernels):
+    if use_kernels and not kernels.available():
+        pytest.skip("C++ kernels unavailable")
+    m = _calibrated(variant, 128, n_blocks=2)
+    pos = _patches(128, q=6, seed=4)
+    with torch.no_grad():
+        n0, w0 = m(pos)
+        n1, w1 = fastpath.FastMambaHFit(m, use_kernels=use_kernels)(pos)
+        fused = fastpath.optimize_for_inference(m, use_kernels=use_kernels)
+        fused.fit_chunk = 4                                 # chunked fitting stack: 4 + 2
+        n2, w2 = fused(pos)
+    for n, w in ((n1, w1), (n2, w2)):
+        torch.testing.assert_close(n, n0, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(w, w0, rtol=1e-4, atol=1e-4)
+
+
+def test_optimize_for_inference_leaves_the_model_and_its_state_dict_alone():
+    m = _calibrated("ours-l", 64, n_blocks=1)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    fused = fastpath.optimize_for_inference(m)
+    after = m.state_dict()
+    assert before.keys() == after.keys()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert fused.net is not m and not fused.training
+    # the parameter names of the folded copy are the model's (nothing added or renamed)
+    names = {k for k in fused.net.state_dict()}
+    assert names == set(before)
+
+
+@pytest.mark.parametrize("variant", ["ours-l", "ours"])
+def test_fast_training_forward_loss_and_gradients_match_the_model(variant):
+    m0 = _calibrated(variant, 64, n_blocks=2).train()
+    pos = _patches(64, q=8, seed=5)
+    gt = F.normalize(torch.randn(8, 3, generator=torch.Generator().manual_seed(1)), dim=-1)
+    ma, mb = copy.deepcopy(m0), copy.deepcopy(m0)
+    na, wa = ma(pos)
+    la, _ = ma.loss(na, wa, pos, gt)
+    la.backward()
+    nb, wb = fastpath.FastMambaHFit(mb)(pos)
+    lb, _ = mb.loss(nb, wb, pos, gt)
+    lb.backward()
+    assert abs(la.item() - lb.item()) < 1e-4 * abs(la.item())
+    ga = torch.cat([p.grad.flatten() for p in ma.parameters()])
+    gb = torch.cat([p.grad.flatten() for p in mb.parameters()])
+    assert F.cosine_similarity(ga, gb, dim=0) > 0.999
+    sa, sb = ma.state_dict(), mb.state_dict()            # running stats updated the same way
+    for k in sa:
+        torch.testing.assert_close(sb[k].float(), sa[k].float(), rtol=1e-3, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------
+# accuracy guard
+# ------------------------------------------------------------------------------------------------
+def test_accuracy_guard_default_fast_path_vs_fp32_reference():
+    """Fast path (precision="auto": mixed on bf16 CPUs) within mean 0.1°, p99 1° of the plain
+    fp32 reference (eager, sequential scan) on patches of an analytic cloud."""
+    m = _calibrated("ours-l", 700, q=12)
+    pos = _patches(700, q=24, seed=2)
+    ref = fastpath.reference_model(m)
+    with torch.no_grad():
+        nref = ref(pos)[0]
+    fn = fastpath.make_inference_fn(m, precision="auto", compile=False)
+    ang = _angles(fn(pos), nref)
+    assert ang.mean() <= 0.1 and np.percentile(ang, 99) <= 1.0, (ang.mean(), ang.max())
+    fn32 = fastpath.make_inference_fn(m, precision="fp32", compile=False)
+    ang32 = _angles(fn32(pos), nref)
+    assert ang32.max() < 0.01
+
+
+def test_precision_resolution():
+    cpu = torch.device("cpu")
+    from pcnormal.inference import cpu_has_bf16
+
+    hw = cpu_has_bf16()
+    assert fastpath.resolve_fast_precision("auto", cpu) == ("mixed" if hw else "fp32")
+    assert fastpath.resolve_fast_precision("auto", cpu, "training") == ("bf16" if hw else "fp32")
+    assert fastpath.resolve_fast_precision("bf16", cpu) == "bf16"
+    from pcnormal.errors import PcnormalError
+
+    with pytest.raises(PcnormalError):
+        fastpath.resolve_fast_precision("fp8", cpu)
+
+
+# ------------------------------------------------------------------------------------------------
+# inference function and training step
+# ------------------------------------------------------------------------------------------------
+def test_inference_fn_pads_partial_micro_batches_and_falls_back_silently(monkeypatch):
+    m = _calibrated("ours-l", 64, n_blocks=1)
+    pos = _patches(64, q=11, seed=3)
+    with torch.no_grad():
+        ref = m(pos)[0]
+
+    def broken(fn, **kw):
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(fastpath, "_compile", broken)
+    out_buf, err_buf = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out_buf), contextlib.redirect_stderr(err_buf):
+        fn = fastpath.make_inference_fn(m, precision="fp32", compile=True, micro_batch=4)
+        out = fn(pos)
+    assert out_buf.getvalue() == ""
+    assert out.shape == (11, 3) and not fn.compiled and "no compiler" in fn.fallback_reason
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.skipif(os.environ.get("PCNORMAL_SKIP_COMPILE_TESTS") == "1", reason="disabled")
+def test_inference_fn_compiles_a_small_model():
+    m = _calibrated("ours-l", 32, n_blocks=1)
+    pos = _patches(32, q=5, seed=6)
+    with torch.no_grad():
+        ref = m(pos)[0]
+    fn = fastpath.make_inference_fn(m, precision="fp32", compile=True, micro_batch=4)
+    out = fn(pos)
+    assert out.shape == (5, 3)
+    if fn.compiled:                                        # a machine without a compiler: eager
+        assert fn.fallback_reason is None
+    torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
+
+
+def test_train_step_reduces_the_loss_and_skips_non_finite_batches():
+    torch.manual_seed(0)
+    m = build_model("ours-l", patch_size=32, n_blocks=1)
+    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+    step = fastpath.make_train_step(m, opt, precision="fp32", compile=False)
+    pos = _patches(32, q=8, seed=3)
+    gt = torch.tensor([[0.0, 0.0, 1.0]]).repeat(8, 1)
+    losses = []
+    for _ in range(8):
+        loss, parts = step(pos.numpy(), gt.numpy())
+        losses.append(loss)
+        assert set(parts) == {"sin", "weight"} and all(isinstance(v, float) for v in parts.values())
+    assert m.training and losses[-1] < 0.7 * losses[0]
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    bad = pos.clone()
+    bad[0, 3, 0] = float("nan")
+    assert step(bad, gt) == (None, {})
+    assert all(torch.equal(before[k], v) for k, v in m.state_dict().items()
+               if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
