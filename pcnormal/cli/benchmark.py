@@ -25,11 +25,7 @@ from . import options
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
               help="Also write the full results (per shape, per category, PGP) as JSON.")
 @click.option("--per-shape", is_flag=True, help="Also print per-shape RMSE.")
-@options.model
-@options.weights
-@options.device
-@options.batch_size
-@options.precision
+@options.network
 @options.threads
 @options.quiet
 @options.user_errors

@@ -46,11 +46,7 @@ FORMATS = ["ply", "xyz", "pcd"]
 @click.option("--drop-invalid", is_flag=True,
               help="Skip points with non-finite coordinates instead of failing.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
-@options.model
-@options.weights
-@options.device
-@options.batch_size
-@options.precision
+@options.network
 @options.threads
 @options.quiet
 @options.user_errors

@@ -25,6 +25,14 @@ batch_size = click.option("--batch-size", type=click.IntRange(1), default=None,
                           help="Patches per network batch [default: chosen for the device].")
 
 
+
+def network(fn):
+    """All MambaH-Fit options at once: --model, --weights, --device, --batch-size, --precision."""
+    for opt in (precision, batch_size, device, weights, model):
+        fn = opt(fn)
+    return fn
+
+
 def warn(message: str, quiet_flag: bool = False) -> None:
     """One line on stderr (never stdout, which may carry data)."""
     if not quiet_flag:
