@@ -65,6 +65,14 @@ ProgressFn = Callable[[Dict[str, Any]], None]
 # Configuration
 # ---------------------------------------------------------------------------------------------
 
+#: How a training step runs: "reference" is the plain eager model (the spec's maths, as written);
+#: "fast" is pcnormal.fastpath's restructured step (same maths, C++ kernels, fewer copies);
+#: "compiled" is that step under torch.compile (about 2x the reference on this CPU, after a
+#: one-off compile of ~1 min per patch size). "auto": "compiled" on the CPU, "reference" on CUDA
+#: (where mamba_ssm's fused kernels serve the reference model).
+TRAIN_STEPS = ("auto", "reference", "fast", "compiled")
+
+
 @dataclass
 class TrainConfig:
     """Every knob of a training run; the defaults reproduce the paper's recipe."""
@@ -99,6 +107,7 @@ class TrainConfig:
     max_steps: Optional[int] = None                    # stop after this many steps in this invocation
     device: str = "auto"                               # "auto" | "cpu" | "cuda" | "cuda:1" ...
     precision: str = "auto"                            # "auto" | "fp32" | "bf16"
+    train_step: str = "auto"                           # "auto" | "reference" | "fast" | "compiled"
     num_threads: Optional[int] = None                  # torch intra-op threads (None: torch's default)
     loader_workers: int = 0                            # 0: one background thread; n: n processes
     prefetch: int = 4                                  # batches built ahead of the step
@@ -141,6 +150,9 @@ class TrainConfig:
             raise InputError(f"gamma must be in (0, 1], got {self.gamma}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise InputError(f"--precision must be auto, fp32 or bf16, got {self.precision!r}")
+        if self.train_step not in TRAIN_STEPS:
+            raise InputError(f"--train-step must be one of {', '.join(TRAIN_STEPS)}, "
+                             f"got {self.train_step!r}")
         if not (self.device in ("auto", "cpu") or self.device.startswith("cuda")):
             raise InputError(f"--device must be auto, cpu or cuda[:i], got {self.device!r}")
         if self.max_minutes is not None and self.max_minutes <= 0:
@@ -773,6 +785,7 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
           shapes, n_centres, steps_per_epoch, mambahfit_loss) -> TrainResult:
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    step_kind, step_fn = make_step(model, opt, config.train_step, device, precision)
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
         _set_rng_state(ckpt["rng"])
@@ -780,11 +793,13 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                    if ckpt["config"].get(k) != v and k not in ("resume", "out")}
         log.truncate_after(state.global_step)
         log.write({"kind": "resume", "step": state.global_step, "epoch": state.epoch,
-                   "step_in_epoch": state.step_in_epoch, "changed": changed})
+                   "step_in_epoch": state.step_in_epoch, "changed": changed,
+                   "train_step": step_kind, "threads": torch.get_num_threads()})
     else:
         log.write({"kind": "start", "step": 0, "epoch": 0, "n_shapes": len(shapes),
                    "n_points": ts.total, "centres_per_epoch": n_centres,
                    "steps_per_epoch": steps_per_epoch, "device": str(device), "precision": precision,
+                   "train_step": step_kind,
                    "threads": torch.get_num_threads(), "model": config.model,
                    "n_params": sum(p.numel() for p in model.parameters()),
                    "shapes": [s.name for s in shapes]})
@@ -848,8 +863,7 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                     state.epoch_loss_sum, state.epoch_loss_count = 0.0, 0
                     _set_lr(opt, lr_at(config, state.epoch))
                 t0 = time.monotonic()
-                loss, parts = _train_step(model, opt, mambahfit_loss, pos_np, nrm_np, device,
-                                          precision)
+                loss, parts = step_fn(pos_np, nrm_np)
                 dt = time.monotonic() - t0 + wait_s
                 step_time_ema = dt if step_time_ema is None else 0.8 * step_time_ema + 0.2 * dt
                 steps_this_run += 1
@@ -933,6 +947,20 @@ class _Interval:
 def _set_lr(opt, lr: float) -> None:
     for group in opt.param_groups:
         group["lr"] = lr
+
+
+def make_step(model, opt, kind: str, device: torch.device, precision: str):
+    """``(resolved kind, step(pos_np, nrm_np) -> (loss, parts))`` for a TrainConfig.train_step."""
+    if kind == "auto":
+        kind = "compiled" if device.type == "cpu" else "reference"
+    if kind == "reference":
+        from .models import mambahfit_loss
+
+        return kind, lambda pos_np, nrm_np: _train_step(model, opt, mambahfit_loss, pos_np, nrm_np,
+                                                        device, precision)
+    from .fastpath import make_train_step
+
+    return kind, make_train_step(model, opt, precision=precision, compile=kind == "compiled")
 
 
 def _train_step(model, opt, loss_fn, pos_np, nrm_np, device, precision):
@@ -1068,7 +1096,7 @@ def train_from_args(args: Dict[str, Any], progress: Optional[ProgressFn] = None)
 _MIB = 1 << 20
 #: Config fields that describe a machine rather than the recipe (paths, device, threads, limits).
 LOCAL_FIELDS = ("data", "lists", "meshes", "cache_dir", "out", "resume", "max_minutes", "max_steps",
-                "device", "precision", "num_threads", "loader_workers", "prefetch",
+                "device", "precision", "train_step", "num_threads", "loader_workers", "prefetch",
                 "checkpoint_minutes", "log_every", "val_data", "val_list", "val_queries",
                 "val_every", "val_patch_size", "val_batch_size")
 

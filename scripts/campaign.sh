@@ -27,6 +27,7 @@
 #   * NUM_THREADS=1              torch threads; 1 is the safe choice on a shared 2-core machine
 #                                (oversubscribed OpenMP threads spin and slow down 10x)
 #   * PRECISION=auto             bf16 autocast on AMX CPUs, else fp32
+#   * TRAIN_STEP=auto            auto | reference | fast | compiled (auto: compiled on the CPU)
 #   * NICE=10                    scheduling niceness of the trainer
 #   * CHECKPOINT_MINUTES=10      wall-clock checkpoint interval
 #   * MAX_MINUTES=               stop (with a checkpoint) after this many minutes
@@ -81,6 +82,7 @@ export PCN_RUN_DIR="$RUN_DIR" \
     PCN_VAL_DIR="${VAL_DIR:-}" PCN_VAL_LIST="${VAL_LIST:-}" PCN_VAL_Q="${VAL_QUERIES:-200}" \
     PCN_THREADS="${NUM_THREADS:-1}" \
     PCN_PRECISION="${PRECISION:-auto}" \
+    PCN_STEP="${TRAIN_STEP:-auto}" \
     PCN_CKPT_MIN="${CHECKPOINT_MINUTES:-10}" \
     PCN_MAX_MIN="${MAX_MINUTES:-}"
 export PYTHONPATH="$REPO${PYTHONPATH:+:$PYTHONPATH}"
@@ -98,6 +100,7 @@ env = os.environ
 run = env["PCN_RUN_DIR"]
 split = lambda v: [x for x in v.split(":") if x]
 args = {"num_threads": int(env["PCN_THREADS"]), "precision": env["PCN_PRECISION"],
+        "train_step": env["PCN_STEP"],
         "checkpoint_minutes": float(env["PCN_CKPT_MIN"]),
         "max_minutes": float(env["PCN_MAX_MIN"]) if env["PCN_MAX_MIN"] else None}
 if os.path.exists(os.path.join(run, CHECKPOINT)):

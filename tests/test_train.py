@@ -56,7 +56,7 @@ def config(data_dir, out, **kw):
     base = dict(data=[str(data_dir)], lists=["train.txt"], out=str(out), model="ours-l",
                 model_overrides={"n_blocks": 1}, patch_size=N, batch_size=8, patches_per_shape=4,
                 epochs=50, lr=1e-3, precision="fp32", device="cpu", num_threads=1, log_every=1,
-                seed=5)
+                seed=5, train_step="fast")
     base.update(kw)
     return tr.TrainConfig(**base)
 
@@ -112,10 +112,12 @@ def test_process_loader_matches_thread_loader(data_dir):
         np.testing.assert_array_equal(a, b)
 
 
-def test_training_lowers_the_loss(data_dir, tmp_path):
+@pytest.mark.parametrize("step", ["fast", "reference"])
+def test_training_lowers_the_loss(data_dir, tmp_path, step):
     seen = []
     res = tr.train(config(data_dir, tmp_path / "run", max_steps=24, lr=2e-3, patches_per_shape=16,
-                          val_data=str(data_dir), val_list="train.txt", val_queries=8),
+                          val_data=str(data_dir), val_list="train.txt", val_queries=8,
+                          train_step=step),
                    progress=seen.append)
     assert res.stop_reason == "max_steps" and res.global_step == 24
     losses = [r["loss"] for r in seen if r["kind"] == "train"]
@@ -139,9 +141,10 @@ def test_training_lowers_the_loss(data_dir, tmp_path):
     assert meta["steps"] == 24 and meta["patches_seen"] == 24 * 8
 
 
-def test_resume_continues_exactly(data_dir, tmp_path):
+@pytest.mark.parametrize("step", ["fast", "reference"])
+def test_resume_continues_exactly(data_dir, tmp_path, step):
     # 2 steps per epoch and a patch-size change at epoch 1, so the 3 steps cross both.
-    kw = dict(patches_per_shape=4, patch_schedule="0:24,1:32")
+    kw = dict(patches_per_shape=4, patch_schedule="0:24,1:32", train_step=step)
     full = tr.train(config(data_dir, tmp_path / "full", max_steps=3, **kw))
     assert (full.epoch, full.step_in_epoch) == (1, 1)
     part = tr.train(config(data_dir, tmp_path / "part", max_steps=2, **kw))
@@ -162,6 +165,23 @@ def test_resume_continues_exactly(data_dir, tmp_path):
     # The exported weights are used at the N the run last trained at (32 from epoch 1 on).
     from pcnormal.models import load_weights
     assert load_weights(tmp_path / "full" / "model.safetensors").cfg.patch_size == 32
+
+
+def test_train_step_kinds_agree(data_dir, tmp_path):
+    """The fast and compiled steps compute the reference step's loss. (Gradients are compared in
+    test_fastpath; after an update the runs drift apart at rounding level, amplified by Adam's
+    first steps, which move every parameter by about lr whatever the gradient's size.)"""
+    runs = {}
+    for step in ("reference", "fast", "compiled"):
+        seen = []
+        tr.train(config(data_dir, tmp_path / step, max_steps=3, train_step=step),
+                 progress=seen.append)
+        runs[step] = [r["loss"] for r in seen if r["kind"] == "train"]
+        start = json.loads((tmp_path / step / "log.jsonl").read_text().splitlines()[0])
+        assert start["train_step"] == step
+    for step in ("fast", "compiled"):
+        assert runs[step][0] == pytest.approx(runs["reference"][0], rel=1e-5), step
+        np.testing.assert_allclose(runs[step], runs["reference"], rtol=0.05, err_msg=step)
 
 
 def test_train_from_args_resume_overrides(data_dir, tmp_path):
@@ -232,6 +252,7 @@ def test_transfer_roundtrip(data_dir, tmp_path):
     (dict(data=[], lists=[]), "no training data"),
     (dict(patch_size=30), "multiple of 4"),
     (dict(precision="fp8"), "--precision"),
+    (dict(train_step="turbo"), "--train-step"),
     (dict(val_data="/x"), "--val and --val-list together"),
 ])
 def test_bad_configs_give_clear_errors(data_dir, tmp_path, change, message):
@@ -274,7 +295,8 @@ def test_train_on_a_mesh_folder_and_cli_style_args(tmp_path):
     res = tr.train_from_args({
         "meshes": (str(meshes),), "mesh-points": 300, "data": (), "list": (), "out": str(tmp_path / "r"),
         "model": "ours-l", "model-overrides": {"n_blocks": 1}, "patch-size": N, "batch-size": 8,
-        "milestones": "1,2", "max-steps": 2, "num-threads": 1, "precision": "fp32", "epochs": None})
+        "milestones": "1,2", "max-steps": 2, "num-threads": 1, "precision": "fp32", "epochs": None,
+        "train-step": "fast"})
     assert res.global_step == 2
     cfg = tr.load_checkpoint(tmp_path / "r")["config"]
     assert cfg["milestones"] == [1, 2] and cfg["epochs"] == 900

@@ -64,6 +64,10 @@ def _display(quiet: bool):
 @click.option("--device", type=str, default=None, help="auto, cpu or cuda[:i] [default: auto].")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default=None,
               help="[default: auto = bf16 autocast where the hardware has it]")
+@click.option("--train-step", type=click.Choice(["auto", "reference", "fast", "compiled"]),
+              default=None,
+              help="[default: auto = compiled fast path on the CPU (about 2x; ~1 min to compile "
+                   "per patch size), the reference model on CUDA]")
 @click.option("--val", "val_data", type=click.Path(file_okay=False), default=None,
               help="PCPNet-layout validation folder (never the dev benchmark's test shapes "
                    "if you report dev numbers).")
