@@ -1,6 +1,7 @@
 """MambaH-Fit fidelity: the paper's parameter counts, output ranges, the loss, weights files."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -222,6 +223,12 @@ def test_save_load_roundtrip(tmp_path, models):
         torch.testing.assert_close(m2(pos)[0], m(pos)[0], rtol=0, atol=0)
     m3 = load_weights(str(path))                           # variant read from the file
     assert m3.cfg.variant == "ours-l"
+    mask = os.umask(0o022)
+    try:
+        p2 = save_weights(m, tmp_path / "w2.safetensors")
+    finally:
+        os.umask(mask)
+    assert p2.stat().st_mode & 0o777 == 0o644              # a normal file, not owner-only
 
 
 def test_fp16_storage_loads_back_as_fp32(tmp_path, models):

@@ -74,6 +74,10 @@ def save_weights(model: MambaHFit, path: PathLike, metadata: Optional[Dict[str, 
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         save_file(tensors, str(tmp), metadata=meta)
+        # safetensors creates the file owner-only (0600); give it a normal file's mode.
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
