@@ -67,10 +67,16 @@ def resolve_device(device: Union[str, torch.device] = "auto") -> torch.device:
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
-    """"auto" (or None) → "bf16" on a bf16-capable CPU (AMX/AVX512-BF16) or CUDA GPU, else "fp32"."""
+    """"auto" (or None) → "bf16" on a bf16-capable CPU (AMX/AVX512-BF16) or CUDA GPU, else "fp32".
+
+    "mixed" (bf16 only in the PSSM) is a fast-path precision; the plain model has no per-part
+    precision, so there it resolves to "fp32", the accurate side.
+    """
     p = "auto" if precision is None else str(precision).lower()
-    if p not in ("auto", "fp32", "bf16"):
-        raise PcnormalError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
+    if p not in ("auto", "fp32", "mixed", "bf16"):
+        raise PcnormalError(f"precision must be 'auto', 'fp32', 'mixed' or 'bf16', got {precision!r}")
+    if p == "mixed":
+        return "fp32"
     if p != "auto":
         return p
     if device.type == "cuda":
@@ -126,7 +132,7 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     if use_fast:
         do_compile = (q >= COMPILE_MIN_QUERIES) if compile == "auto" else bool(compile)
         # "auto" lets the fast path pick its accuracy-guarded mixed precision on bf16 CPUs
-        fprec = "auto" if (precision is None or str(precision).lower() == "auto") else prec
+        fprec = "auto" if precision is None else str(precision).lower()
         run = _fast_fn(model, fprec, do_compile)
     else:
         def run(pos):

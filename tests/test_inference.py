@@ -64,12 +64,13 @@ def test_cloud_smaller_than_patch(model):
     assert out.shape == (20, 3) and np.isfinite(out).all()
 
 
-def test_bf16_close_to_fp32(model):
+def test_bf16_and_mixed_close_to_fp32(model):
     pts = _sphere(200, seed=3)
     a = mambahfit_normals(pts, model, device="cpu", precision="fp32")
-    b = mambahfit_normals(pts, model, device="cpu", precision="bf16")
-    ang = np.degrees(np.arccos(np.clip(np.abs((a * b).sum(1)), 0, 1)))
-    assert np.median(ang) < 2.0
+    for prec, limit in (("bf16", 2.0), ("mixed", 0.5)):
+        b = mambahfit_normals(pts, model, device="cpu", precision=prec)
+        ang = np.degrees(np.arccos(np.clip(np.abs((a * b).sum(1)), 0, 1)))
+        assert np.median(ang) < limit, prec
 
 
 def test_leaves_model_in_eval_mode_and_restores_nothing_else(model):
@@ -91,6 +92,7 @@ def test_device_and_precision_resolution():
     cpu = torch.device("cpu")
     assert resolve_precision("fp32", cpu) == "fp32"
     assert resolve_precision("bf16", cpu) == "bf16"
+    assert resolve_precision("mixed", cpu) == "fp32"   # the plain model has no per-part precision
     assert resolve_precision("auto", cpu) == ("bf16" if cpu_has_bf16() else "fp32")
     with pytest.raises(PcnormalError):
         resolve_precision("fp8", cpu)

@@ -13,10 +13,12 @@ threads = click.option("--threads", type=click.IntRange(1), default=None,
                        help="CPU threads for neighbour search and the network [default: all cores].")
 device = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
                       show_default=True, help="Where the network runs.")
-precision = click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
-                         show_default=True,
-                         help="Network arithmetic; auto = bf16 where the hardware has fast bf16 "
-                              "(AMX/AVX512-BF16 CPUs, recent GPUs), else fp32.")
+precision = click.option(
+    "--precision", type=click.Choice(["auto", "fp32", "mixed", "bf16"]), default="auto",
+    show_default=True,
+    help="Network arithmetic. mixed: bf16 only in the state-space blocks (CPU fast path; within "
+         "0.1 deg of fp32); bf16: bf16 everywhere (fastest; about 0.5 deg from fp32). auto = mixed "
+         "on CPUs with fast bf16 (AMX/AVX512-BF16), bf16 on recent GPUs, else fp32.")
 model = click.option("--model", type=click.Choice(["ours-l", "ours"]), default=None,
                      help="MambaH-Fit variant [default: ours-l, or the variant stored in --weights].")
 weights = click.option("--weights", type=click.Path(dir_okay=False), default=None,
