@@ -28,7 +28,9 @@
 #                                (oversubscribed OpenMP threads spin and slow down 10x)
 #   * PRECISION=auto             bf16 autocast on AMX CPUs, else fp32
 #   * TRAIN_STEP=auto            auto | reference | fast | compiled (auto: compiled on the CPU)
-#   * NICE=10                    scheduling niceness of the trainer
+#   * NICE=0                     scheduling niceness of the trainer. Measured on this 2-core machine:
+#                                at nice 10 the trainer fell from 78 to 4-6 patches/s as soon as two
+#                                other jobs ran, so the default no longer yields.
 #   * CHECKPOINT_MINUTES=10      wall-clock checkpoint interval
 #   * MAX_MINUTES=               stop (with a checkpoint) after this many minutes
 #   * PYTHON=python              interpreter with pcnormal importable
@@ -91,7 +93,7 @@ export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 failures=0
 while :; do
     say "starting trainer ($( [ -f "$RUN_DIR/checkpoint.pt" ] && echo resume || echo new run ))"
-    nice -n "${NICE:-10}" "$PYTHON" - <<'PY' >>"$LOG" 2>&1 &
+    nice -n "${NICE:-0}" "$PYTHON" - <<'PY' >>"$LOG" 2>&1 &
 import json, os, sys, time
 from pcnormal.errors import PcnormalError
 from pcnormal.train import CHECKPOINT, train_from_args
