@@ -34,34 +34,7 @@ import numpy as np
 from pcnormal.classical import DEFAULT_PCA_K, pca_normals
 from pcnormal.neighbours import build_tree
 from pcnormal.orient import DEFAULT_MST_K, orient
-
-
-def torus(n: int, rng: np.random.Generator, R: float = 1.0, r: float = 0.4):
-    us, vs, have = [], [], 0
-    while have < n:
-        u = rng.uniform(0, 2 * np.pi, 2 * n)
-        v = rng.uniform(0, 2 * np.pi, 2 * n)
-        keep = rng.uniform(0, R + r, 2 * n) < R + r * np.cos(v)  # density ~ area element
-        us.append(u[keep])
-        vs.append(v[keep])
-        have += int(keep.sum())
-    u, v = np.concatenate(us)[:n], np.concatenate(vs)[:n]
-    nrm = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], axis=1)
-    centre = np.stack([R * np.cos(u), R * np.sin(u), np.zeros(n)], axis=1)
-    return centre + r * nrm, nrm
-
-
-def box(n: int, rng: np.random.Generator, size=(1.0, 0.8, 0.6)):
-    s = np.asarray(size)
-    area = np.array([s[1] * s[2], s[0] * s[2], s[0] * s[1]])
-    face = rng.choice(6, n, p=np.r_[area, area] / (2 * area.sum()))
-    p = rng.uniform(-0.5, 0.5, (n, 3)) * s
-    axis, side = face % 3, np.where(face < 3, 1.0, -1.0)
-    p[np.arange(n), axis] = side * s[axis] / 2
-    nrm = np.zeros((n, 3))
-    nrm[np.arange(n), axis] = side
-    return p, nrm
-
+from pcnormal.synthetic import box, torus
 
 SHAPES = {"torus": torus, "box": box}
 
@@ -86,7 +59,7 @@ def main() -> None:
         for n in sizes:
             for noise in (0.0, args.noise):
                 rng = np.random.default_rng(2024)
-                p, gt = SHAPES[name](n, rng)
+                p, gt = SHAPES[name](n, seed=rng)
                 if noise:
                     diag = np.linalg.norm(p.max(axis=0) - p.min(axis=0))
                     p = p + rng.normal(scale=noise * diag, size=p.shape)

@@ -12,6 +12,7 @@ from pcnormal.classical import (
     pca_normals,
 )
 from pcnormal.neighbours import build_tree
+from pcnormal.synthetic import sphere
 
 
 def angle_deg(pred, gt):
@@ -19,12 +20,6 @@ def angle_deg(pred, gt):
     gt = gt / np.linalg.norm(gt, axis=1, keepdims=True)
     c = np.abs(np.clip(np.sum(pred * gt, axis=1), -1.0, 1.0))
     return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
-
-
-def sphere(n, seed=0):
-    v = np.random.default_rng(seed).normal(size=(n, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    return v, v.copy()
 
 
 def cylinder(n, seed=0):

@@ -9,6 +9,7 @@ from pcnormal.inference import cpu_has_bf16, mambahfit_normals, resolve_device, 
 from pcnormal.models import build_model, load_weights, save_weights
 from pcnormal.neighbours import build_tree
 from pcnormal.patches import extract_patches, to_world
+from pcnormal.synthetic import sphere
 
 
 @pytest.fixture(scope="module")
@@ -17,13 +18,8 @@ def model():
     return build_model("ours-l", patch_size=64, n_blocks=2).eval()
 
 
-def _sphere(n=600, seed=0):
-    v = np.random.default_rng(seed).normal(size=(n, 3))
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
-
-
 def test_end_to_end_small_cloud(model, tmp_path):
-    pts = _sphere(200)
+    pts = sphere(200)[0]
     calls = []
     normals = mambahfit_normals(pts, model, batch_size=64, device="cpu", precision="fp32",
                                 progress=calls.append)
@@ -48,7 +44,7 @@ def test_end_to_end_small_cloud(model, tmp_path):
 
 
 def test_query_subset_and_patch_size_override(model):
-    pts = _sphere(300, seed=1)
+    pts = sphere(300, seed=1)[0]
     q = np.array([5, 0, 299, 5])
     sub = mambahfit_normals(pts, model, query_idx=q, device="cpu", precision="fp32")
     full = mambahfit_normals(pts, model, device="cpu", precision="fp32")
@@ -59,13 +55,13 @@ def test_query_subset_and_patch_size_override(model):
 
 
 def test_cloud_smaller_than_patch(model):
-    pts = _sphere(20, seed=2)
+    pts = sphere(20, seed=2)[0]
     out = mambahfit_normals(pts, model, device="cpu", precision="fp32")
     assert out.shape == (20, 3) and np.isfinite(out).all()
 
 
 def test_bf16_and_mixed_close_to_fp32(model):
-    pts = _sphere(200, seed=3)
+    pts = sphere(200, seed=3)[0]
     a = mambahfit_normals(pts, model, device="cpu", precision="fp32")
     for prec, limit in (("bf16", 2.0), ("mixed", 0.5)):
         b = mambahfit_normals(pts, model, device="cpu", precision=prec)
@@ -75,7 +71,7 @@ def test_bf16_and_mixed_close_to_fp32(model):
 
 def test_leaves_model_in_eval_mode_and_restores_nothing_else(model):
     model.train()
-    mambahfit_normals(_sphere(50), model, device="cpu", precision="fp32")
+    mambahfit_normals(sphere(50)[0], model, device="cpu", precision="fp32")
     assert not model.training
 
 

@@ -6,35 +6,7 @@ import pytest
 from pcnormal.classical import pca_normals
 from pcnormal.neighbours import build_tree
 from pcnormal.orient import _path_products, _path_products_reference, orient
-
-
-def sphere(n, centre=(0.0, 0.0, 0.0), radius=1.0, seed=0):
-    v = np.random.default_rng(seed).normal(size=(n, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    return radius * v + np.asarray(centre), v.copy()
-
-
-def torus(n, R=1.0, r=0.4, seed=0):
-    rng = np.random.default_rng(seed)
-    u = rng.uniform(0, 2 * np.pi, 3 * n)
-    v = rng.uniform(0, 2 * np.pi, 3 * n)
-    keep = rng.uniform(0, R + r, 3 * n) < R + r * np.cos(v)  # area-uniform
-    u, v = u[keep][:n], v[keep][:n]
-    nrm = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], axis=1)
-    return np.stack([R * np.cos(u), R * np.sin(u), np.zeros(len(u))], axis=1) + r * nrm, nrm
-
-
-def box(n, size=(1.0, 0.8, 0.6), seed=0):
-    rng = np.random.default_rng(seed)
-    s = np.asarray(size)
-    area = np.array([s[1] * s[2], s[0] * s[2], s[0] * s[1]])
-    face = rng.choice(6, n, p=np.r_[area, area] / (2 * area.sum()))
-    p = rng.uniform(-0.5, 0.5, (n, 3)) * s
-    ax, sg = face % 3, np.where(face < 3, 1.0, -1.0)
-    p[np.arange(n), ax] = sg * s[ax] / 2
-    nrm = np.zeros((n, 3))
-    nrm[np.arange(n), ax] = sg
-    return p, nrm
+from pcnormal.synthetic import box, sphere, torus
 
 
 def scramble(n, seed=1):
