@@ -12,15 +12,9 @@ from click.testing import CliRunner
 from pcnormal import io
 from pcnormal.cli.main import cli
 from pcnormal.evaluate import angle_errors
+from pcnormal.synthetic import sphere
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def sphere(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    p = rng.normal(size=(n, 3))
-    p /= np.linalg.norm(p, axis=1, keepdims=True)
-    return p, p.copy()
 
 
 def write_xyz(path: Path, points: np.ndarray) -> Path:

@@ -9,6 +9,7 @@ import pytest
 
 from pcnormal import datasets as ds
 from pcnormal.errors import InputError
+from pcnormal.synthetic import sphere
 
 
 def write_cloud(folder, name, points, normals, pidx=None):
@@ -19,10 +20,7 @@ def write_cloud(folder, name, points, normals, pidx=None):
 
 
 def sphere_cloud(n, seed=0):
-    rng = np.random.default_rng(seed)
-    p = rng.normal(size=(n, 3))
-    p /= np.linalg.norm(p, axis=1, keepdims=True)
-    return p * 0.5, p
+    return sphere(n, radius=0.5, seed=seed)
 
 
 @pytest.fixture()
