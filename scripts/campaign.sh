@@ -13,15 +13,16 @@
 # be laid anew between sessions (e.g. /work/data/runs/ours-l).
 #
 # Settings (environment variables; they only matter when a run STARTS, except those marked *,
-# which also apply on resume):
+# which also apply on resume, and those marked +, which change a resumed run's recipe when set
+# explicitly — the log's "resume" record lists what changed):
 #   MODEL=ours-l                 ours | ours-l
 #   MESHES=<repo>/../shared/data/meshes/train      mesh folder(s), ':'-separated, sampled in memory
 #                                exactly as `pcnormal make-dataset` would ("" for none)
 #   DENSITY=0                    1: also the two varying-density copies of every mesh
 #   DATA=<repo>/../shared/data/pcpnet-train        PCPNet-layout folder(s), ':'-separated ...
 #   LISTS=trainingset_partial.txt                  ... and their list files, ':'-separated
-#   EPOCHS=40 PATCHES_PER_SHAPE=100 BATCH_SIZE=32 LR=5e-4 MILESTONES=24,32,36
-#   PATCH_SCHEDULE=0:128,8:256,16:448,24:700       epoch:N (N = 700 from epoch 24 on)
+#   + EPOCHS=40 PATCHES_PER_SHAPE=100 BATCH_SIZE=32 LR=5e-4 + MILESTONES=24,32,36
+#   + PATCH_SCHEDULE=0:128,8:256,16:448,24:700     epoch:N (N = 700 from epoch 24 on)
 #   SEED=2022
 #   VAL_DIR= VAL_LIST= VAL_QUERIES=200             per-epoch validation RMSE (optional)
 #   * NUM_THREADS=1              torch threads; 1 is the safe choice on a shared 2-core machine
@@ -80,6 +81,7 @@ export PCN_RUN_DIR="$RUN_DIR" \
     PCN_LR="${LR:-5e-4}" \
     PCN_MILESTONES="${MILESTONES:-24,32,36}" \
     PCN_SCHEDULE="${PATCH_SCHEDULE-0:128,8:256,16:448,24:700}" \
+    PCN_RECIPE_SET="${EPOCHS+epochs,}${MILESTONES+milestones,}${PATCH_SCHEDULE+patch_schedule,}" \
     PCN_SEED="${SEED:-2022}" \
     PCN_VAL_DIR="${VAL_DIR:-}" PCN_VAL_LIST="${VAL_LIST:-}" PCN_VAL_Q="${VAL_QUERIES:-200}" \
     PCN_THREADS="${NUM_THREADS:-1}" \
@@ -107,6 +109,9 @@ args = {"num_threads": int(env["PCN_THREADS"]), "precision": env["PCN_PRECISION"
         "max_minutes": float(env["PCN_MAX_MIN"]) if env["PCN_MAX_MIN"] else None}
 if os.path.exists(os.path.join(run, CHECKPOINT)):
     args["resume"] = run
+    given = {"epochs": int(env["PCN_EPOCHS"]), "milestones": env["PCN_MILESTONES"],
+             "patch_schedule": env["PCN_SCHEDULE"] or None}
+    args.update({k: given[k] for k in split(env["PCN_RECIPE_SET"].replace(",", ":"))})
 else:
     args.update(out=run, model=env["PCN_MODEL"], meshes=split(env["PCN_MESHES"]),
                 mesh_density_variants=env["PCN_DENSITY"] == "1", data=split(env["PCN_DATA"]),
