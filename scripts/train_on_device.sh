@@ -5,8 +5,8 @@
 #        scripts/train_on_device.sh prepare RUN_DIR
 #    packs the latest checkpoint, the run's training data (compressed, exactly the files the run
 #    reads) and plyfile.py into runs/device_pack/ (git-ignored) and prints the device call:
-#        run(command="bash scripts/train_on_device.sh run 8", carry=["runs/device_pack"],
-#            timeout_s=720)
+#        run(command="bash scripts/train_on_device.sh run 7", carry=["runs/device_pack"],
+#            timeout_s=590)   # one call may run at most 600 s; 7 min leaves room to unpack and write
 # 2. There (the device tool runs it in the repo root, $OUT set):
 #        scripts/train_on_device.sh run MINUTES
 #    unpacks, resumes on CUDA (bf16 autocast, patch-building worker processes), stops cleanly
@@ -91,7 +91,7 @@ total = tree + sum(p.stat().st_size for p in pack.rglob("*") if p.is_file())
 print(f"prepare: {pack} ready; {total / MIB:.1f} MiB travel with the work tree "
       f"(tree {tree / MIB:.1f} MiB); checkpoint files: {', '.join(written)}", file=sys.stderr)
 rel = os.path.relpath(pack, os.getcwd())
-print(f'run(command="bash scripts/train_on_device.sh run 8", carry=["{rel}"], timeout_s=720)')
+print(f'run(command="bash scripts/train_on_device.sh run 7", carry=["{rel}"], timeout_s=590)')
 PY
     ;;
 run)
