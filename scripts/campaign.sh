@@ -41,7 +41,9 @@
 # the epochs, and a progressive patch size. Every choice lands in RUN_DIR/config.json, the
 # checkpoint and the weights' metadata.
 set -u
-
+# The whole script is one { ... } block, so bash has parsed all of it before running any of it:
+# editing this file while a campaign runs cannot change what the running campaign does.
+{
 usage() { sed -n '2,8p' "$0" >&2; exit 2; }
 [ $# -eq 1 ] || usage
 RUN_DIR=$1
@@ -58,6 +60,7 @@ if ! flock -n 9; then
     exit 1
 fi
 echo $$ >"$RUN_DIR/campaign.pid"
+trap 'rm -f "$RUN_DIR/campaign.pid"' EXIT
 say() { echo "$(date -u +%FT%TZ) $*" >>"$LOG"; }
 
 child=
@@ -171,4 +174,5 @@ PY
     wait $! 2>/dev/null
     [ "$stopping" -eq 1 ] && break
 done
-rm -f "$RUN_DIR/campaign.pid"
+exit 0
+}
