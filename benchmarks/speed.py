@@ -269,7 +269,7 @@ def _angles(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
 def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 700,
                         infer_batches: Sequence[int] = (8, 64),
                         train_batches: Sequence[int] = (16, 32),
-                        precisions: Sequence[str] = ("fp32", "mixed", "bf16"),
+                        precisions: Sequence[str] = ("fp32", "mixed", "fast", "bf16"),
                         threads: int = 2, repeats: int = 3, quick: bool = False,
                         compile: bool = True, cloud: Optional[str] = DEFAULT_CLOUD,
                         weights: Optional[str] = None, ref_batch: int = 8,
@@ -280,7 +280,7 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
     acc_n = 128
     if quick:
         infer_batches, train_batches, repeats = (32,), (16,), 2
-        precisions = tuple(p for p in precisions if p in ("mixed", "bf16")) or ("fp32",)
+        precisions = tuple(p for p in precisions if p in ("mixed", "fast", "bf16")) or ("fp32",)
         ref_batch, acc_n = min(ref_batch, 4), 64
     t_start = time.perf_counter()
     out: Dict[str, Any] = {
@@ -331,8 +331,17 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                                "source": "cloud" if real is not None else "synthetic"}
             res["inference_compile_s"] = round(compile_s, 1) if fn_acc.compiled else None
             res["inference_fallback"] = fn_acc.fallback_reason
+            res["accuracy"]["precision_check"] = fn_acc.precision_check
             say(f"{variant}: accuracy {res['accuracy']['mean_deg']:.4f} deg mean, "
                 f"compile {compile_s:.0f} s")
+            res["accuracy_by_precision"] = {}
+            for prec in precisions:                        # eager: the same maths as compiled
+                fe = fastpath.make_inference_fn(model, precision=prec, compile=False,
+                                                micro_batch=micro_batch)
+                a = _angles(fe(acc_pos), nref)
+                res["accuracy_by_precision"][prec] = {
+                    "mean_deg": float(a.mean()), "p99_deg": float(np.percentile(a, 99)),
+                    "max_deg": float(a.max())}
 
             # -- inference --------------------------------------------------------------------
             def add_inf(impl, prec, b, fn, warmup=1, reps=None):
@@ -375,7 +384,7 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                 res["breakdown_reference_s"] = _breakdown(lambda: _parts_reference(ref, pb), 1)
             fe = fastpath.optimize_for_inference(model)
             fe.fit_chunk = 2
-            bprec = "bf16" if fn_acc.precision in ("mixed", "bf16") else "fp32"
+            bprec = "bf16" if fn_acc.precision in ("mixed", "fast", "bf16") else "fp32"
             with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16,
                                                         enabled=bprec == "bf16"):
                 res["breakdown_fast_s"] = _breakdown(lambda: _parts_fast(fe, pb), repeats)
@@ -409,8 +418,8 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
             tb = min(ref_batch, min(train_batches))
             add_train("reference", "fp32", tb, ref_step, pos_all[:tb], gt_all[:tb],
                       warmup=0 if quick else 1, reps=1 if quick else repeats)
-            train_precs = ("bf16",) if quick else tuple(p for p in precisions if p != "mixed")
-            if fn_acc.precision not in ("mixed", "bf16"):
+            train_precs = ("bf16",) if quick else tuple(p for p in precisions if p in ("fp32", "bf16"))
+            if fn_acc.precision not in ("mixed", "fast", "bf16"):
                 train_precs = ("fp32",)
             for prec in train_precs:
                 for b in train_batches:
@@ -460,6 +469,13 @@ def format_report(r: Dict[str, Any]) -> str:
         lines.append(f"accuracy vs fp32 reference ({a['patches']} {a['source']} patches, "
                      f"{a['precision']}, compiled={a['compiled']}): mean {a['mean_deg']:.4f} deg, "
                      f"p99 {a['p99_deg']:.4f} deg, max {a['max_deg']:.3f} deg")
+        for prec, x in res.get("accuracy_by_precision", {}).items():
+            lines.append(f"  {prec:<6} vs fp32 reference (eager): mean {x['mean_deg']:.4f} deg, "
+                         f"p99 {x['p99_deg']:.4f} deg, max {x['max_deg']:.3f} deg")
+        if a.get("precision_check"):
+            c = a["precision_check"]
+            lines.append(f"  auto's check of fast on {c['patches']} patches: mean "
+                         f"{c['mean_deg']:.4f} deg, max {c['max_deg']:.3f} deg -> {c['chosen']}")
         if res.get("inference_compile_s") is not None:
             lines.append(f"inference compile (first micro-batch): {res['inference_compile_s']} s")
         if res.get("inference_fallback"):

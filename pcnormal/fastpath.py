@@ -11,9 +11,10 @@ weights files are unchanged); this module only computes the same maths faster:
   every max over K written as an elementwise tree of maxima.
 - :func:`optimize_for_inference` returns an eval-mode copy with every BatchNorm that directly
   follows a Linear folded into it (the model on disk keeps the original format).
-- :func:`make_inference_fn` returns ``fn(pos) -> normals`` (bf16 autocast where the CPU has AMX /
-  AVX512-BF16, ``torch.compile`` with weight freezing when it works, micro-batches of a fixed size
-  so that activations stay in cache; graceful fallback to eager).
+- :func:`make_inference_fn` returns ``fn(pos) -> normals`` (where the CPU has AMX / AVX512-BF16:
+  bf16 with fp32 islands if a one-time check on the model passes, else bf16 in the PSSM only;
+  ``torch.compile`` with weight freezing when it works, micro-batches of a fixed size so that
+  activations stay in cache; graceful fallback to eager).
 - :func:`make_train_step` returns ``step(pos, normal_gt) -> (loss, parts)``: forward, loss,
   backward and optimizer step, compiled where it works.
 
@@ -144,6 +145,8 @@ class FastMambaHFit(nn.Module):
         self.part_errors: Dict[str, str] = {}
         # per-part precision ("fp32" | "bf16"), None = inherit the caller's autocast state
         self.part_precision: Optional[Dict[str, str]] = None
+        # per-op precision (op names: see FAST_OPS), None = inherit the caller's autocast state
+        self.op_precision: Optional[Dict[str, str]] = None
         if use_kernels is None:
             use_kernels = kernels.available()
         self.use_kernels = bool(use_kernels) and kernels.available()
@@ -152,6 +155,30 @@ class FastMambaHFit(nn.Module):
     def cfg(self):
         return self.net.cfg
 
+    # -- per-op precision (:attr:`op_precision`) ----------------------------------------------
+    def _op_bf16(self, op: str, device_type: str) -> bool:
+        """Whether op runs in bf16: its entry in op_precision, else the caller's autocast state."""
+        p = self.op_precision.get(op) if self.op_precision else None
+        return torch.is_autocast_enabled(device_type) if p is None else p == "bf16"
+
+    def _dtype(self, op: str, x: torch.Tensor) -> torch.dtype:
+        return torch.bfloat16 if self._op_bf16(op, x.device.type) else torch.float32
+
+    def _lin(self, op: str, x, w, b=None):
+        """F.linear at op's precision (an fp32 island under bf16 autocast takes fp32 inputs)."""
+        if not self.op_precision or op not in self.op_precision:
+            return F.linear(x, w, b)
+        bf16 = self.op_precision[op] == "bf16"
+        with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=bf16):
+            if bf16:
+                return F.linear(x, w, b)
+            return F.linear(x.float(), w.float(), None if b is None else b.float())
+
+    def _lbn(self, op: str, x, layer, relu: Optional[bool] = None):
+        """A :class:`LinearBN` on x at op's precision."""
+        r = layer.relu if relu is None else relu
+        return _bn_apply(self._lin(op, x, layer.linear.weight, layer.linear.bias), layer.bn, r)
+
     # -- pieces ---------------------------------------------------------------------------------
     def _knn(self, pos: torch.Tensor, k: int) -> torch.Tensor:
         if self.use_kernels:
@@ -159,7 +186,7 @@ class FastMambaHFit(nn.Module):
         return knn_indices(pos, k)
 
     def _edgeconv(self, blk, x, pos, nbr, b, n, k):
-        f = _lin_bn(x, blk.trans)                                         # (B, N, 24)
+        f = self._lbn("enc.trans0" if blk.first else "enc.trans", x, blk.trans)  # (B, N, 24)
         w1 = blk.dense_1.linear.weight
         c = f.shape[-1]
         with torch.autocast(device_type=x.device.type, enabled=False):
@@ -174,40 +201,40 @@ class FastMambaHFit(nn.Module):
                 e = _gather(u, nbr, (b, n, k)) + v[:, :, None]
             if blk.first:
                 e = e + blk.dense_1.linear.bias
-        y1 = _bn_apply(e, blk.dense_1.bn, True).to(f.dtype)              # (B, N, K, 12)
+        y1 = _bn_apply(e, blk.dense_1.bn, True).to(self._dtype("enc.edge", e))  # (B, N, K, 12)
         w2 = blk.dense_2.linear.weight                                    # (12, 12 + 24)
         g = y1.shape[-1]
-        p2 = F.linear(f, w2[:, g:], blk.dense_2.linear.bias)             # (B, N, 12) per point
-        y2 = _bn_apply(F.linear(y1, w2[:, :g]) + p2[:, :, None], blk.dense_2.bn, True)
+        p2 = self._lin("enc.edge", f, w2[:, g:], blk.dense_2.linear.bias)  # (B, N, 12) per point
+        y2 = _bn_apply(self._lin("enc.edge", y1, w2[:, :g]) + p2[:, :, None], blk.dense_2.bn, True)
         w3 = blk.dense_3.weight                                           # (12, 12 + 12 + 24)
-        p3 = F.linear(f, w3[:, 2 * g:], blk.dense_3.bias)                # (B, N, 12)
-        y3 = F.linear(torch.cat([y2, y1], -1), w3[:, :2 * g]) + p3[:, :, None]
-        return torch.cat([_max_k(y3), _max_k(y2), _max_k(y1), f.to(y3.dtype)], -1)
+        p3 = self._lin("enc.edge", f, w3[:, 2 * g:], blk.dense_3.bias)   # (B, N, 12)
+        y3 = self._lin("enc.edge", torch.cat([y2, y1], -1), w3[:, :2 * g]) + p3[:, :, None]
+        return torch.cat([_max_k(y3), _max_k(y2), _max_k(y1), f], -1)     # promotes to the widest
 
     def _shift(self, layer, feat, g_prev=None):
         n_next = int(round(feat.shape[1] * layer.keep))
-        f1 = _lin_bn(feat, layer.conv_in)                                 # (B, N_s, E)
+        f1 = self._lbn("fus.conv_in", feat, layer.conv_in)                # (B, N_s, E)
         if layer.attn is None:
             g = f1.amax(1)                                                # (B, E)
         else:
             at = layer.attn
-            q = F.linear(f1, at.q.weight, at.q.bias)
-            v = F.linear(f1, at.v.weight, at.v.bias)
+            q = self._lin("fus.global", f1, at.q.weight, at.q.bias)
+            v = self._lin("fus.global", f1, at.v.weight, at.v.bias)
             a = torch.softmax(q.float(), dim=1).mean(-1)                  # (B, N_s)
             g = torch.bmm(a[:, None, :].to(v.dtype), v)[:, 0]             # (B, E)
-            g = _lin_bn(g, at.psi)
-        g = _lin_bn(g, layer.fc)                                          # (B, C/2)
+            g = self._lbn("fus.global", g, at.psi)
+        g = self._lbn("fus.global", g, layer.fc)                          # (B, C/2)
         if layer.lam is not None:
             g = layer.lam * g
         w = layer.conv_out.linear.weight
         cg = g.shape[-1]
-        per_b = F.linear(g, w[:, :cg], layer.conv_out.linear.bias)        # (B, C_out)
+        per_b = self._lin("fus.global", g, w[:, :cg], layer.conv_out.linear.bias)  # (B, C_out)
         start = cg
         if g_prev is not None:
             cp = g_prev.shape[-1]
-            per_b = per_b + F.linear(g_prev, w[:, start:start + cp])
+            per_b = per_b + self._lin("fus.global", g_prev, w[:, start:start + cp])
             start += cp
-        y = F.linear(feat[:, :n_next], w[:, start:]) + per_b[:, None]     # (B, N_{s+1}, C_out)
+        y = self._lin("fus.conv_out", feat[:, :n_next], w[:, start:]) + per_b[:, None]
         return _bn_apply(y, layer.conv_out.bn, True), g
 
     def _encode_net(self, pos, nbr, b: int, n: int, k: int):
@@ -216,7 +243,7 @@ class FastMambaHFit(nn.Module):
         x = pos
         for blk in enc.encode_net.blocks:
             x = self._edgeconv(blk, x, pos, nbr, b, n, k)                 # (B, N, 60)
-        return _lin_bn(x, enc.conv_1)                                     # (B, N, 128)
+        return self._lbn("enc.conv_1", x, enc.conv_1)                     # (B, N, 128)
 
     def _fusion(self, f):
         """The three global-shift layers + conv_2/conv_3: (B, N, 128) → G (B, M, 128)."""
@@ -224,8 +251,8 @@ class FastMambaHFit(nn.Module):
         f, g1 = self._shift(enc.shift_1, f)
         f, _ = self._shift(enc.shift_2, f, g1)
         f, _ = self._shift(enc.shift_3, f)
-        f = _lin_bn(f, enc.conv_2)
-        return _lin_bn(f, enc.conv_3)                                     # G (B, M, 128)
+        f = self._lbn("fus.conv_23", f, enc.conv_2)
+        return self._lbn("fus.conv_23", f, enc.conv_3)                    # G (B, M, 128)
 
     def _encoder(self, pos, nbr, b, n, k):
         return self._part("fusion", self._part("encode_net", pos, nbr, b, n, k))
@@ -268,7 +295,7 @@ class FastMambaHFit(nn.Module):
         pc = self.net.position_code
         fit = self.net.fitting
         rel = _gather(pos, nbr_tok, (b, m, k)) - pos[:, :m, None]         # (B, M, K, 3) fp32
-        h0 = F.relu(F.linear(rel, pc.fc_0.weight, pc.fc_0.bias))          # (B, M, K, 64)
+        h0 = F.relu(self._lin("fit.pos", rel, pc.fc_0.weight, pc.fc_0.bias))  # (B, M, K, 64)
         hid = pc.fc_1.weight.shape[0]
         c_code = hid + 3
         code = torch.cat([h0, rel.to(h0.dtype)], -1)                     # (B, M, K, 67)
@@ -279,19 +306,22 @@ class FastMambaHFit(nn.Module):
             return torch.cat([wh @ pc.fc_1.weight, cv.weight[:, hid:c_code]], 1), wh @ pc.fc_1.bias
 
         convs = [fit.conv_p] + [blk.shortcut for blk in fit.blocks]
+        with torch.autocast(device_type=pos.device.type, dtype=torch.bfloat16,
+                            enabled=self._op_bf16("fit.fold", pos.device.type)):
+            cws = [code_w(cv) for cv in convs]                            # folded code weights
         w_lat = torch.cat([cv.weight[:, c_code:] for cv in convs], 0)    # (4h, 128)
-        b_lat = torch.cat([cv.bias + code_w(cv)[1] for cv in convs], 0)
-        lat = F.linear(g, w_lat, b_lat)[:, :, None]                       # (B, M, 1, 4h)
+        b_lat = torch.cat([cv.bias + cw[1] for cv, cw in zip(convs, cws)], 0)
+        lat = self._lin("fit.lat", g, w_lat, b_lat)[:, :, None]           # (B, M, 1, 4h)
         h = fit.conv_p.weight.shape[0]
-        x = F.linear(code, code_w(fit.conv_p)[0]) + lat[..., :h]          # (B, M, K, h)
+        x = self._lin("fit.code", code, cws[0][0]) + lat[..., :h]        # (B, M, K, h)
         for i, blk in enumerate(fit.blocks):
             a = _bn_apply(x, blk.bn_0, True)
-            d = _bn_apply(F.linear(a, blk.fc_0.weight, blk.fc_0.bias), blk.bn_1, True)
+            d = _bn_apply(self._lin("fit.mlp", a, blk.fc_0.weight, blk.fc_0.bias), blk.bn_1, True)
             sl = slice((i + 1) * h, (i + 2) * h)
-            x = x + F.linear(d, blk.fc_1.weight, blk.fc_1.bias) + \
-                F.linear(code, code_w(blk.shortcut)[0]) + lat[..., sl]
+            x = x + self._lin("fit.mlp", d, blk.fc_1.weight, blk.fc_1.bias) + \
+                self._lin("fit.code", code, cws[i + 1][0]) + lat[..., sl]
         x = _bn_apply(x, fit.bn_out, True)
-        x = F.linear(x, fit.fc_out.weight, fit.fc_out.bias)
+        x = self._lin("fit.out", x, fit.fc_out.weight, fit.fc_out.bias)
         return _max_k(x)                                                  # T (B, M, h)
 
     def _mixer(self, mx, x):
@@ -320,12 +350,13 @@ class FastMambaHFit(nn.Module):
 
     def _heads(self, t):
         net = self.net
-        f = _lin_bn(t, net.head_feat)                                     # (B, M, 128)
+        f = self._lbn("head.feat", t, net.head_feat)                      # (B, M, 128)
         wh = net.weight_head
-        w = wh.offset + torch.sigmoid(F.linear(f, wh.fc.weight, wh.fc.bias).float())[..., 0]
+        w = self._lin("head.w", f, wh.fc.weight, wh.fc.bias)
+        w = wh.offset + torch.sigmoid(w.float())[..., 0]
         nh = net.normal_head
-        hh = _lin_bn(f * w[..., None].to(f.dtype), nh.conv)
-        nrm = F.linear(hh.amax(1), nh.fc.weight, nh.fc.bias)
+        hh = self._lbn("head.conv", f * w[..., None].to(f.dtype), nh.conv)
+        nrm = self._lin("head.fc", hh.amax(1), nh.fc.weight, nh.fc.bias)
         return F.normalize(nrm.float(), dim=-1), w
 
     # -- forward --------------------------------------------------------------------------------
@@ -416,13 +447,34 @@ def reference_model(model: MambaHFit) -> MambaHFit:
 # 0.44, fitting stack 0.17 / 0.57, PSSM 0.026 / 0.077, heads 0.10 / 0.25; everything 0.47 / 1.80.
 MIXED_PARTS = {"encode_net": "fp32", "fusion": "fp32", "fitting": "fp32", "pssm": "bf16",
                "heads": "fp32"}
-PRECISIONS = ("auto", "fp32", "mixed", "bf16")
+# "fast": bf16 autocast everywhere except these fp32 islands (op names as in FastMambaHFit: the
+# heads; the fitting stack's input/output layers: the position code's first 3→64 layer on the
+# relative offsets, the folded code weights and code projections, the output layer; EncodeNet's
+# per-point and per-edge layers). Measured with the trained weights
+# (weights/mambahfit-ours-l.safetensors), N = 700, 256 patches of the devbench "fertility" cloud,
+# vs the fp32 reference (mean / p99 / max degrees): white noise 5e-2 0.062 / 0.23 / 0.33, clean
+# 0.010 mean; 61 patches/s against 41 for "mixed" (1 thread, compiled, micro-batch 8). But bf16
+# robustness depends on the weights: a random-init model is ~1.0-1.3° mean off under "fast", so
+# "auto" only keeps "fast" after checking it on the model (InferenceFn._check_fast).
+FAST_OPS = {op: "fp32" for op in ("head.feat", "head.w", "head.conv", "head.fc",
+                                  "fit.pos", "fit.fold", "fit.code", "fit.out",
+                                  "enc.trans0", "enc.trans", "enc.edge")}
+PRECISIONS = ("auto", "fp32", "mixed", "fast", "bf16")
+# "auto"'s check of "fast": the first CHECK_PATCHES patches of the first call, against the fp32
+# fast path, must be within CHECK_MEAN_DEG mean and CHECK_MAX_DEG max. Under the guard's mean 0.1°
+# with a margin for the sample size: on noisy dev patches with the trained weights, means of 8
+# patches ranged 0.042–0.109° (overall 0.062°), so 32 patches (std ≈ 0.01°) pass 0.08° nearly
+# always, while a model that is ~1° off under "fast" fails it by a wide margin.
+CHECK_PATCHES = 32
+CHECK_MEAN_DEG = 0.08
+CHECK_MAX_DEG = 1.0
 
 
 def resolve_fast_precision(precision: Optional[str], device: torch.device,
                            purpose: str = "inference") -> str:
-    """"auto" → "mixed" for inference / "bf16" for training where the hardware has fast bf16
-    (AMX / AVX512-BF16 CPU, bf16 GPU), else "fp32"; other values are checked and returned."""
+    """"auto" → where the hardware has fast bf16 (AMX / AVX512-BF16 CPU, bf16 GPU): "fast" for
+    inference (the candidate: :class:`InferenceFn` checks it on the model and falls back to
+    "mixed"), "bf16" for training; else "fp32". Other values are checked and returned."""
     from .errors import PcnormalError
     from .inference import resolve_precision
 
@@ -433,14 +485,21 @@ def resolve_fast_precision(precision: Optional[str], device: torch.device,
         return p
     hw = resolve_precision("auto", device)                            # "bf16" | "fp32"
     if hw == "bf16":
-        return "mixed" if purpose == "inference" else "bf16"
+        return "fast" if purpose == "inference" else "bf16"
     return "fp32"
 
 
 def _apply_precision(fast: "FastMambaHFit", precision: str) -> bool:
-    """Set ``fast``'s per-part precision; returns whether the outer autocast is bf16."""
+    """Set ``fast``'s per-part and per-op precision; returns whether the outer autocast is bf16."""
     fast.part_precision = dict(MIXED_PARTS) if precision == "mixed" else None
-    return precision == "bf16"
+    fast.op_precision = dict(FAST_OPS) if precision == "fast" else None
+    return precision in ("fast", "bf16")
+
+
+def _angles_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Unoriented angles (degrees) between the rows of a and b."""
+    cos = (F.normalize(a.double(), dim=-1) * F.normalize(b.double(), dim=-1)).sum(-1).abs()
+    return torch.rad2deg(torch.acos(cos.clamp(max=1.0)))
 
 
 @contextlib.contextmanager
@@ -476,8 +535,10 @@ class InferenceFn:
 
     ``pos`` (B, N, 3) float32 tensor or array of patches in their PCA frames; returns (B, 3)
     float32 unit normals in the same frames. Runs in micro-batches of ``micro_batch`` patches (the
-    last one zero-padded, so compiled shapes stay static). Attributes: ``precision``,
-    ``compiled`` (True once a compiled graph ran), ``compile_seconds``, ``fallback_reason``.
+    last one padded, so compiled shapes stay static). Attributes: ``precision`` (the one in use),
+    ``precision_check`` ("auto"'s check of "fast", see :func:`make_inference_fn`; None until it
+    ran or when there is none), ``compiled`` (True once a compiled graph ran),
+    ``compile_seconds``, ``fallback_reason``.
     """
 
     def __init__(self, model: MambaHFit, precision: str = "auto", compile: bool = True,
@@ -486,6 +547,9 @@ class InferenceFn:
         dev = next(model.parameters()).device
         self.device = dev
         self.precision = resolve_fast_precision(precision, dev, "inference")
+        auto = precision is None or str(precision).lower() == "auto"
+        self._check_pending = auto and self.precision == "fast"          # see _check_fast
+        self.precision_check: Optional[Dict[str, object]] = None
         self.micro_batch = max(1, int(micro_batch))
         self.net = optimize_for_inference(model, use_kernels=use_kernels)
         self.net.fit_chunk = fit_chunk
@@ -531,24 +595,80 @@ class InferenceFn:
         b = pos.shape[0]
         mb = self.micro_batch
         outs = []
-        with torch.inference_mode(), self._autocast():
-            for s0 in range(0, b, mb):
-                x = pos[s0:s0 + mb]
-                nb = x.shape[0]
-                if nb < mb and self.want_compile:
-                    x = torch.cat([x, x[:1].expand(mb - nb, -1, -1)], 0)   # pad: static shape
-                outs.append(self._run(x.contiguous())[:nb].float())
+        with torch.inference_mode():
+            start = 0
+            if self._check_pending and b:
+                start = min(b, CHECK_PATCHES)
+                outs.append(self._check_fast(pos[:start]))
+            for s0 in range(start, b, mb):
+                outs.append(self._batch(pos[s0:s0 + mb]))
         return torch.cat(outs, 0) if outs else pos.new_zeros(0, 3)
+
+    def _batches(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self._batch(x[s0:s0 + self.micro_batch])
+                          for s0 in range(0, x.shape[0], self.micro_batch)], 0)
+
+    def _batch(self, x: torch.Tensor) -> torch.Tensor:
+        """One micro-batch (≤ micro_batch patches) at the current precision."""
+        nb, mb = x.shape[0], self.micro_batch
+        if nb < mb and self.want_compile:
+            x = torch.cat([x, x[:1].expand(mb - nb, -1, -1)], 0)           # pad: static shape
+        with self._autocast():
+            return self._run(x.contiguous())[:nb].float()
+
+    def _check_fast(self, x: torch.Tensor) -> torch.Tensor:
+        """"auto"'s one-time check: x (the first ≤ CHECK_PATCHES patches) at "fast" against the
+        eager fp32 fast path; "fast" stays if within CHECK_MEAN_DEG / CHECK_MAX_DEG (patches whose
+        fp32 normal is not finite are left out), else this function switches to "mixed" for good.
+        Returns x's normals."""
+        out = self._batches(x)
+        net = self.net
+        saved = net.op_precision, net.part_precision                     # the objects compiled on
+        _apply_precision(net, "fp32")
+        try:
+            ref = net(x.contiguous())[0].float()                          # eager: no 2nd compile
+        finally:
+            net.op_precision, net.part_precision = saved
+        ang = _angles_deg(out, ref)[torch.isfinite(ref).all(-1)]
+        mean, mx = (float(ang.mean()), float(ang.max())) if ang.numel() else (float("nan"),) * 2
+        ok = mean <= CHECK_MEAN_DEG and mx <= CHECK_MAX_DEG                 # NaN: not ok
+        self._check_pending = False
+        self.precision_check = {"mean_deg": mean, "max_deg": mx, "patches": int(ang.numel()),
+                                "chosen": "fast" if ok else "mixed"}
+        if ok:
+            return out
+        log.debug("precision auto: fast is %.3f° mean, %.3f° max off fp32: mixed", mean, mx)
+        self.precision = "mixed"
+        self._bf16 = _apply_precision(self.net, "mixed")
+        self._compiled_fn = None                                          # a fresh graph
+        for key in [k for k in _INFERENCE_COMPILE_OK if k[0] == id(self)]:
+            del _INFERENCE_COMPILE_OK[key]
+        return self._batches(x)
 
 
 def make_inference_fn(model: MambaHFit, precision: str = "auto", compile: bool = True,
                       micro_batch: int = DEFAULT_MICRO_BATCH, **kw) -> InferenceFn:
     """The fast inference function for ``model`` (a copy is prepared; ``model`` is untouched).
 
-    precision: "auto" ("mixed" where the CPU has AMX/AVX512-BF16 or on a bf16 GPU, else "fp32")
-    | "mixed" (bf16 only in the PSSM: within the accuracy guard) | "bf16" (everything under bf16
-    autocast: fastest, ~0.5° from fp32) | "fp32". compile: try ``torch.compile`` (inductor, weight freezing); any failure falls
-    back to the eager fast path silently (``fn.fallback_reason`` says why).
+    precision (figures: trained Ours-L, N = 700, 1 thread, compiled; see FAST_OPS, MIXED_PARTS):
+
+    - "fp32": the reference maths (within 0.01° of ``reference_model``).
+    - "mixed": bf16 only in the PSSM; within the accuracy guard (mean 0.1°, p99 1° from fp32)
+      on every model measured, trained and random-init (~0.03° mean), ~41 patches/s.
+    - "fast": bf16 autocast except fp32 islands (:data:`FAST_OPS`); ~0.06° mean with the trained
+      weights, ~61 patches/s, but ~1° on a random-init model: not checked.
+    - "bf16": everything under bf16 autocast: fastest (~88 patches/s), ~0.2° mean (trained), up
+      to several degrees on other weights.
+    - "auto": on bf16 hardware (AMX / AVX512-BF16 CPU, bf16 GPU) "fast" if it passes a check on
+      this model, else "mixed"; elsewhere "fp32". The check runs once, on the first
+      CHECK_PATCHES (32) patches the function computes: those at "fast" and at fp32 (eager); a
+      mean angle > CHECK_MEAN_DEG (0.08°) or a max > CHECK_MAX_DEG (1°) switches the function to
+      "mixed" for good (those patches recomputed; compiled, a second compile). ``fn.precision``
+      is then the precision in use and ``fn.precision_check`` = {"mean_deg", "max_deg",
+      "patches", "chosen"}.
+
+    compile: try ``torch.compile`` (inductor, weight freezing); any failure falls back to the
+    eager fast path silently (``fn.fallback_reason`` says why).
     """
     return InferenceFn(model, precision=precision, compile=compile, micro_batch=micro_batch, **kw)
 

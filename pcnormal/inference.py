@@ -69,13 +69,15 @@ def resolve_device(device: Union[str, torch.device] = "auto") -> torch.device:
 def resolve_precision(precision: str, device: torch.device) -> str:
     """"auto" (or None) → "bf16" on a bf16-capable CPU (AMX/AVX512-BF16) or CUDA GPU, else "fp32".
 
-    "mixed" (bf16 only in the PSSM) is a fast-path precision; the plain model has no per-part
-    precision, so there it resolves to "fp32", the accurate side.
+    "mixed" (bf16 only in the PSSM) and "fast" (bf16 but for fp32 islands) are fast-path
+    precisions; the plain model has no per-part or per-op precision, so there they resolve to
+    "fp32", the accurate side.
     """
     p = "auto" if precision is None else str(precision).lower()
-    if p not in ("auto", "fp32", "mixed", "bf16"):
-        raise PcnormalError(f"precision must be 'auto', 'fp32', 'mixed' or 'bf16', got {precision!r}")
-    if p == "mixed":
+    if p not in ("auto", "fp32", "mixed", "fast", "bf16"):
+        raise PcnormalError("precision must be 'auto', 'fp32', 'mixed', 'fast' or 'bf16', "
+                            f"got {precision!r}")
+    if p in ("mixed", "fast"):
         return "fp32"
     if p != "auto":
         return p
@@ -103,8 +105,10 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     batch_size : patches built and run per step.
     device : "auto" | "cpu" | "cuda".
     precision : "auto" | "fp32" | "bf16" (autocast; see :func:`resolve_precision`). On the fast
-        path "auto" means :func:`pcnormal.fastpath.resolve_fast_precision` ("mixed" on bf16 CPUs:
-        bf16 in the PSSM only, within 0.1° of fp32).
+        path also "mixed" | "fast", and "auto" means, on bf16 CPUs, "fast" if a one-time check
+        on this model's first 32 patches keeps it well within the accuracy guard, else "mixed"
+        (see :func:`pcnormal.fastpath.make_inference_fn`; the prepared function, with its
+        decision, is cached per model).
     progress : called with the number of queries finished after each batch.
     patch_size : N (default: the model config's ``patch_size``).
     fast : use :mod:`pcnormal.fastpath` (default: on the CPU).
@@ -131,7 +135,7 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     use_fast = (dev.type == "cpu") if fast is None else bool(fast)
     if use_fast:
         do_compile = (q >= COMPILE_MIN_QUERIES) if compile == "auto" else bool(compile)
-        # "auto" lets the fast path pick its accuracy-guarded mixed precision on bf16 CPUs
+        # "auto": the fast path checks "fast" on this model (once per cached function), else "mixed"
         fprec = "auto" if precision is None else str(precision).lower()
         run = _fast_fn(model, fprec, do_compile)
     else:

@@ -4,6 +4,7 @@ import contextlib
 import copy
 import io
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,12 +12,14 @@ import torch
 import torch.nn.functional as F
 
 from pcnormal import fastpath
-from pcnormal.models import build_model, kernels
+from pcnormal.inference import cpu_has_bf16
+from pcnormal.models import build_model, kernels, load_weights
 from pcnormal.models.mamba import selective_scan_cpp, selective_scan_ref
 from pcnormal.models.mambahfit import knn_indices
 from pcnormal.neighbours import build_tree
 from pcnormal.patches import extract_patches
 
+WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "mambahfit-ours-l.safetensors"
 needs_kernels = pytest.mark.skipif(not kernels.available(),
                                    reason=f"C++ kernels unavailable: {kernels.build_error()}")
 
@@ -185,9 +188,14 @@ def test_fast_training_forward_loss_and_gradients_match_the_model(variant):
 # ------------------------------------------------------------------------------------------------
 # accuracy guard
 # ------------------------------------------------------------------------------------------------
+def _within_guard(ang):
+    return ang.mean() <= 0.1 and np.percentile(ang, 99) <= 1.0
+
+
 def test_accuracy_guard_default_fast_path_vs_fp32_reference():
-    """Fast path (precision="auto": mixed on bf16 CPUs) within mean 0.1°, p99 1° of the plain
-    fp32 reference (eager, sequential scan) on patches of an analytic cloud."""
+    """Fast path (precision="auto") within mean 0.1°, p99 1° of the plain fp32 reference (eager,
+    sequential scan) on patches of an analytic cloud. This random-init model fails "auto"'s check
+    of "fast" (bf16 is ~1° off on it): on bf16 CPUs the function falls back to "mixed"."""
     m = _calibrated("ours-l", 700, q=12)
     pos = _patches(700, q=24, seed=2)
     ref = fastpath.reference_model(m)
@@ -195,10 +203,45 @@ def test_accuracy_guard_default_fast_path_vs_fp32_reference():
         nref = ref(pos)[0]
     fn = fastpath.make_inference_fn(m, precision="auto", compile=False)
     ang = _angles(fn(pos), nref)
-    assert ang.mean() <= 0.1 and np.percentile(ang, 99) <= 1.0, (ang.mean(), ang.max())
+    assert _within_guard(ang), (ang.mean(), ang.max())
+    if cpu_has_bf16():
+        chk = fn.precision_check
+        assert fn.precision == "mixed" and chk["chosen"] == "mixed", chk
+        assert chk["mean_deg"] > fastpath.CHECK_MEAN_DEG
+        assert chk["patches"] == min(len(pos), fastpath.CHECK_PATCHES)
+        fn(pos[:3])
+        assert fn.precision_check is chk and fn.precision == "mixed"    # checked once
+    else:
+        assert fn.precision == "fp32" and fn.precision_check is None
     fn32 = fastpath.make_inference_fn(m, precision="fp32", compile=False)
     ang32 = _angles(fn32(pos), nref)
     assert ang32.max() < 0.01
+    fm = fastpath.make_inference_fn(m, precision="mixed", compile=False)
+    fm(pos[:2])
+    assert fm.precision == "mixed" and fm.precision_check is None       # never checked
+
+
+@pytest.mark.skipif(not WEIGHTS.exists(), reason="shipped weights missing")
+def test_fast_precision_with_trained_weights_and_auto_keeps_it():
+    """With the shipped trained weights "fast" is within the guard and "auto" keeps it."""
+    m = load_weights(WEIGHTS)                                           # cfg.patch_size: training N
+    pos = _patches(700, q=16, seed=2)                                   # the paper's N
+    with torch.no_grad():
+        nref = fastpath.reference_model(m)(pos)[0]
+    fast = fastpath.make_inference_fn(m, precision="fast", compile=False)
+    ang = _angles(fast(pos), nref)
+    assert _within_guard(ang), (ang.mean(), ang.max())
+    assert fast.precision == "fast" and fast.precision_check is None    # explicit: unchecked
+    auto = fastpath.make_inference_fn(m, precision="auto", compile=False)
+    ang_auto = _angles(auto(pos), nref)
+    assert _within_guard(ang_auto)
+    if cpu_has_bf16():
+        chk = auto.precision_check
+        assert auto.precision == "fast" and chk["chosen"] == "fast", chk
+        assert chk["mean_deg"] <= fastpath.CHECK_MEAN_DEG and chk["max_deg"] <= 1.0
+        np.testing.assert_allclose(ang_auto, ang, atol=1e-4)            # the same computation
+    fn32 = fastpath.make_inference_fn(m, precision="fp32", compile=False)
+    assert _angles(fn32(pos), nref).max() < 0.01
 
 
 def test_precision_resolution():
@@ -206,9 +249,10 @@ def test_precision_resolution():
     from pcnormal.inference import cpu_has_bf16
 
     hw = cpu_has_bf16()
-    assert fastpath.resolve_fast_precision("auto", cpu) == ("mixed" if hw else "fp32")
+    assert fastpath.resolve_fast_precision("auto", cpu) == ("fast" if hw else "fp32")  # checked
     assert fastpath.resolve_fast_precision("auto", cpu, "training") == ("bf16" if hw else "fp32")
     assert fastpath.resolve_fast_precision("bf16", cpu) == "bf16"
+    assert fastpath.resolve_fast_precision("fast", cpu) == "fast"
     from pcnormal.errors import PcnormalError
 
     with pytest.raises(PcnormalError):

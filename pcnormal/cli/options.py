@@ -14,11 +14,13 @@ threads = click.option("--threads", type=click.IntRange(1), default=None,
 device = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
                       show_default=True, help="Where the network runs.")
 precision = click.option(
-    "--precision", type=click.Choice(["auto", "fp32", "mixed", "bf16"]), default="auto",
+    "--precision", type=click.Choice(["auto", "fp32", "mixed", "fast", "bf16"]), default="auto",
     show_default=True,
-    help="Network arithmetic. mixed: bf16 only in the state-space blocks (CPU fast path; within "
-         "0.1 deg of fp32); bf16: bf16 everywhere (fastest; about 0.5 deg from fp32). auto = mixed "
-         "on CPUs with fast bf16 (AMX/AVX512-BF16), bf16 on recent GPUs, else fp32.")
+    help="Network arithmetic (CPU fast path). mixed: bf16 only in the state-space blocks (within "
+         "0.1 deg of fp32 on every model tried); fast: bf16 but for fp32 islands (about 0.06 deg "
+         "with the shipped weights, 1.5x mixed); bf16: bf16 everywhere (fastest, 0.2 deg or "
+         "more). auto, on CPUs with fast bf16 (AMX/AVX512-BF16): fast if a check on the first 32 "
+         "patches keeps it within 0.08 deg of fp32, else mixed; bf16 on recent GPUs; else fp32.")
 model = click.option("--model", type=click.Choice(["ours-l", "ours"]), default=None,
                      help="MambaH-Fit variant [default: ours-l, or the variant stored in --weights].")
 weights = click.option("--weights", type=click.Path(dir_okay=False), default=None,
