@@ -344,15 +344,19 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                     "max_deg": float(a.max())}
 
             # -- inference --------------------------------------------------------------------
-            def add_inf(impl, prec, b, fn, warmup=1, reps=None):
+            def measure(kind, impl, prec, b, fn, warmup=1, reps=None):
+                """Time fn (b patches per call) and append a row to res[kind]."""
                 with _PeakRSS() as mem:
                     tm = _timeit(fn, repeats if reps is None else reps, warmup)
-                res["inference"].append({"impl": impl, "precision": prec, "batch": b,
-                                         "wall_s": tm["wall"], "cpu_s": tm["cpu"],
-                                         "patches_per_s": b / tm["wall"],
-                                         "patches_per_cpu_s": b / tm["cpu"],
-                                         "peak_extra_mb": round(mem.extra_mb, 1)})
-                say(f"{variant}: inference {impl} {prec} B={b}: {b / tm['wall']:.1f} patches/s")
+                res[kind].append({"impl": impl, "precision": prec, "batch": b,
+                                  "wall_s": tm["wall"], "cpu_s": tm["cpu"],
+                                  "patches_per_s": b / tm["wall"],
+                                  "patches_per_cpu_s": b / tm["cpu"],
+                                  "peak_extra_mb": round(mem.extra_mb, 1)})
+                say(f"{variant}: {kind} {impl} {prec} B={b}: {b / tm['wall']:.1f} patches/s")
+
+            def add_inf(impl, prec, b, fn, warmup=1, reps=None):
+                measure("inference", impl, prec, b, fn, warmup, reps)
 
             pr = pos_all[:ref_batch]
             with torch.no_grad():
@@ -396,14 +400,7 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
 
             # -- training -----------------------------------------------------------------------
             def add_train(impl, prec, b, step, pos, gt, warmup=1, reps=None):
-                with _PeakRSS() as mem:
-                    tm = _timeit(lambda: step(pos, gt), repeats if reps is None else reps, warmup)
-                res["train"].append({"impl": impl, "precision": prec, "batch": b,
-                                     "wall_s": tm["wall"], "cpu_s": tm["cpu"],
-                                     "patches_per_s": b / tm["wall"],
-                                     "patches_per_cpu_s": b / tm["cpu"],
-                                     "peak_extra_mb": round(mem.extra_mb, 1)})
-                say(f"{variant}: train {impl} {prec} B={b}: {b / tm['wall']:.1f} patches/s")
+                measure("train", impl, prec, b, lambda: step(pos, gt), warmup, reps)
 
             gt_all = torch.nn.functional.normalize(torch.randn(bmax, 3), dim=-1)
             ref_train = copy.deepcopy(ref).train()
