@@ -150,6 +150,19 @@ def test_fewer_points_than_k_warns_and_works(tmp_path):
     assert np.isfinite(normals).all() and np.allclose(np.linalg.norm(normals, axis=1), 1)
 
 
+@pytest.mark.skipif(not (REPO / "weights" / "mambahfit-ours-l.safetensors").exists(),
+                    reason="shipped weights missing")
+def test_large_default_job_on_cpu_warns_about_time(tmp_path, monkeypatch):
+    from pcnormal.cli import estimate as est_cli
+
+    monkeypatch.setattr(est_cli, "LARGE_CPU_JOB", 40)
+    path = write_xyz(tmp_path / "small.xyz", sphere(60)[0])
+    res = run("estimate", path, "-o", tmp_path / "a.xyz", "--device", "cpu")
+    assert res.exit_code == 0 and "MambaH-Fit (the default) on 60 points takes about" in res.output
+    res = run("estimate", path, "-o", tmp_path / "b.xyz", "--method", "pca")
+    assert res.exit_code == 0 and "takes about" not in res.output    # asked for: no advice
+
+
 def test_mambahfit_needs_weights_and_runs_with_saved_ones(tmp_path):
     import torch
 

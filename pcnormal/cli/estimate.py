@@ -14,6 +14,10 @@ from ..progress import progress_bar, stderr_console
 from . import options
 
 FORMATS = ["ply", "xyz", "pcd"]
+# A job this large with the default (learned) method gets a warning on the CPU: the fast path runs
+# at roughly 50-140 patches/s on a 2-core AMX machine (README, Speed), i.e. hours per million points.
+LARGE_CPU_JOB = 1_000_000
+CPU_PATCHES_PER_S = 100
 
 
 @click.command("estimate")
@@ -69,6 +73,7 @@ def estimate_cmd(input_path, output, method, k, order, query_indices, orient, vi
 
     cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
     query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
+    defaulted = method is None
     method = method or default_method()
     if method == "mambahfit" and k is not None:
         options.warn("-k applies to pca and jet only; MambaH-Fit uses its own patch size", quiet)
@@ -76,6 +81,15 @@ def estimate_cmd(input_path, output, method, k, order, query_indices, orient, vi
     if k is not None and k > len(cloud):
         options.warn(f"{input_path}: {len(cloud)} points, fewer than k = {k}; using all of them",
                      quiet)
+
+    if defaulted and method == "mambahfit" and n_query >= LARGE_CPU_JOB and device != "cuda":
+        import torch
+
+        if device == "cpu" or not torch.cuda.is_available():
+            hours = n_query / CPU_PATCHES_PER_S / 3600
+            options.warn(f"{input_path}: MambaH-Fit (the default) on {n_query:,} points takes about "
+                         f"{hours:.0f} h on a CPU at ~{CPU_PATCHES_PER_S} patches/s; --method pca "
+                         f"takes minutes, --query-indices estimates a subset", quiet)
 
     t0 = time.perf_counter()
     with progress_bar(f"{method} normals", total=n_query, quiet=quiet) as progress:
