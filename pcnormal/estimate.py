@@ -118,6 +118,25 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
     return normals
 
 
+def network_threads() -> int:
+    """Intra-op threads for the network when none are asked for: the CPUs this process may use,
+    less those the 1-minute load average says other jobs keep busy (at least 1).
+
+    OpenMP teams wait for their slowest thread at every op: with 2 threads on a 2-core machine
+    whose other core runs a training job, ``pcnormal estimate examples/torus.ply`` took 557 s,
+    against 119 s with one thread (measured on the project's machine).
+    """
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    try:
+        busy = int(os.getloadavg()[0] + 0.5)
+    except (AttributeError, OSError):
+        busy = 0
+    return max(1, min(cpus, cpus - busy))
+
+
 def _mambahfit(points, query, index, variant, weights, device, batch_size, precision, threads,
                progress):
     import torch
@@ -127,10 +146,13 @@ def _mambahfit(points, query, index, variant, weights, device, batch_size, preci
 
     if variant is not None and variant not in VARIANTS:
         raise PcnormalError(f"unknown model {variant!r}; choose one of {', '.join(VARIANTS)}")
-    if threads is not None:
-        torch.set_num_threads(int(threads))
     path = resolve_weights(variant or "ours-l", weights)
     net = load_weights(path, variant=variant)
     kw = {} if batch_size is None else {"batch_size": batch_size}
-    return mambahfit_normals(points, net, query_idx=query, index=index, device=device,
-                             precision=precision, progress=progress, **kw)
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(threads) if threads is not None else network_threads())
+    try:
+        return mambahfit_normals(points, net, query_idx=query, index=index, device=device,
+                                 precision=precision, progress=progress, **kw)
+    finally:
+        torch.set_num_threads(before)                     # no lasting side effect on the caller

@@ -92,3 +92,26 @@ def test_device_and_precision_resolution():
     assert resolve_precision("auto", cpu) == ("bf16" if cpu_has_bf16() else "fp32")
     with pytest.raises(PcnormalError):
         resolve_precision("fp8", cpu)
+
+
+def test_network_threads_leave_busy_cores_alone(monkeypatch):
+    import importlib
+    import os
+
+    est = importlib.import_module("pcnormal.estimate")      # the module, not the function
+
+    cpus = len(os.sched_getaffinity(0))
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.1, 0.1))
+    assert est.network_threads() == cpus                     # idle machine: every core
+    monkeypatch.setattr(os, "getloadavg", lambda: (cpus + 3.0, 0.0, 0.0))
+    assert est.network_threads() == 1                        # busy machine: one thread
+
+
+def test_estimate_restores_torch_threads(model, tmp_path):
+    import pcnormal
+
+    path = save_weights(model, tmp_path / "m.safetensors")
+    before = torch.get_num_threads()
+    pcnormal.estimate(sphere(80)[0], method="mambahfit", weights=str(path), threads=1,
+                      precision="fp32")
+    assert torch.get_num_threads() == before
