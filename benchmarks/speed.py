@@ -44,6 +44,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pcnormal import fastpath  # noqa: E402
+from pcnormal.evaluate import angle_errors  # noqa: E402
 from pcnormal.models import build_model, kernels, load_weights  # noqa: E402
 from pcnormal.models.mambahfit import knn_indices  # noqa: E402
 
@@ -261,9 +262,7 @@ def _breakdown(fn, repeats: int) -> Dict[str, float]:
 # The benchmark
 # ------------------------------------------------------------------------------------------------
 def _angles(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
-    a = torch.nn.functional.normalize(a.double(), dim=-1)
-    b = torch.nn.functional.normalize(b.double(), dim=-1)
-    return np.degrees(np.arccos(np.clip((a * b).sum(-1).abs().numpy(), 0.0, 1.0)))
+    return angle_errors(a.detach().cpu().numpy(), b.detach().cpu().numpy())
 
 
 def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 700,

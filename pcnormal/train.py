@@ -785,7 +785,8 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
           shapes, n_centres, steps_per_epoch, mambahfit_loss) -> TrainResult:
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    step_kind, step_fn = make_step(model, opt, config.train_step, device, precision)
+    step_kind, step_fn = make_step(model, opt, config.train_step, device, precision,
+                                   mambahfit_loss)
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
         _set_rng_state(ckpt["rng"])
@@ -949,14 +950,13 @@ def _set_lr(opt, lr: float) -> None:
         group["lr"] = lr
 
 
-def make_step(model, opt, kind: str, device: torch.device, precision: str):
-    """``(resolved kind, step(pos_np, nrm_np) -> (loss, parts))`` for a TrainConfig.train_step."""
+def make_step(model, opt, kind: str, device: torch.device, precision: str, loss_fn):
+    """``(resolved kind, step(pos_np, nrm_np) -> (loss, parts))`` for a TrainConfig.train_step
+    (``loss_fn`` serves the reference step; the fast step has the same loss built in)."""
     if kind == "auto":
         kind = "compiled" if device.type == "cpu" else "reference"
     if kind == "reference":
-        from .models import mambahfit_loss
-
-        return kind, lambda pos_np, nrm_np: _train_step(model, opt, mambahfit_loss, pos_np, nrm_np,
+        return kind, lambda pos_np, nrm_np: _train_step(model, opt, loss_fn, pos_np, nrm_np,
                                                         device, precision)
     from .fastpath import make_train_step
 

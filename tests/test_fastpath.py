@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from pcnormal import fastpath
+from pcnormal.evaluate import angle_errors
 from pcnormal.inference import cpu_has_bf16
 from pcnormal.models import build_model, kernels, load_weights
 from pcnormal.models.mamba import selective_scan_cpp, selective_scan_ref
@@ -55,9 +56,7 @@ def _calibrated(variant, n_patch, seed=0, q=16, **kw):
 
 
 def _angles(a, b):
-    a = F.normalize(a.double(), dim=-1)
-    b = F.normalize(b.double(), dim=-1)
-    return np.degrees(np.arccos(np.clip((a * b).sum(-1).abs().numpy(), 0.0, 1.0)))
+    return angle_errors(a.detach().numpy(), b.detach().numpy())
 
 
 # ------------------------------------------------------------------------------------------------

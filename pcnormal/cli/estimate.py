@@ -82,10 +82,10 @@ def estimate_cmd(input_path, output, method, k, order, query_indices, orient, vi
         options.warn(f"{input_path}: {len(cloud)} points, fewer than k = {k}; using all of them",
                      quiet)
 
-    if defaulted and method == "mambahfit" and n_query >= LARGE_CPU_JOB and device != "cuda":
-        import torch
+    if defaulted and method == "mambahfit" and n_query >= LARGE_CPU_JOB:
+        from ..inference import resolve_device
 
-        if device == "cpu" or not torch.cuda.is_available():
+        if resolve_device(device).type == "cpu":
             hours = n_query / CPU_PATCHES_PER_S / 3600
             options.warn(f"{input_path}: MambaH-Fit (the default) on {n_query:,} points takes about "
                          f"{hours:.0f} h on a CPU at ~{CPU_PATCHES_PER_S} patches/s; --method pca "

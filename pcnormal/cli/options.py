@@ -31,7 +31,6 @@ batch_size = click.option("--batch-size", type=click.IntRange(1), default=None,
                           help="Patches per network batch [default: chosen for the device].")
 
 
-
 def network(fn):
     """All MambaH-Fit options at once: --model, --weights, --device, --batch-size, --precision."""
     for opt in (precision, batch_size, device, weights, model):

@@ -22,6 +22,7 @@ from typing import Any, Dict, Optional, Union
 import torch
 
 from ..errors import WeightsError
+from ..io import _umask
 from .config import VARIANTS, MambaHFitConfig, preset
 from .mambahfit import MambaHFit
 
@@ -74,10 +75,7 @@ def save_weights(model: MambaHFit, path: PathLike, metadata: Optional[Dict[str, 
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         save_file(tensors, str(tmp), metadata=meta)
-        # safetensors creates the file owner-only (0600); give it a normal file's mode.
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
+        os.chmod(tmp, 0o666 & ~_umask())     # safetensors creates it owner-only (0600)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
