@@ -28,8 +28,11 @@ __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_
            "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES"]
 
 DEFAULT_BATCH_SIZE = 64
-# compile="auto" compiles (≈1 min, cached on disk by torch) only for jobs at least this large.
-COMPILE_MIN_QUERIES = 20_000
+# compile="auto" compiles only for jobs at least this large. Compiling costs 25-35 s (1 thread;
+# torch caches it on disk) and then saves ~9 ms per query: examples/torus.ply (6,000 queries,
+# Ours-L at N = 448, 1 thread beside a training job) took 131 s compiled, compile included, against
+# 154 s eager, so compiling pays from about 3,500 queries.
+COMPILE_MIN_QUERIES = 4_000
 
 
 @functools.lru_cache(maxsize=1)
