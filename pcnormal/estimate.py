@@ -5,6 +5,7 @@ else: file handling lives in :mod:`pcnormal.io`, the CLI in :mod:`pcnormal.cli`.
 """
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 from typing import Optional, Sequence
@@ -137,17 +138,35 @@ def network_threads() -> int:
     return max(1, min(cpus, cpus - busy))
 
 
+def _load_cached(path: Path, variant: Optional[str]):
+    """The model in ``path``, loaded once per (file, version, variant) and then reused.
+
+    Reuse matters beyond the load itself: the fast path prepares (and for large jobs compiles) one
+    function per model object and checks ``fast`` against fp32 on it once, so repeated calls, as
+    in ``pcnormal benchmark`` (one call per shape), pay that only once. A file that changes on
+    disk (size or modification time) is loaded anew. The last two models are kept.
+    """
+    st = Path(path).stat()
+    return _load_model(str(Path(path).resolve()), st.st_mtime_ns, st.st_size, variant)
+
+
+@functools.lru_cache(maxsize=2)
+def _load_model(path: str, mtime_ns: int, size: int, variant: Optional[str]):
+    from .models import load_weights
+
+    return load_weights(path, variant=variant)
+
+
 def _mambahfit(points, query, index, variant, weights, device, batch_size, precision, threads,
                progress):
     import torch
 
     from .inference import mambahfit_normals
-    from .models import load_weights
 
     if variant is not None and variant not in VARIANTS:
         raise PcnormalError(f"unknown model {variant!r}; choose one of {', '.join(VARIANTS)}")
     path = resolve_weights(variant or "ours-l", weights)
-    net = load_weights(path, variant=variant)
+    net = _load_cached(path, variant)
     kw = {} if batch_size is None else {"batch_size": batch_size}
     before = torch.get_num_threads()
     torch.set_num_threads(int(threads) if threads is not None else network_threads())

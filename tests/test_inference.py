@@ -115,3 +115,33 @@ def test_estimate_restores_torch_threads(model, tmp_path):
     pcnormal.estimate(sphere(80)[0], method="mambahfit", weights=str(path), threads=1,
                       precision="fp32")
     assert torch.get_num_threads() == before
+
+
+def test_estimate_loads_a_weights_file_once_and_again_when_it_changes(model, tmp_path, monkeypatch):
+    import importlib
+    import os
+
+    import pcnormal.models
+
+    est = importlib.import_module("pcnormal.estimate")   # the module (the package exports the function)
+
+    est._load_model.cache_clear()
+    loads = []
+    real = pcnormal.models.load_weights
+    monkeypatch.setattr(pcnormal.models, "load_weights",
+                        lambda *a, **kw: loads.append(a[0]) or real(*a, **kw))
+    path = save_weights(model, tmp_path / "m.safetensors")
+    pts = sphere(120, seed=4)[0]
+    kw = dict(method="mambahfit", weights=path, device="cpu", precision="fp32")
+    first = est.estimate(pts, **kw)
+    second = est.estimate(pts, **kw)
+    assert len(loads) == 1                              # the second call reused the model
+    np.testing.assert_array_equal(first, second)
+    # a file replaced on disk (new contents, new mtime) is loaded anew
+    other = build_model("ours-l", patch_size=64, n_blocks=2).eval()
+    save_weights(other, path)
+    st = os.stat(path)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    third = est.estimate(pts, **kw)
+    assert len(loads) == 2 and not np.allclose(third, first)
+    est._load_model.cache_clear()
