@@ -692,10 +692,13 @@ class _LossModule(nn.Module):
         return loss, parts["sin"], parts["weight"]
 
 
-# Parts compiled in training: measured on this CPU (N = 700, bf16, forward+backward, 1 thread),
-# inductor makes EncodeNet 2.4x and the PSSM 1.5x faster, but the BN-heavy fusion layers and the
-# fitting stack slower than eager (its training-mode BatchNorm reductions), so those stay eager.
-TRAIN_COMPILED_PARTS = ("encode_net", "pssm", "heads")
+# Parts compiled in training. Inductor made EncodeNet 2.4x and the PSSM 1.5x faster from the
+# start; the BN-heavy fusion layers and fitting stack were slower compiled until training-mode
+# BatchNorm became the C++ op pcnormal::bn_train (opaque to inductor, which now only fuses the
+# elementwise work around it). Measured since (Ours-L, bf16, 1 thread, beside a training job):
+# compiling all five parts took a step from 5.40 to 4.83 s at N = 700, batch 64 (1.12x) and from
+# 1.72 to 1.37 s at N = 448, batch 32 (1.26x).
+TRAIN_COMPILED_PARTS = ("encode_net", "fusion", "fitting", "pssm", "heads")
 
 
 class TrainStep:
