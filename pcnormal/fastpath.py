@@ -696,8 +696,9 @@ class _LossModule(nn.Module):
 # start; the BN-heavy fusion layers and fitting stack were slower compiled until training-mode
 # BatchNorm became the C++ op pcnormal::bn_train (opaque to inductor, which now only fuses the
 # elementwise work around it). Measured since (Ours-L, bf16, 1 thread, beside a training job):
-# compiling all five parts took a step from 5.40 to 4.83 s at N = 700, batch 64 (1.12x) and from
-# 1.72 to 1.37 s at N = 448, batch 32 (1.26x).
+# compiling all five parts took the median step from 5.84 to 4.71 s and from 6.50 to 5.79 s in two
+# interleaved A/B runs at N = 700, batch 64 (1.24x, 1.12x; benchmarks/train_parts_ab.py) and from
+# 1.72 to 1.37 s at N = 448, batch 32.
 TRAIN_COMPILED_PARTS = ("encode_net", "fusion", "fitting", "pssm", "heads")
 
 
