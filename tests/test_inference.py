@@ -4,12 +4,16 @@ import numpy as np
 import pytest
 import torch
 
+import importlib
+
 from pcnormal.errors import PcnormalError
 from pcnormal.inference import cpu_has_bf16, mambahfit_normals, resolve_device, resolve_precision
 from pcnormal.models import build_model, load_weights, save_weights
 from pcnormal.neighbours import build_tree
 from pcnormal.patches import extract_patches, to_world
 from pcnormal.synthetic import sphere
+
+est = importlib.import_module("pcnormal.estimate")   # the module (the package exports the function)
 
 
 @pytest.fixture(scope="module")
@@ -95,10 +99,7 @@ def test_device_and_precision_resolution():
 
 
 def test_network_threads_leave_busy_cores_alone(monkeypatch):
-    import importlib
     import os
-
-    est = importlib.import_module("pcnormal.estimate")      # the module, not the function
 
     cpus = len(os.sched_getaffinity(0))
     monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.1, 0.1))
@@ -118,12 +119,9 @@ def test_estimate_restores_torch_threads(model, tmp_path):
 
 
 def test_estimate_loads_a_weights_file_once_and_again_when_it_changes(model, tmp_path, monkeypatch):
-    import importlib
     import os
 
     import pcnormal.models
-
-    est = importlib.import_module("pcnormal.estimate")   # the module (the package exports the function)
 
     est._load_model.cache_clear()
     loads = []
