@@ -42,11 +42,14 @@ import torch
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))          # benchmarks/_patches.py
 
 from pcnormal import fastpath  # noqa: E402
 from pcnormal.evaluate import angle_errors  # noqa: E402
 from pcnormal.models import build_model, kernels, load_weights  # noqa: E402
 from pcnormal.models.mambahfit import knn_indices  # noqa: E402
+
+from _patches import synthetic_patches  # noqa: E402
 
 __all__ = ["run_speed_benchmark", "format_report", "main"]
 
@@ -104,20 +107,6 @@ def _timeit(fn, repeats: int, warmup: int = 1) -> Dict[str, float]:
         walls.append(time.perf_counter() - w0)
         cpus.append(time.process_time() - c0)
     return {"wall": min(walls), "cpu": min(cpus)}
-
-
-def _synthetic_patches(b: int, n: int, seed: int = 0) -> torch.Tensor:
-    """Curved, noisy surface patches in a PCA-like frame, nearest-first, query at the origin."""
-    g = torch.Generator().manual_seed(seed)
-    uv = torch.rand(b, 4 * n, 2, generator=g) * 2 - 1
-    k = (torch.rand(b, 1, 2, generator=g) - 0.5) * 2
-    z = 0.5 * (k[..., :1] * uv[..., :1] ** 2 + k[..., 1:] * uv[..., 1:] ** 2)
-    p = torch.cat([uv, z], -1) + 0.01 * torch.randn(b, 4 * n, 3, generator=g)
-    p = p - p[:, :1]
-    d = p.norm(dim=-1)
-    idx = d.argsort(1)[:, :n]
-    p = torch.gather(p, 1, idx[..., None].expand(-1, -1, 3))
-    return (p / p.norm(dim=-1).amax(1)[:, None, None]).contiguous()
 
 
 def _cloud_patches(cloud: Optional[str], q: int, n: int, seed: int = 0):
@@ -302,7 +291,7 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                 model_src = str(weights)
             else:
                 model = build_model(variant, patch_size=n)
-                calib = real if real is not None else _synthetic_patches(48, n, seed=1)
+                calib = real if real is not None else synthetic_patches(48, n, seed=1)
                 _calibrate(model, calib)
                 model_src = "random init, BN statistics calibrated on real patches"
             model.eval()
@@ -311,10 +300,10 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
             out["variants"][variant] = res
             bmax = max(list(infer_batches) + [ref_batch])
             pos_all = (real if real is not None and len(real) >= bmax
-                       else _synthetic_patches(bmax, n))
+                       else synthetic_patches(bmax, n))
 
             # -- accuracy ---------------------------------------------------------------------
-            acc_pos = (real if real is not None else _synthetic_patches(acc_n, n, seed=7))[:acc_n]
+            acc_pos = (real if real is not None else synthetic_patches(acc_n, n, seed=7))[:acc_n]
             with torch.no_grad():
                 nref = torch.cat([ref(acc_pos[i:i + 16])[0] for i in range(0, len(acc_pos), 16)])
             fn_acc = fastpath.make_inference_fn(model, precision="auto", compile=compile,
@@ -422,7 +411,7 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                     mt = copy.deepcopy(model).train()
                     opt = torch.optim.Adam(mt.parameters(), lr=1e-6)
                     step = fastpath.make_train_step(mt, opt, precision=prec, compile=compile)
-                    pos_b = _synthetic_patches(b, n, seed=3) if len(pos_all) < b else pos_all[:b]
+                    pos_b = synthetic_patches(b, n, seed=3) if len(pos_all) < b else pos_all[:b]
                     gt_b = torch.nn.functional.normalize(torch.randn(b, 3), dim=-1)
                     t0 = time.perf_counter()
                     step(pos_b, gt_b)

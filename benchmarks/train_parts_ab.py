@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from speed import _synthetic_patches  # noqa: E402
+from _patches import synthetic_patches  # noqa: E402
 
 from pcnormal.fastpath import TrainStep  # noqa: E402
 from pcnormal.models import build_model, load_weights  # noqa: E402
@@ -35,7 +35,7 @@ def main() -> None:
     ap.add_argument("--b", default="encode_net,fusion,fitting,pssm,heads")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    pos = _synthetic_patches(args.batch, args.n).numpy().astype(np.float32)
+    pos = synthetic_patches(args.batch, args.n).numpy().astype(np.float32)
     gt = np.tile(np.array([[0, 0, 1]], np.float32), (args.batch, 1))
     steps = {}
     for name, parts in (("A", args.a), ("B", args.b)):

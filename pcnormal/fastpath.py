@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import logging
+import threading
 import time
 from typing import Callable, Dict, Optional, Tuple
 
@@ -34,6 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .evaluate import angle_errors
 from .models import kernels
 from .models.mamba import selective_scan
 from .models.mambahfit import MambaHFit, knn_indices, mambahfit_loss
@@ -496,12 +498,6 @@ def _apply_precision(fast: "FastMambaHFit", precision: str) -> bool:
     return precision in ("fast", "bf16")
 
 
-def _angles_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Unoriented angles (degrees) between the rows of a and b."""
-    cos = (F.normalize(a.double(), dim=-1) * F.normalize(b.double(), dim=-1)).sum(-1).abs()
-    return torch.rad2deg(torch.acos(cos.clamp(max=1.0)))
-
-
 @contextlib.contextmanager
 def _quiet():
     """Silence torch.compile's warnings/log lines (stdout stays clean)."""
@@ -560,6 +556,9 @@ class InferenceFn:
         self.fallback_reason: Optional[str] = None
         self._compiled_fn = None
         self._shape_failed: set = set()
+        # One call at a time: the function is shared (pcnormal.estimate caches models, and
+        # pcnormal.inference one function per model), and auto's check may switch its precision.
+        self._lock = threading.Lock()
 
     def _autocast(self):
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
@@ -595,7 +594,7 @@ class InferenceFn:
         b = pos.shape[0]
         mb = self.micro_batch
         outs = []
-        with torch.inference_mode():
+        with self._lock, torch.inference_mode():
             start = 0
             if self._check_pending and b:
                 start = min(b, CHECK_PATCHES)
@@ -629,11 +628,12 @@ class InferenceFn:
             ref = net(x.contiguous())[0].float()                          # eager: no 2nd compile
         finally:
             net.op_precision, net.part_precision = saved
-        ang = _angles_deg(out, ref)[torch.isfinite(ref).all(-1)]
-        mean, mx = (float(ang.mean()), float(ang.max())) if ang.numel() else (float("nan"),) * 2
+        finite = torch.isfinite(ref).all(-1).cpu().numpy()
+        ang = angle_errors(out.cpu().numpy()[finite], ref.cpu().numpy()[finite])
+        mean, mx = (float(ang.mean()), float(ang.max())) if ang.size else (float("nan"),) * 2
         ok = mean <= CHECK_MEAN_DEG and mx <= CHECK_MAX_DEG                 # NaN: not ok
         self._check_pending = False
-        self.precision_check = {"mean_deg": mean, "max_deg": mx, "patches": int(ang.numel()),
+        self.precision_check = {"mean_deg": mean, "max_deg": mx, "patches": int(ang.size),
                                 "chosen": "fast" if ok else "mixed"}
         if ok:
             return out
