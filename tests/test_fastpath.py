@@ -243,6 +243,40 @@ def test_fast_precision_with_trained_weights_and_auto_keeps_it():
     assert _angles(fn32(pos), nref).max() < 0.01
 
 
+def test_inference_fn_shared_across_threads_gives_the_serial_results():
+    """Two threads calling one function at once (pcnormal.estimate shares its cached model's
+    function) get what serial calls get, though the first call runs "auto"'s check and may switch
+    the shared function's precision while the other waits."""
+    import threading
+
+    m = _calibrated("ours-l", 128, q=12)
+    pos = _patches(128, q=fastpath.CHECK_PATCHES + 8, seed=4)
+    serial = fastpath.make_inference_fn(m, precision="auto", compile=False)
+    want = [serial(pos), serial(pos)]
+    torch.testing.assert_close(want[0], want[1], rtol=0, atol=0)
+    shared = fastpath.make_inference_fn(m, precision="auto", compile=False)
+    checks = []
+    check = shared._check_fast
+    shared._check_fast = lambda x: checks.append(1) or check(x)
+    got = [None, None]
+    start = threading.Barrier(2)
+
+    def call(i):
+        start.wait()
+        got[i] = shared(pos)
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert shared.precision == serial.precision
+    if cpu_has_bf16():                                   # the check runs once, undisturbed
+        assert len(checks) == 1 and shared.precision_check == serial.precision_check
+    for out in got:
+        torch.testing.assert_close(out, want[0], rtol=0, atol=0)
+
+
 def test_precision_resolution():
     cpu = torch.device("cpu")
     from pcnormal.inference import cpu_has_bf16
