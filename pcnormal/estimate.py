@@ -14,6 +14,7 @@ import numpy as np
 
 from .errors import PcnormalError, WeightsError
 from .progress import ProgressFn
+from .threads import network_threads
 
 METHODS = ("pca", "jet", "mambahfit")
 ORIENTATIONS = ("none", "viewpoint", "up", "mst")
@@ -117,25 +118,6 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         normals = orient_normals(qpoints, normals, mode=orient, viewpoint=vp,
                                  index=index if query is None else None)
     return normals
-
-
-def network_threads() -> int:
-    """Intra-op threads for the network when none are asked for: the CPUs this process may use,
-    less those the 1-minute load average says other jobs keep busy (at least 1).
-
-    OpenMP teams wait for their slowest thread at every op: with 2 threads on a 2-core machine
-    whose other core runs a training job, ``pcnormal estimate examples/torus.ply`` took 557 s,
-    against 119 s with one thread (measured on the project's machine).
-    """
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    try:
-        busy = int(os.getloadavg()[0] + 0.5)
-    except (AttributeError, OSError):
-        busy = 0
-    return max(1, min(cpus, cpus - busy))
 
 
 def _load_cached(path: Path, variant: Optional[str]):

@@ -45,6 +45,7 @@ import torch
 
 from .datasets import Shape, load_dataset, sample_mesh_shapes
 from .errors import InputError, PcnormalError
+from .threads import network_threads
 
 __all__ = ["TrainConfig", "TrainResult", "train", "train_from_args", "resume_config",
            "parse_patch_schedule", "lr_at", "patch_size_at", "TrainingSet", "load_checkpoint",
@@ -108,7 +109,7 @@ class TrainConfig:
     device: str = "auto"                               # "auto" | "cpu" | "cuda" | "cuda:1" ...
     precision: str = "auto"                            # "auto" | "fp32" | "bf16"
     train_step: str = "auto"                           # "auto" | "reference" | "fast" | "compiled"
-    num_threads: Optional[int] = None                  # torch intra-op threads (None: torch's default)
+    num_threads: Optional[int] = None                  # torch intra-op threads (None: the free cores)
     loader_workers: int = 0                            # 0: one background thread; n: n processes
     prefetch: int = 4                                  # batches built ahead of the step
     checkpoint_minutes: float = 10.0                   # wall-clock checkpoint interval
@@ -732,8 +733,7 @@ def train(config: TrainConfig, progress: Optional[ProgressFn] = None) -> TrainRe
 
     ckpt = load_checkpoint(run_dir) if config.resume else None
     threads_before = torch.get_num_threads()
-    if config.num_threads:
-        torch.set_num_threads(int(config.num_threads))
+    torch.set_num_threads(int(config.num_threads) if config.num_threads else network_threads())
     try:
         return _run(config, run_dir, log, ckpt, t_start, progress)
     finally:

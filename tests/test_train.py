@@ -311,3 +311,16 @@ def test_invocation_limits_are_not_inherited_on_resume(data_dir, tmp_path):
     assert cfg.max_steps is None and cfg.max_minutes is None and cfg.epochs == 1
     res = tr.train(cfg)   # runs to the end of the (single) epoch
     assert res.stop_reason == "done" and res.global_step == 4
+
+
+def test_default_threads_leave_busy_cores_alone(data_dir, tmp_path, monkeypatch):
+    """Without num_threads, training takes the cores the load average shows free (as the
+    --threads help says), and gives torch its thread count back afterwards."""
+    before = torch.get_num_threads()
+    monkeypatch.setattr(os, "getloadavg", lambda: (os.cpu_count() + 3.0, 0.0, 0.0))
+    seen = []
+    tr.train(config(data_dir, tmp_path / "run", num_threads=None, max_steps=1),
+             progress=lambda rec: seen.append(rec))
+    start = [r for r in seen if r["kind"] == "start"]
+    assert start and start[0]["threads"] == 1
+    assert torch.get_num_threads() == before
