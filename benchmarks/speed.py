@@ -35,7 +35,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -260,11 +260,17 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
                         precisions: Sequence[str] = ("fp32", "mixed", "fast", "bf16"),
                         threads: int = 2, repeats: int = 3, quick: bool = False,
                         compile: bool = True, cloud: Optional[str] = DEFAULT_CLOUD,
-                        weights: Optional[str] = None, ref_batch: int = 8,
+                        weights: Union[None, str, Sequence[str]] = None, ref_batch: int = 8,
                         micro_batch: int = fastpath.DEFAULT_MICRO_BATCH,
                         progress=None) -> Dict[str, Any]:
-    """Measure; returns a JSON-serialisable dict (see the module docstring)."""
+    """Measure; returns a JSON-serialisable dict (see the module docstring). ``weights``: a
+    trained weights file, or several; each variant uses the one of its own kind, if any."""
     say = progress or (lambda msg: None)
+    files = [weights] if isinstance(weights, (str, Path)) else list(weights or [])
+    trained = {}
+    for f in files:
+        if Path(f).exists():
+            trained.setdefault(_weights_variant(f), str(f))
     acc_n = 128
     if quick:
         infer_batches, train_batches, repeats = (32,), (16,), 2
@@ -286,9 +292,9 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
         for variant in variants:
             say(f"{variant}: preparing")
             torch.manual_seed(0)
-            if weights and Path(weights).exists() and _weights_variant(weights) == variant:
-                model = load_weights(weights, variant=variant)
-                model_src = str(weights)
+            if variant in trained:
+                model = load_weights(trained[variant], variant=variant)
+                model_src = trained[variant]
             else:
                 model = build_model(variant, patch_size=n)
                 calib = real if real is not None else synthetic_patches(48, n, seed=1)
@@ -504,7 +510,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--cloud", default=DEFAULT_CLOUD, help="real cloud for patches and accuracy")
-    ap.add_argument("--weights", default=None, help="trained weights (else calibrated random init)")
+    ap.add_argument("--weights", action="append", default=[],
+                    help="trained weights, repeatable, one per variant (else calibrated random init)")
     ap.add_argument("--json", default=None, help="also write the result dict here")
     args = ap.parse_args(argv)
     r = run_speed_benchmark(variants=[v for v in args.variants.split(",") if v], n=args.n,
