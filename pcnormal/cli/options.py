@@ -19,7 +19,7 @@ precision = click.option(
     "--precision", type=click.Choice(["auto", "fp32", "mixed", "fast", "bf16"]), default="auto",
     show_default=True,
     help="Network arithmetic (CPU fast path). mixed: bf16 only in the state-space blocks (within "
-         "0.1 deg of fp32 on every model tried); fast: bf16 but for fp32 islands (about 0.06 deg "
+         "0.1 deg of fp32 on every model tried); fast: bf16 but for fp32 islands (about 0.05 deg "
          "with the shipped weights, 1.5x mixed); bf16: bf16 everywhere (fastest, 0.2 deg or "
          "more). auto, on CPUs with fast bf16 (AMX/AVX512-BF16): fast if a check on the first 32 "
          "patches keeps it within 0.08 deg of fp32, else mixed; bf16 on recent GPUs; else fp32.")
