@@ -163,6 +163,20 @@ def test_large_default_job_on_cpu_warns_about_time(tmp_path, monkeypatch):
     assert res.exit_code == 0 and "takes about" not in res.output    # asked for: no advice
 
 
+@pytest.mark.skipif(not (REPO / "weights" / "mambahfit-ours.safetensors").exists(),
+                    reason="Ours weights not shipped")
+def test_model_ours_runs_the_shipped_ours_weights(tmp_path):
+    pts, nrm = sphere(1500, seed=3)
+    path = write_xyz(tmp_path / "ball.xyz", pts)
+    q = np.arange(0, 1500, 60)
+    (tmp_path / "q.pidx").write_text("".join(f"{i}\n" for i in q))
+    res = run("estimate", path, "-o", tmp_path / "out.xyz", "--model", "ours", "--query-indices",
+              tmp_path / "q.pidx", "--quiet")
+    assert res.exit_code == 0, res.output
+    err = angle_errors(io.read(tmp_path / "out.xyz").normals, nrm[q])
+    assert err.mean() < 3.0, err
+
+
 def test_mambahfit_needs_weights_and_runs_with_saved_ones(tmp_path):
     import torch
 

@@ -220,11 +220,14 @@ def test_accuracy_guard_default_fast_path_vs_fp32_reference():
     assert fm.precision == "mixed" and fm.precision_check is None       # never checked
 
 
-@pytest.mark.skipif(not WEIGHTS.exists(), reason="shipped weights missing")
-def test_fast_precision_with_trained_weights_and_auto_keeps_it():
+@pytest.mark.parametrize("weights", [WEIGHTS, WEIGHTS.with_name("mambahfit-ours.safetensors")],
+                         ids=["ours-l", "ours"])
+def test_fast_precision_with_trained_weights_and_auto_keeps_it(weights):
     """With the shipped trained weights "fast" is within the guard and "auto" keeps it."""
-    m = load_weights(WEIGHTS)                                           # cfg.patch_size: training N
-    pos = _patches(700, q=16, seed=2)                                   # the paper's N
+    if not weights.exists():
+        pytest.skip(f"{weights.name} is not shipped")
+    m = load_weights(weights)
+    pos = _patches(m.cfg.patch_size, q=16, seed=2)                      # the N it is used at
     with torch.no_grad():
         nref = fastpath.reference_model(m)(pos)[0]
     fast = fastpath.make_inference_fn(m, precision="fast", compile=False)
