@@ -101,11 +101,13 @@ def test_device_and_precision_resolution():
 def test_network_threads_leave_busy_cores_alone(monkeypatch):
     import os
 
+    from pcnormal.threads import network_threads
+
     cpus = len(os.sched_getaffinity(0))
     monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.1, 0.1))
-    assert est.network_threads() == cpus                     # idle machine: every core
+    assert network_threads() == cpus                         # idle machine: every core
     monkeypatch.setattr(os, "getloadavg", lambda: (cpus + 3.0, 0.0, 0.0))
-    assert est.network_threads() == 1                        # busy machine: one thread
+    assert network_threads() == 1                            # busy machine: one thread
 
 
 def test_estimate_restores_torch_threads(model, tmp_path):
