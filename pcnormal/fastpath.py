@@ -39,6 +39,7 @@ from .evaluate import angle_errors
 from .models import kernels
 from .models.mamba import selective_scan
 from .models.mambahfit import MambaHFit, knn_indices, mambahfit_loss
+from .parallel import apply_step
 
 __all__ = ["FastMambaHFit", "optimize_for_inference", "make_inference_fn", "make_train_step",
            "reference_model", "resolve_fast_precision", "DEFAULT_MICRO_BATCH"]
@@ -721,6 +722,7 @@ class TrainStep:
             self.fast.compile_parts(compiled_parts)
         self._seen: set = set()
         self.compile_seconds = 0.0
+        self.group = None          # a parallel.DataParallel: gradients are summed over its ranks
 
     @property
     def compiled(self) -> bool:
@@ -732,7 +734,7 @@ class TrainStep:
         errs = self.fast.part_errors
         return "; ".join(f"{k}: {v}" for k, v in errs.items()) if errs else None
 
-    def __call__(self, pos, normal_gt):
+    def __call__(self, pos, normal_gt, share: float = 1.0):
         if not torch.is_tensor(pos):
             pos = torch.from_numpy(pos)
         if not torch.is_tensor(normal_gt):
@@ -744,14 +746,13 @@ class TrainStep:
         key = tuple(pos.shape)
         t0 = time.perf_counter()
         loss, l_sin, l_wt = self.loss_module(pos, gt)
-        if not torch.isfinite(loss):
+        value, parts = apply_step(loss, (l_sin, l_wt), self.optimizer, self.group, share)
+        if value is None:
             return None, {}
-        loss.backward()
-        self.optimizer.step()
         if self.want_compile and key not in self._seen:
             self._seen.add(key)
             self.compile_seconds += time.perf_counter() - t0
-        return float(loss.detach()), {"sin": float(l_sin), "weight": float(l_wt)}
+        return value, {"sin": parts[0], "weight": parts[1]}
 
 
 def make_train_step(model: MambaHFit, optimizer: torch.optim.Optimizer, precision: str = "auto",
@@ -762,7 +763,9 @@ def make_train_step(model: MambaHFit, optimizer: torch.optim.Optimizer, precisio
     (tensors or float32 arrays); sets ``model.train()``, zeroes the gradients (set_to_none),
     computes forward (bf16 autocast where ``precision`` resolves to bf16) and the loss, and unless
     the loss is non-finite (then ``(None, {})`` and no update) runs backward and
-    ``optimizer.step()``. Returns the loss and ``{"sin": …, "weight": …}`` as floats. With
+    ``optimizer.step()``. With ``step.group`` set to a :class:`pcnormal.parallel.DataParallel`,
+    ``step(pos, normal_gt, share)`` takes this rank's shard (``share`` of the batch) and the update
+    and the returned losses are those of the whole batch. Returns the loss and ``{"sin": …, "weight": …}`` as floats. With
     ``compile=True`` the forward+loss is compiled with ``torch.compile`` per (B, N) (AOTAutograd
     compiles the backward); a failure falls back to eager silently. Parameter names, the state
     dict and BatchNorm running statistics are those of ``model`` (updated in place).

@@ -45,6 +45,7 @@ import torch
 
 from .datasets import Shape, load_dataset, sample_mesh_shapes
 from .errors import InputError, PcnormalError
+from .parallel import DataParallel, apply_step, fork_group
 from .threads import network_threads
 
 __all__ = ["TrainConfig", "TrainResult", "train", "train_from_args", "resume_config",
@@ -109,7 +110,9 @@ class TrainConfig:
     device: str = "auto"                               # "auto" | "cpu" | "cuda" | "cuda:1" ...
     precision: str = "auto"                            # "auto" | "fp32" | "bf16"
     train_step: str = "auto"                           # "auto" | "reference" | "fast" | "compiled"
-    num_threads: Optional[int] = None                  # torch intra-op threads (None: the free cores)
+    num_threads: Optional[int] = None                  # torch intra-op threads (None: the free cores;
+                                                       #   1 per process when processes > 1)
+    processes: int = 1                                 # data-parallel processes (CPU; see parallel.py)
     loader_workers: int = 0                            # 0: one background thread; n: n processes
     prefetch: int = 4                                  # batches built ahead of the step
     checkpoint_minutes: float = 10.0                   # wall-clock checkpoint interval
@@ -140,7 +143,8 @@ class TrainConfig:
                                 ("patches-per-shape", self.patches_per_shape, 1),
                                 ("log-every", self.log_every, 1), ("val-every", self.val_every, 1),
                                 ("prefetch", self.prefetch, 1), ("val-queries", self.val_queries, 1),
-                                ("loader-workers", self.loader_workers, 0)):
+                                ("loader-workers", self.loader_workers, 0),
+                                ("processes", self.processes, 1)):
             if int(value) != value or value < lo:
                 raise InputError(f"--{name} must be an integer >= {lo}, got {value}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
@@ -156,6 +160,12 @@ class TrainConfig:
                              f"got {self.train_step!r}")
         if not (self.device in ("auto", "cpu") or self.device.startswith("cuda")):
             raise InputError(f"--device must be auto, cpu or cuda[:i], got {self.device!r}")
+        if self.processes > 1 and self.batch_size < self.processes:
+            raise InputError(f"--batch-size ({self.batch_size}) must be at least --processes "
+                             f"({self.processes}): every process trains on a share of each batch")
+        if self.processes > 1 and self.device not in ("auto", "cpu"):
+            raise InputError(f"--processes > 1 trains on the CPU; it cannot be combined with "
+                             f"--device {self.device}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
         if self.checkpoint_minutes <= 0:
@@ -341,9 +351,12 @@ class BatchLoader:
     GIL); ``workers > 0`` uses that many forked processes (each inherits the training set).
     """
 
-    def __init__(self, ts: TrainingSet, tasks: Iterator[_Task], workers: int = 0, depth: int = 4):
+    def __init__(self, ts: TrainingSet, tasks: Iterator[_Task], workers: int = 0, depth: int = 4,
+                 shard: Tuple[int, int] = (0, 1)):
         global _WORKER_SET
         self.ts = ts
+        rank, world = shard      # this process builds gids[rank::world] of every batch
+        self._sel = slice(rank, None, world)
         self.tasks = tasks
         self.depth = max(1, depth + max(0, workers - 1))
         self.pending: deque = deque()
@@ -352,10 +365,11 @@ class BatchLoader:
             ctx = multiprocessing.get_context("fork")
             self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                                initializer=_worker_init, initargs=(None,))
-            self._submit = lambda t: self.pool.submit(_worker_build, t.gids, t.patch_size)
+            self._submit = lambda t: self.pool.submit(_worker_build, t.gids[self._sel], t.patch_size)
         else:
             self.pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="pcnormal-loader")
-            self._submit = lambda t: self.pool.submit(self._thread_build, t.gids, t.patch_size)
+            self._submit = lambda t: self.pool.submit(self._thread_build, t.gids[self._sel],
+                                                      t.patch_size)
         self._fill()
 
     def _thread_build(self, gids, patch_size):
@@ -733,7 +747,8 @@ def train(config: TrainConfig, progress: Optional[ProgressFn] = None) -> TrainRe
 
     ckpt = load_checkpoint(run_dir) if config.resume else None
     threads_before = torch.get_num_threads()
-    torch.set_num_threads(int(config.num_threads) if config.num_threads else network_threads())
+    torch.set_num_threads(int(config.num_threads) if config.num_threads else
+                          1 if config.processes > 1 else network_threads())
     try:
         return _run(config, run_dir, log, ckpt, t_start, progress)
     finally:
@@ -742,8 +757,6 @@ def train(config: TrainConfig, progress: Optional[ProgressFn] = None) -> TrainRe
 
 def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float,
          progress) -> TrainResult:
-    from .models import build_model, mambahfit_loss
-
     device = resolve_device(config.device)
     precision = resolve_precision(config.precision, device)
 
@@ -756,6 +769,36 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
                                          cache_dir=config.cache_dir), config.val_queries, config.seed)
     n_centres = ts.centres_per_epoch(config.patches_per_shape)
     steps_per_epoch = max(1, n_centres // config.batch_size)
+    if config.processes > 1 and min(n_centres, config.batch_size) < config.processes:
+        raise InputError(f"the training set has {n_centres} patch centres per epoch, fewer than "
+                         f"--processes {config.processes}")
+    if config.processes > 1 and device.type != "cpu":
+        raise InputError(f"--processes > 1 trains on the CPU; this run resolved to {device}")
+
+    def rank_main(group: Optional[DataParallel]):
+        rank0 = group is None or group.rank == 0
+        return _run_rank(config, run_dir, log if rank0 else _NullLog(), ckpt, t_start, ts,
+                         val if rank0 else None, device, precision, shapes, n_centres,
+                         steps_per_epoch, group)
+
+    if config.processes == 1:
+        return rank_main(None)
+    # The other ranks are forked here: after the data is loaded (shared copy-on-write), before
+    # the model, the loader's thread and anything that touches CUDA or OpenMP.
+    group = fork_group(config.processes, rank_main)
+    try:
+        result = rank_main(group)
+    except BaseException:
+        group.abort()
+        raise
+    group.close()
+    return result
+
+
+def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, shapes, n_centres,
+              steps_per_epoch, group) -> TrainResult:
+    """Build the model and the loader and train: the whole run, or one rank's part of it."""
+    from .models import build_model, mambahfit_loss
 
     # Seeded before the model is built, so the initial weights are a function of the seed.
     random.seed(config.seed)
@@ -772,21 +815,23 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
     if state.epoch < config.epochs:
         loader = BatchLoader(ts, _tasks(ts, config, steps_per_epoch, state.epoch,
                                         state.step_in_epoch),
-                             workers=config.loader_workers, depth=config.prefetch)
+                             workers=config.loader_workers, depth=config.prefetch,
+                             shard=(0, 1) if group is None else (group.rank, group.world))
     try:
         return _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, device,
-                     precision, shapes, n_centres, steps_per_epoch, mambahfit_loss)
+                     precision, shapes, n_centres, steps_per_epoch, mambahfit_loss, group)
     finally:
         if loader is not None:
             loader.close()
 
 
 def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, device, precision,
-          shapes, n_centres, steps_per_epoch, mambahfit_loss) -> TrainResult:
+          shapes, n_centres, steps_per_epoch, mambahfit_loss, group=None) -> TrainResult:
+    rank0 = group is None or group.rank == 0
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     step_kind, step_fn = make_step(model, opt, config.train_step, device, precision,
-                                   mambahfit_loss)
+                                   mambahfit_loss, group)
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
         _set_rng_state(ckpt["rng"])
@@ -795,16 +840,19 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
         log.truncate_after(state.global_step)
         log.write({"kind": "resume", "step": state.global_step, "epoch": state.epoch,
                    "step_in_epoch": state.step_in_epoch, "changed": changed,
-                   "train_step": step_kind, "threads": torch.get_num_threads()})
+                   "train_step": step_kind, "threads": torch.get_num_threads(),
+                   "processes": config.processes})
     else:
         log.write({"kind": "start", "step": 0, "epoch": 0, "n_shapes": len(shapes),
                    "n_points": ts.total, "centres_per_epoch": n_centres,
                    "steps_per_epoch": steps_per_epoch, "device": str(device), "precision": precision,
                    "train_step": step_kind,
-                   "threads": torch.get_num_threads(), "model": config.model,
+                   "threads": torch.get_num_threads(), "processes": config.processes,
+                   "model": config.model,
                    "n_params": sum(p.numel() for p in model.parameters()),
                    "shapes": [s.name for s in shapes]})
-    _atomic_write_text(run_dir / CONFIG, json.dumps(config.to_dict(), indent=1) + "\n")
+    if rank0:
+        _atomic_write_text(run_dir / CONFIG, json.dumps(config.to_dict(), indent=1) + "\n")
 
     stop = _StopFlag()
     budget_s = None if config.max_minutes is None else 60.0 * config.max_minutes
@@ -820,6 +868,8 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
 
     def save(reason: str) -> None:
         nonlocal last_ckpt, saved_at
+        if not rank0:
+            return
         if reason == "stop" and saved_at == (state.global_step, state.epoch):
             return  # nothing happened since the last checkpoint
         saved_at = (state.global_step, state.epoch)
@@ -844,15 +894,18 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
             _set_lr(opt, lr_at(config, state.epoch))
             model.train()
             while loader is not None:
+                code = 0
                 if stop.reason:
-                    stop_reason = stop.reason
-                    break
-                if config.max_steps is not None and steps_this_run >= config.max_steps:
-                    stop_reason = "max_steps"
-                    break
-                if budget_s is not None and step_time_ema is not None and \
+                    code = 1
+                elif config.max_steps is not None and steps_this_run >= config.max_steps:
+                    code = 2
+                elif budget_s is not None and step_time_ema is not None and \
                         time.monotonic() - t_start + 1.2 * step_time_ema > budget_s:
-                    stop_reason = "max_minutes"
+                    code = 3
+                if group is not None:   # every rank stops at the same step
+                    code = group.agree_stop(code)
+                if code:
+                    stop_reason = _STOP_REASONS[code]
                     break
                 item = next(loader, None)
                 if item is None:
@@ -864,7 +917,10 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                     state.epoch_loss_sum, state.epoch_loss_count = 0.0, 0
                     _set_lr(opt, lr_at(config, state.epoch))
                 t0 = time.monotonic()
-                loss, parts = step_fn(pos_np, nrm_np)
+                if group is None:
+                    loss, parts = step_fn(pos_np, nrm_np)
+                else:
+                    loss, parts = step_fn(pos_np, nrm_np, len(pos_np) / len(task.gids))
                 dt = time.monotonic() - t0 + wait_s
                 step_time_ema = dt if step_time_ema is None else 0.8 * step_time_ema + 0.2 * dt
                 steps_this_run += 1
@@ -915,6 +971,22 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
     return result
 
 
+_STOP_REASONS = {1: "signal", 2: "max_steps", 3: "max_minutes"}
+
+
+class _NullLog:
+    """The log of a data-parallel rank other than 0: rank 0 writes the run's records."""
+
+    def truncate_after(self, step: int) -> None:
+        pass
+
+    def write(self, record: Dict[str, Any]) -> None:
+        pass
+
+    def emit(self, record: Dict[str, Any]) -> None:
+        pass
+
+
 class _Interval:
     """Accumulates the steps between two "train" log records."""
 
@@ -950,20 +1022,25 @@ def _set_lr(opt, lr: float) -> None:
         group["lr"] = lr
 
 
-def make_step(model, opt, kind: str, device: torch.device, precision: str, loss_fn):
-    """``(resolved kind, step(pos_np, nrm_np) -> (loss, parts))`` for a TrainConfig.train_step
-    (``loss_fn`` serves the reference step; the fast step has the same loss built in)."""
+def make_step(model, opt, kind: str, device: torch.device, precision: str, loss_fn,
+              group: Optional[DataParallel] = None):
+    """``(resolved kind, step(pos_np, nrm_np[, share]) -> (loss, parts))`` for a
+    TrainConfig.train_step (``loss_fn`` serves the reference step; the fast step has the same loss
+    built in). With a data-parallel ``group`` the step takes this rank's shard and its ``share``
+    of the batch, and sums the gradients over the ranks."""
     if kind == "auto":
         kind = "compiled" if device.type == "cpu" else "reference"
     if kind == "reference":
-        return kind, lambda pos_np, nrm_np: _train_step(model, opt, loss_fn, pos_np, nrm_np,
-                                                        device, precision)
+        return kind, lambda pos_np, nrm_np, share=1.0: _train_step(
+            model, opt, loss_fn, pos_np, nrm_np, device, precision, group, share)
     from .fastpath import make_train_step
 
-    return kind, make_train_step(model, opt, precision=precision, compile=kind == "compiled")
+    step = make_train_step(model, opt, precision=precision, compile=kind == "compiled")
+    step.group = group
+    return kind, step
 
 
-def _train_step(model, opt, loss_fn, pos_np, nrm_np, device, precision):
+def _train_step(model, opt, loss_fn, pos_np, nrm_np, device, precision, group=None, share=1.0):
     """One optimiser step; returns (loss, parts) as floats, or (None, {}) if the loss is not finite
     (the step is then skipped)."""
     pos = torch.from_numpy(pos_np).to(device, non_blocking=True)
@@ -972,12 +1049,11 @@ def _train_step(model, opt, loss_fn, pos_np, nrm_np, device, precision):
         normal, weights = model(pos)
     loss, parts = loss_fn(normal.float(), weights.float(), pos, gt)
     opt.zero_grad(set_to_none=True)
-    if not torch.isfinite(loss):
+    names = [k for k, v in parts.items() if k != "loss" and _is_scalar(v)]
+    value, values = apply_step(loss, [parts[k] for k in names], opt, group, share)
+    if value is None:
         return None, {}
-    loss.backward()
-    opt.step()
-    return float(loss.detach()), {k: float(v) for k, v in parts.items()
-                                  if k != "loss" and _is_scalar(v)}
+    return value, dict(zip(names, values))
 
 
 def _is_scalar(v) -> bool:
@@ -1096,7 +1172,8 @@ def train_from_args(args: Dict[str, Any], progress: Optional[ProgressFn] = None)
 _MIB = 1 << 20
 #: Config fields that describe a machine rather than the recipe (paths, device, threads, limits).
 LOCAL_FIELDS = ("data", "lists", "meshes", "cache_dir", "out", "resume", "max_minutes", "max_steps",
-                "device", "precision", "train_step", "num_threads", "loader_workers", "prefetch",
+                "device", "precision", "train_step", "num_threads", "processes", "loader_workers",
+                "prefetch",
                 "checkpoint_minutes", "log_every", "val_data", "val_list", "val_queries",
                 "val_every", "val_patch_size", "val_batch_size")
 

@@ -25,6 +25,8 @@
 #   + PATCH_SCHEDULE=0:128,8:256,16:448,24:700     epoch:N (N = 700 from epoch 24 on)
 #   SEED=2022
 #   VAL_DIR= VAL_LIST= VAL_QUERIES=200             per-epoch validation RMSE (optional)
+#   * PROCESSES=1                data-parallel training processes (pcnormal train --processes),
+#                                each with NUM_THREADS threads
 #   * NUM_THREADS=1              torch threads; 1 is the safe choice on a shared 2-core machine
 #                                (oversubscribed OpenMP threads spin and slow down 10x)
 #   * PRECISION=auto             bf16 autocast on AMX CPUs, else fp32
@@ -88,6 +90,7 @@ export PCN_RUN_DIR="$RUN_DIR" \
     PCN_SEED="${SEED:-2022}" \
     PCN_VAL_DIR="${VAL_DIR:-}" PCN_VAL_LIST="${VAL_LIST:-}" PCN_VAL_Q="${VAL_QUERIES:-200}" \
     PCN_THREADS="${NUM_THREADS:-1}" \
+    PCN_PROCESSES="${PROCESSES:-1}" \
     PCN_PRECISION="${PRECISION:-auto}" \
     PCN_STEP="${TRAIN_STEP:-auto}" \
     PCN_CKPT_MIN="${CHECKPOINT_MINUTES:-10}" \
@@ -106,7 +109,8 @@ from pcnormal.train import CHECKPOINT, train_from_args
 env = os.environ
 run = env["PCN_RUN_DIR"]
 split = lambda v: [x for x in v.split(":") if x]
-args = {"num_threads": int(env["PCN_THREADS"]), "precision": env["PCN_PRECISION"],
+args = {"num_threads": int(env["PCN_THREADS"]), "processes": int(env["PCN_PROCESSES"]),
+        "precision": env["PCN_PRECISION"],
         "train_step": env["PCN_STEP"],
         "checkpoint_minutes": float(env["PCN_CKPT_MIN"]),
         "max_minutes": float(env["PCN_MAX_MIN"]) if env["PCN_MAX_MIN"] else None}

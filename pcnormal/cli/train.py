@@ -75,6 +75,10 @@ def _display(quiet: bool):
 @click.option("--val-queries", type=click.IntRange(1), default=None,
               help="First K .pidx points per validation shape [default: 500].")
 @click.option("--seed", type=int, default=None, help="[default: 2022]")
+@click.option("--processes", type=click.IntRange(1), default=None,
+              help="Data-parallel training processes on this CPU, each on a share of every batch "
+                   "(gradients summed; BatchNorm uses each share's statistics) [default: 1]. "
+                   "With more than one, --threads is per process [default: 1].")
 @options.threads
 @options.quiet
 @options.user_errors
