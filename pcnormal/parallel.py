@@ -32,6 +32,7 @@ import signal
 import sys
 import tempfile
 import traceback
+import warnings
 from typing import Callable, List, Optional, Sequence
 
 import torch
@@ -138,7 +139,11 @@ def fork_group(world: int, child_main: Callable[["DataParallel"], None]) -> Data
     sys.stderr.flush()
     children = []
     for rank in range(1, world):
-        pid = os.fork()
+        with warnings.catch_warnings():
+            # Python >= 3.12 warns when a process with threads forks (a progress display may
+            # run one); the children use none of the parent's threads or their locks.
+            warnings.filterwarnings("ignore", message=".*fork.*", category=DeprecationWarning)
+            pid = os.fork()
         if pid == 0:                                   # a child rank
             code = 0
             try:

@@ -163,6 +163,8 @@ class TrainConfig:
         if self.processes > 1 and self.batch_size < self.processes:
             raise InputError(f"--batch-size ({self.batch_size}) must be at least --processes "
                              f"({self.processes}): every process trains on a share of each batch")
+        if self.processes > 1 and not hasattr(os, "fork"):
+            raise InputError("--processes > 1 needs os.fork (Linux or macOS)")
         if self.processes > 1 and self.device not in ("auto", "cpu"):
             raise InputError(f"--processes > 1 trains on the CPU; it cannot be combined with "
                              f"--device {self.device}")

@@ -1,0 +1,99 @@
+"""`pcnormal make-dataset` and `pcnormal train` through click's CliRunner: the user's path from
+meshes to a trained weights file that `pcnormal estimate` loads, resume, data parallelism, errors."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from pcnormal.cli.main import cli
+from pcnormal.io import read
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_datasets import CUBE_QUADS, CUBE_V, icosphere, write_ply  # noqa: E402
+
+# A small, fast run: the real Ours-L network at N = 32 on the eager fast path, fp32, one thread.
+SMALL = ["--patch-size", "32", "--batch-size", "8", "--patches-per-shape", "2",
+         "--train-step", "fast", "--precision", "fp32", "--threads", "1", "--quiet"]
+
+
+def run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli-train")
+    meshes = root / "meshes"
+    meshes.mkdir()
+    write_ply(meshes / "cube.ply", CUBE_V, CUBE_QUADS)
+    v, f = icosphere(2)
+    write_ply(meshes / "ball.ply", v, f)
+    res = run("make-dataset", meshes, root / "set", "--points", 800, "--seed", 3, "--quiet")
+    assert res.exit_code == 0, res.output
+    assert res.stdout == ""
+    return root / "set"
+
+
+def _log(run_dir):
+    return [json.loads(x) for x in (run_dir / "log.jsonl").read_text().splitlines()]
+
+
+def test_make_dataset_train_resume_estimate(dataset, tmp_path):
+    names = (dataset / "trainingset_whitenoise.txt").read_text().split()
+    assert len(names) == 8 and {"cube", "ball"} <= set(names)
+    out = tmp_path / "run"
+    res = run("train", "--data", dataset, "--list", "trainingset_whitenoise.txt", "--out", out,
+              "--epochs", 1, *SMALL)
+    assert res.exit_code == 0, res.output
+    assert res.stdout == ""                               # stdout stays clean for pipelines
+    log = _log(out)
+    assert log[0]["kind"] == "start" and log[0]["steps_per_epoch"] == 2
+    assert [r["kind"] for r in log].count("epoch") == 1 and log[-1]["reason"] == "done"
+
+    res = run("train", "--resume", out, "--epochs", 2, "--quiet")
+    assert res.exit_code == 0, res.output
+    log = _log(out)
+    resume = [r for r in log if r["kind"] == "resume"]
+    assert len(resume) == 1 and resume[0]["changed"]["epochs"] == [1, 2]
+    assert [r["step"] for r in log if r["kind"] == "train"] == [2, 4]     # one record per epoch here
+
+    # The run's weights are what `estimate --weights` takes, at the N it trained at.
+    cloud = dataset / "ball.xyz"
+    res = run("estimate", cloud, "--weights", out / "model.safetensors", "-o", tmp_path / "n.xyz",
+              "--threads", 1, "--precision", "fp32", "--quiet")
+    assert res.exit_code == 0, res.output
+    n = read(tmp_path / "n.xyz").normals
+    assert n.shape == (800, 3) and np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.distributed.is_gloo_available(), reason="no gloo")
+def test_train_with_two_processes(dataset, tmp_path):
+    out = tmp_path / "run"
+    res = run("train", "--data", dataset, "--list", "trainingset_no_noise.txt", "--out", out,
+              "--epochs", 1, "--processes", 2, *SMALL)
+    assert res.exit_code == 0, res.output
+    log = _log(out)
+    assert log[0]["processes"] == 2 and log[-1]["kind"] == "stop"
+    assert [r["kind"] for r in log].count("start") == 1     # only rank 0 writes
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--data", "{tmp}/nowhere", "--list", "x.txt"], "nowhere"),
+    (["--data", "{set}", "--list", "missing.txt"], "missing.txt"),
+    (["--data", "{set}", "--list", "trainingset_no_noise.txt", "--processes", "9"],
+     "at least --processes"),
+    (["--resume", "{tmp}/no-run"], "no training checkpoint"),
+])
+def test_train_errors_are_one_line(dataset, tmp_path, args, message):
+    args = [a.format(tmp=tmp_path, set=dataset) for a in args]
+    res = run("train", *args, "--out", tmp_path / "run", *SMALL)
+    assert res.exit_code == 1
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("pcnormal: error:") and message in lines[0]
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
