@@ -137,7 +137,7 @@ workers = int(os.environ.get("WORKERS") or max(1, (os.cpu_count() or 4) - 2))
 elapsed = (time.time() - t0) / 60
 cfg = resume_config(run, data=data, lists=lists, meshes=meshes,
                     device=os.environ.get("DEVICE", "cuda" if cuda else "cpu"),
-                    precision=os.environ.get("PRECISION", "auto"), num_threads=None,
+                    precision=os.environ.get("PRECISION", "auto"), num_threads=None, processes=1,
                     loader_workers=workers, prefetch=8, max_minutes=max(0.5, minutes - elapsed),
                     max_steps=None, checkpoint_minutes=1e6,
                     log_every=int(os.environ.get("BURST_LOG_EVERY", "20")),
