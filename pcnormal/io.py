@@ -63,6 +63,7 @@ __all__ = [
     "read",
     "write",
     "default_output_path",
+    "format_from_extension",
     "check_not_same",
     "read_indices",
     "lzf_decompress",
@@ -185,6 +186,11 @@ def _is_stdio(path) -> bool:
 
 def _display(path) -> str:
     return str(path)
+
+
+def format_from_extension(path: PathLike) -> Optional[str]:
+    """The format a path's extension names ("ply", "xyz", "pcd"), or None."""
+    return _EXTENSIONS.get(Path(str(path)).suffix.lower())
 
 
 def _resolve_format(path, fmt: Optional[str], name: str, *, reading: bool) -> str:

@@ -232,3 +232,55 @@ def test_benchmark_prints_paper_table_and_json(tmp_path):
 def test_benchmark_missing_list(tmp_path):
     res = run("benchmark", tmp_path, "--list", "nope.txt")
     assert res.exit_code == 1 and "nope.txt" in res.output
+
+
+def test_several_inputs_into_a_folder_or_beside_each(tmp_path):
+    a, gt_a = sphere(1500, seed=2)
+    b, gt_b = sphere(1200, seed=3)
+    (tmp_path / "x").mkdir()
+    pa = write_xyz(tmp_path / "x" / "a.xyz", a)
+    pb = write_xyz(tmp_path / "b.xyz", 2.0 * b)
+    res = run("estimate", pa, pb, "--method", "pca", "-k", "20", "--orient", "mst",
+              "-o", tmp_path / "out", "--quiet")
+    assert res.exit_code == 0, res.output
+    for name, gt in (("a_normals.xyz", gt_a), ("b_normals.xyz", gt_b)):
+        n = io.read(tmp_path / "out" / name).normals
+        assert len(n) == len(gt) and (np.einsum("ij,ij->i", n, gt) > 0.99).all()
+    res = run("estimate", pa, pb, "--method", "pca", "--quiet")
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "x" / "a_normals.xyz").is_file() and (tmp_path / "b_normals.xyz").is_file()
+
+
+def test_several_inputs_are_checked_before_any_work(tmp_path):
+    pa = write_xyz(tmp_path / "a.xyz", sphere(500, seed=4)[0])
+    pb = write_xyz(tmp_path / "b.xyz", sphere(500, seed=5)[0])
+    (tmp_path / "b_normals.xyz").write_text("keep me\n")
+    res = run("estimate", pa, pb, "--method", "pca", "--quiet")
+    assert res.exit_code == 1 and "b_normals.xyz: already exists" in res.stderr
+    assert not (tmp_path / "a_normals.xyz").exists()          # nothing was computed
+    assert (tmp_path / "b_normals.xyz").read_text() == "keep me\n"
+    (tmp_path / "sub").mkdir()
+    same = write_xyz(tmp_path / "sub" / "a.xyz", sphere(500, seed=6)[0])
+    res = run("estimate", pa, same, "--method", "pca", "-o", tmp_path / "o", "--quiet")
+    assert res.exit_code == 1 and "same output" in res.stderr
+    res = run("estimate", pa, pb, "--method", "pca", "-o", pb, "--quiet")
+    assert res.exit_code == 1 and "must be a folder" in res.stderr
+    for extra, message in ((["-o", "-", "--format", "xyz"], "stdout"),
+                           (["--query-indices", pa], "single INPUT")):
+        res = run("estimate", pa, pb, "--method", "pca", *extra, "--quiet")
+        assert res.exit_code == 2 and message in res.stderr
+    # A bad second file stops the batch with its name; the first output is complete.
+    bad = tmp_path / "bad.xyz"
+    bad.write_text("1 2\n")
+    res = run("estimate", pa, bad, "--method", "pca", "-o", tmp_path / "o2", "--quiet")
+    assert res.exit_code == 1 and "bad.xyz" in res.stderr
+    assert len(io.read(tmp_path / "o2" / "a_normals.xyz").normals) == 500
+    assert not (tmp_path / "o2" / "bad_normals.xyz").exists()
+
+
+def test_several_inputs_refuse_a_file_name_for_the_folder(tmp_path):
+    pa = write_xyz(tmp_path / "a.xyz", sphere(300, seed=7)[0])
+    pb = write_xyz(tmp_path / "b.xyz", sphere(300, seed=8)[0])
+    res = run("estimate", pa, pb, "--method", "pca", "-o", tmp_path / "both.ply", "--quiet")
+    assert res.exit_code == 1 and "must be a folder" in res.stderr
+    assert not (tmp_path / "both.ply").exists()

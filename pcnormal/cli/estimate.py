@@ -21,10 +21,11 @@ CPU_PATCHES_PER_S = 100
 
 
 @click.command("estimate")
-@click.argument("input_path", metavar="INPUT", type=str)
+@click.argument("inputs", metavar="INPUT...", type=str, nargs=-1, required=True)
 @click.option("-o", "--output", type=str, default=None,
               help="Output file, or - for stdout [default: INPUT's folder, NAME_normals.EXT]. "
-                   "The format follows the extension unless --format is given.")
+                   "The format follows the extension unless --format is given. With several "
+                   "INPUTs, a folder (created if missing) that receives NAME_normals.EXT for each.")
 @click.option("--method", type=click.Choice(METHODS), default=None,
               help="Estimator [default: mambahfit with the shipped Ours-L weights; pca while "
                    "none are shipped].")
@@ -34,7 +35,7 @@ CPU_PATCHES_PER_S = 100
 @click.option("--order", type=click.IntRange(1, 4), default=None, help="Jet order [default: 2].")
 @click.option("--query-indices", type=click.Path(dir_okay=False), default=None,
               help="File of 0-based point indices, one per line (PCPNet .pidx): estimate and "
-                   "write only those points, in the file's order.")
+                   "write only those points, in the file's order (one INPUT only).")
 @click.option("--orient", type=click.Choice(ORIENTATIONS), default="none", show_default=True,
               help="none: signs as the estimator left them (arbitrary); viewpoint: towards "
                    "--viewpoint; up: towards +z (terrain, aerial LiDAR); mst: consistent "
@@ -54,29 +55,77 @@ CPU_PATCHES_PER_S = 100
 @options.threads
 @options.quiet
 @options.user_errors
-def estimate_cmd(input_path, output, method, k, order, query_indices, orient, viewpoint,
+def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpoint,
                  input_format, output_format, drop_invalid, overwrite, model, weights, device,
                  batch_size, precision, threads, quiet):
-    """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, or - for stdin)."""
-    if input_path == "-" and input_format is None:
+    """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, or - for stdin).
+
+    Several INPUTs are done one after the other in one process (the network is loaded, and on
+    the CPU compiled, once); every output is checked before the first is computed.
+    """
+    if "-" in inputs and input_format is None:
         raise click.UsageError("reading from stdin (-) needs --input-format")
     if output == "-" and output_format is None:
         raise click.UsageError("writing to stdout (-o -) needs --format")
+    if len(inputs) > 1:
+        if "-" in inputs:
+            raise click.UsageError("stdin (-) can only be the single INPUT")
+        if output == "-":
+            raise click.UsageError("several INPUTs cannot all be written to stdout; give -o DIR")
+        if query_indices is not None:
+            raise click.UsageError("--query-indices applies to a single INPUT")
+        if len(set(Path(x).resolve() for x in inputs)) < len(inputs):
+            raise click.UsageError("an INPUT is given twice")
     vp = None if viewpoint is None else options.parse_vector(viewpoint, "--viewpoint")
     if vp is not None and orient not in ("viewpoint", "mst"):
         options.warn("--viewpoint has no effect unless --orient is viewpoint or mst", quiet)
-    if input_path != "-" and output is None:
-        output = str(io.default_output_path(input_path, output_format))
-    io.check_not_same(input_path, output)
-    if output != "-" and Path(output).exists() and not overwrite:
-        raise InputError(f"{output}: already exists (use --overwrite to replace it)")
+    outputs = _output_paths(inputs, output, output_format)
+    for inp, out in zip(inputs, outputs):
+        io.check_not_same(inp, out)
+        if out != "-" and Path(out).exists() and not overwrite:
+            raise InputError(f"{out}: already exists (use --overwrite to replace it)")
+    if len(set(outputs)) < len(outputs):
+        raise InputError(f"{output}: two INPUTs would write the same output file (same name)")
+    if len(inputs) > 1 and output is not None:
+        try:
+            Path(output).mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"{output}: cannot create output folder ({err.strerror})") from None
 
-    cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
-    query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
-    defaulted = method is None
+    method_given = method
     method = method or default_method()
     if method == "mambahfit" and k is not None:
         options.warn("-k applies to pca and jet only; MambaH-Fit uses its own patch size", quiet)
+    for inp, out in zip(inputs, outputs):
+        _estimate_one(inp, out, method, method_given is None, k=k, order=order,
+                      query_indices=query_indices, orient=orient, viewpoint=vp,
+                      input_format=input_format, output_format=output_format,
+                      drop_invalid=drop_invalid, overwrite=overwrite, model=model, weights=weights,
+                      device=device, batch_size=batch_size, precision=precision, threads=threads,
+                      quiet=quiet)
+
+
+def _output_paths(inputs, output, output_format) -> list:
+    """One output path (or "-") per input: -o itself for one input, else NAME_normals.EXT beside
+    each input or in the folder -o."""
+    if len(inputs) == 1:
+        inp = inputs[0]
+        return [output if output is not None else str(io.default_output_path(inp, output_format))]
+    if output is not None and (Path(output).is_file() or (
+            not Path(output).exists() and io.format_from_extension(output) is not None)):
+        raise InputError(f"{output}: with several INPUTs, -o must be a folder")
+    paths = []
+    for inp in inputs:
+        beside = io.default_output_path(inp, output_format)
+        paths.append(str(beside if output is None else Path(output) / beside.name))
+    return paths
+
+
+def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indices, orient,
+                  viewpoint, input_format, output_format, drop_invalid, overwrite, model, weights,
+                  device, batch_size, precision, threads, quiet) -> None:
+    cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
+    query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
     n_query = len(cloud) if query is None else len(query)
     if k is not None and k > len(cloud):
         options.warn(f"{input_path}: {len(cloud)} points, fewer than k = {k}; using all of them",
@@ -94,7 +143,7 @@ def estimate_cmd(input_path, output, method, k, order, query_indices, orient, vi
     t0 = time.perf_counter()
     with progress_bar(f"{method} normals", total=n_query, quiet=quiet) as progress:
         normals = estimate(cloud.points, method=method, k=k, order=order, query_indices=query,
-                           orient=orient, viewpoint=vp, model=model, weights=weights,
+                           orient=orient, viewpoint=viewpoint, model=model, weights=weights,
                            device=device, batch_size=batch_size, precision=precision,
                            threads=threads, progress=progress)
     seconds = time.perf_counter() - t0
