@@ -668,7 +668,8 @@ class _State:
     global_step: int = 0             # steps taken in total
     patches_seen: int = 0
     train_seconds: float = 0.0       # wall time inside this run's training loops, all invocations
-    compute_seconds: Dict[str, float] = field(default_factory=dict)   # per device type
+    compute_seconds: Dict[str, float] = field(default_factory=dict)   # per device type: step wall
+    #                                  time x processes (CPU: process-seconds, one thread each by default)
     epoch_loss_sum: float = 0.0      # for the epoch's mean loss across resumes
     epoch_loss_count: int = 0
     best_val: Optional[float] = None
@@ -929,7 +930,8 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                 state.global_step += 1
                 state.step_in_epoch = task.step + 1
                 state.train_seconds += dt
-                state.compute_seconds[dev_key] = state.compute_seconds.get(dev_key, 0.0) + dt
+                state.compute_seconds[dev_key] = (state.compute_seconds.get(dev_key, 0.0)
+                                                  + dt * config.processes)
                 bsz = len(task.gids)
                 state.patches_seen += bsz
                 if loss is None:

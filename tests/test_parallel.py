@@ -116,6 +116,8 @@ def test_two_process_run_writes_one_log_and_resumes_exactly(data_dir, tmp_path):
     assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2, 3]
     assert all(r["loss"] > 0 for r in log if r["kind"] == "train")
     assert part.global_step == 2
+    state = tr.load_checkpoint(tmp_path / "full")["state"]   # two processes: twice the wall time
+    assert state["compute_seconds"]["cpu"] == pytest.approx(2 * state["train_seconds"], rel=1e-9)
 
 
 @pytest.mark.parametrize("change, message", [
