@@ -20,7 +20,9 @@ channel). Rank 0 alone writes logs, checkpoints and weights; its BatchNorm runni
 are the ones saved.
 
 The ranks talk through ``torch.distributed``'s gloo backend over the loopback interface, with a
-rendezvous file in a private temporary folder.
+rendezvous file in a private temporary folder. Each rank runs one torch thread: a forked child
+that starts a multi-threaded OpenMP region after its parent has had one hangs (GNU libgomp's
+thread pool does not survive a fork), and one thread per process is the point here anyway.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import shutil
 import signal
 import sys
 import tempfile
+import time
 import traceback
 import warnings
 from typing import Callable, List, Optional, Sequence
@@ -103,14 +106,25 @@ class DataParallel:
         except Exception:   # noqa: BLE001 - the original failure is what the caller reports
             pass
 
-    def close(self) -> None:
-        """Leave the group; rank 0 then waits for the other ranks and raises if one failed."""
+    def close(self, timeout: Optional[float] = None) -> None:
+        """Leave the group; rank 0 then waits for the other ranks (at most ``timeout`` seconds,
+        then they are killed) and raises if one failed."""
         if torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
         failed = []
+        deadline = None if timeout is None else time.monotonic() + timeout
         for pid in self.children:
-            _, status = os.waitpid(pid, 0)
-            code = os.waitstatus_to_exitcode(status)
+            while True:
+                done, status = os.waitpid(pid, 0 if deadline is None else os.WNOHANG)
+                if done:
+                    code = os.waitstatus_to_exitcode(status)
+                    break
+                if time.monotonic() > deadline:
+                    os.kill(pid, signal.SIGKILL)
+                    os.waitpid(pid, 0)
+                    code = "killed after the timeout"
+                    break
+                time.sleep(0.05)
             if code != 0:
                 failed.append(f"{pid} (exit {code})")
         self.children = []
@@ -119,6 +133,25 @@ class DataParallel:
             self._tmpdir = ""
         if failed:
             raise RuntimeError(f"data-parallel training process(es) failed: {', '.join(failed)}")
+
+
+def _reset_after_fork() -> None:
+    """Forget thread and process pools that the parent created and the child did not inherit.
+
+    torch.compile's inductor hands kernel compilation to a thread pool (and a process pool) that
+    it creates once per process. A fork keeps the pool objects but not their threads, so a child
+    that compiles after its parent has compiled waits for ever on work no thread picks up. Its own
+    fork hook resets the process pool only (torch 2.13); the thread pool is reset here.
+    """
+    mod = sys.modules.get("torch._inductor.async_compile")
+    if mod is None:
+        return
+    for name in ("pool", "process_pool"):
+        fn = getattr(getattr(mod, "AsyncCompile", None), name, None)
+        if hasattr(fn, "cache_clear"):
+            fn.cache_clear()
+    if hasattr(mod, "after_fork"):
+        mod.after_fork()
 
 
 def fork_group(world: int, child_main: Callable[["DataParallel"], None]) -> DataParallel:
@@ -147,6 +180,7 @@ def fork_group(world: int, child_main: Callable[["DataParallel"], None]) -> Data
         if pid == 0:                                   # a child rank
             code = 0
             try:
+                _reset_after_fork()
                 torch.distributed.init_process_group("gloo", init_method=init, rank=rank,
                                                      world_size=world, timeout=TIMEOUT)
                 child_main(DataParallel(rank, world))

@@ -163,6 +163,10 @@ class TrainConfig:
         if self.processes > 1 and self.batch_size < self.processes:
             raise InputError(f"--batch-size ({self.batch_size}) must be at least --processes "
                              f"({self.processes}): every process trains on a share of each batch")
+        if self.processes > 1 and self.num_threads not in (None, 1):
+            raise InputError(f"--processes {self.processes} runs one thread per process (OpenMP "
+                             f"thread pools do not survive the fork); drop --threads "
+                             f"{self.num_threads} or use --processes 1")
         if self.processes > 1 and not hasattr(os, "fork"):
             raise InputError("--processes > 1 needs os.fork (Linux or macOS)")
         if self.processes > 1 and self.device not in ("auto", "cpu"):

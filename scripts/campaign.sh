@@ -26,7 +26,7 @@
 #   SEED=2022
 #   VAL_DIR= VAL_LIST= VAL_QUERIES=200             per-epoch validation RMSE (optional)
 #   * PROCESSES=1                data-parallel training processes (pcnormal train --processes),
-#                                each with NUM_THREADS threads
+#                                one thread each (NUM_THREADS must then be 1)
 #   * NUM_THREADS=1              torch threads; 1 is the safe choice on a shared 2-core machine
 #                                (oversubscribed OpenMP threads spin and slow down 10x)
 #   * PRECISION=auto             bf16 autocast on AMX CPUs, else fp32

@@ -99,6 +99,27 @@ def test_a_failing_rank_is_reported(tmp_path):
         group.close()
 
 
+def test_ranks_get_working_compile_pools_after_the_parent_used_them(tmp_path):
+    """A fork keeps inductor's kernel-compile thread pool object but not its threads: a rank that
+    compiles after its parent has compiled would wait for ever (seen with benchmarks/
+    train_scaling.py). fork_group gives the ranks fresh pools."""
+    from torch._inductor.async_compile import AsyncCompile, get_compile_threads
+
+    if get_compile_threads() < 2:
+        pytest.skip("inductor compiles in the calling thread here (compile_threads < 2)")
+    assert AsyncCompile.pool().submit(lambda: 41 + 1).result(timeout=60) == 42   # threads exist
+
+    def rank_body(group):
+        if group.rank == 1:
+            value = AsyncCompile.pool().submit(lambda: 6 * 7).result(timeout=30)
+            (tmp_path / "value").write_text(str(value))
+
+    group = fork_group(2, rank_body)
+    rank_body(group)
+    group.close(timeout=120)
+    assert (tmp_path / "value").read_text() == "42"
+
+
 def test_two_process_run_writes_one_log_and_resumes_exactly(data_dir, tmp_path):
     kw = dict(processes=2, patches_per_shape=4, patch_schedule="0:24,1:32", train_step="fast")
     full = tr.train(config(data_dir, tmp_path / "full", max_steps=3, **kw))
@@ -124,6 +145,7 @@ def test_two_process_run_writes_one_log_and_resumes_exactly(data_dir, tmp_path):
     (dict(processes=3, batch_size=2), "at least --processes"),
     (dict(processes=2, device="cuda"), "trains on the CPU"),
     (dict(processes=0), "processes must be an integer"),
+    (dict(processes=2, num_threads=2), "one thread per process"),
 ])
 def test_bad_process_settings(data_dir, tmp_path, change, message):
     with pytest.raises(InputError, match=message):

@@ -77,8 +77,8 @@ def _display(quiet: bool):
 @click.option("--seed", type=int, default=None, help="[default: 2022]")
 @click.option("--processes", type=click.IntRange(1), default=None,
               help="Data-parallel training processes on this CPU, each on a share of every batch "
-                   "(gradients summed; BatchNorm uses each share's statistics) [default: 1]. "
-                   "With more than one, --threads is per process [default: 1].")
+                   "(gradients summed; BatchNorm uses each share's statistics), one thread "
+                   "each; faster than threads on a CPU [default: 1].")
 @options.threads
 @options.quiet
 @options.user_errors
