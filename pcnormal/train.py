@@ -111,7 +111,7 @@ class TrainConfig:
     precision: str = "auto"                            # "auto" | "fp32" | "bf16"
     train_step: str = "auto"                           # "auto" | "reference" | "fast" | "compiled"
     num_threads: Optional[int] = None                  # torch intra-op threads (None: the free cores;
-                                                       #   1 per process when processes > 1)
+                                                       #   exactly 1 when processes > 1)
     processes: int = 1                                 # data-parallel processes (CPU; see parallel.py)
     loader_workers: int = 0                            # 0: one background thread; n: n processes
     prefetch: int = 4                                  # batches built ahead of the step
@@ -673,7 +673,7 @@ class _State:
     patches_seen: int = 0
     train_seconds: float = 0.0       # wall time inside this run's training loops, all invocations
     compute_seconds: Dict[str, float] = field(default_factory=dict)   # per device type: step wall
-    #                                  time x processes (CPU: process-seconds, one thread each by default)
+    #                                  time x processes (CPU: process-seconds, one thread each)
     epoch_loss_sum: float = 0.0      # for the epoch's mean loss across resumes
     epoch_loss_count: int = 0
     best_val: Optional[float] = None
