@@ -763,9 +763,10 @@ def make_train_step(model: MambaHFit, optimizer: torch.optim.Optimizer, precisio
     (tensors or float32 arrays); sets ``model.train()``, zeroes the gradients (set_to_none),
     computes forward (bf16 autocast where ``precision`` resolves to bf16) and the loss, and unless
     the loss is non-finite (then ``(None, {})`` and no update) runs backward and
-    ``optimizer.step()``. With ``step.group`` set to a :class:`pcnormal.parallel.DataParallel`,
-    ``step(pos, normal_gt, share)`` takes this rank's shard (``share`` of the batch) and the update
-    and the returned losses are those of the whole batch. Returns the loss and ``{"sin": …, "weight": …}`` as floats. With
+    ``optimizer.step()``. Returns the loss and ``{"sin": …, "weight": …}`` as floats. With
+    ``step.group`` set to a :class:`pcnormal.parallel.DataParallel`, ``step(pos, normal_gt, share)``
+    takes this rank's shard (``share`` of the batch); the update and the returned losses are then
+    those of the whole batch. With
     ``compile=True`` the forward+loss is compiled with ``torch.compile`` per (B, N) (AOTAutograd
     compiles the backward); a failure falls back to eager silently. Parameter names, the state
     dict and BatchNorm running statistics are those of ``model`` (updated in place).

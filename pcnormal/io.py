@@ -1111,7 +1111,7 @@ def default_output_path(input_path: PathLike, fmt: Optional[str] = None) -> Path
     suffix = p.suffix
     if fmt is not None:
         kind = _resolve_format(p, fmt, _display(input_path), reading=False)
-        if _EXTENSIONS.get(suffix.lower()) != kind:
+        if format_from_extension(p) != kind:
             suffix = _CANONICAL_EXT[kind]
     return p.with_name(f"{p.stem}_normals{suffix}")
 

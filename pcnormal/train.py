@@ -924,10 +924,7 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                     state.epoch_loss_sum, state.epoch_loss_count = 0.0, 0
                     _set_lr(opt, lr_at(config, state.epoch))
                 t0 = time.monotonic()
-                if group is None:
-                    loss, parts = step_fn(pos_np, nrm_np)
-                else:
-                    loss, parts = step_fn(pos_np, nrm_np, len(pos_np) / len(task.gids))
+                loss, parts = step_fn(pos_np, nrm_np, len(pos_np) / len(task.gids))  # share: 1 alone
                 dt = time.monotonic() - t0 + wait_s
                 step_time_ema = dt if step_time_ema is None else 0.8 * step_time_ema + 0.2 * dt
                 steps_this_run += 1

@@ -92,12 +92,12 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
         except OSError as err:
             raise InputError(f"{output}: cannot create output folder ({err.strerror})") from None
 
-    method_given = method
+    defaulted = method is None
     method = method or default_method()
     if method == "mambahfit" and k is not None:
         options.warn("-k applies to pca and jet only; MambaH-Fit uses its own patch size", quiet)
     for inp, out in zip(inputs, outputs):
-        _estimate_one(inp, out, method, method_given is None, k=k, order=order,
+        _estimate_one(inp, out, method, defaulted, k=k, order=order,
                       query_indices=query_indices, orient=orient, viewpoint=vp,
                       input_format=input_format, output_format=output_format,
                       drop_invalid=drop_invalid, overwrite=overwrite, model=model, weights=weights,
