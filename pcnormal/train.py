@@ -90,6 +90,7 @@ class TrainConfig:
     # --- model -----------------------------------------------------------------------------------
     model: str = "ours-l"                              # "ours" | "ours-l"
     model_overrides: Dict[str, Any] = field(default_factory=dict)
+    init_weights: Optional[str] = None                 # start a new run from this weights file
     # --- recipe ----------------------------------------------------------------------------------
     epochs: int = 900
     patches_per_shape: int = 1000                      # centres per epoch: sum_s min(this, |s|)
@@ -176,6 +177,9 @@ class TrainConfig:
             raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
         if self.checkpoint_minutes <= 0:
             raise InputError(f"checkpoint interval must be positive, got {self.checkpoint_minutes}")
+        if self.init_weights is not None and self.resume is None \
+                and not Path(self.init_weights).is_file():
+            raise InputError(f"{self.init_weights}: --init weights file not found")
         if (self.val_data is None) != (self.val_list is None):
             raise InputError("give --val and --val-list together")
         for n in [self.patch_size, self.val_patch_size] + [n for _, n in self.schedule()]:
@@ -644,7 +648,7 @@ def _weights_metadata(config: TrainConfig, state: "_State") -> Dict[str, Any]:
         "patches_per_shape": config.patches_per_shape, "train_seconds": round(state.train_seconds, 1),
         "compute_seconds": {k: round(v, 1) for k, v in state.compute_seconds.items()},
         "data": [list(p) for p in zip(config.data, config.lists)], "meshes": config.meshes,
-        "best_val_rmse": state.best_val}}
+        "best_val_rmse": state.best_val, "init_from": state.init_from}}
 
 
 def export_weights(model, path: Path, metadata: Dict[str, Any], half: bool = False) -> None:
@@ -678,6 +682,7 @@ class _State:
     epoch_loss_count: int = 0
     best_val: Optional[float] = None
     skipped_nonfinite: int = 0
+    init_from: Optional[Dict[str, Any]] = None   # the --init file: name and its training record
 
 
 @dataclass
@@ -753,17 +758,45 @@ def train(config: TrainConfig, progress: Optional[ProgressFn] = None) -> TrainRe
     log = RunLog(run_dir, progress)
 
     ckpt = load_checkpoint(run_dir) if config.resume else None
+    init = initial_weights(config) if ckpt is None else None
     threads_before = torch.get_num_threads()
     torch.set_num_threads(int(config.num_threads) if config.num_threads else
                           1 if config.processes > 1 else network_threads())
     try:
-        return _run(config, run_dir, log, ckpt, t_start, progress)
+        return _run(config, run_dir, log, ckpt, t_start, progress, init)
     finally:
         torch.set_num_threads(threads_before)
 
 
+def initial_weights(config: TrainConfig) -> Optional[Tuple[Dict[str, torch.Tensor], Dict[str, Any]]]:
+    """The state dict (fp32) and provenance record of ``config.init_weights``, or None.
+
+    The file must hold the run's variant; its tensors must fit the model the run builds (so
+    ``model_overrides`` must agree with the file's config). Problems are one-line InputErrors.
+    """
+    if config.init_weights is None:
+        return None
+    from .errors import WeightsError
+    from .models import build_model, load_weights, read_weights_metadata
+
+    path = Path(config.init_weights)
+    try:
+        source = load_weights(path, variant=config.model)
+        meta = read_weights_metadata(path)["metadata"]
+    except WeightsError as err:
+        raise InputError(f"--init: {err}") from None
+    state = {k: v.float() if v.is_floating_point() else v
+             for k, v in source.state_dict().items()}
+    target = build_model(config.model, patch_size=config.patch_size, **config.model_overrides)
+    for name, ref in target.state_dict().items():
+        if name not in state or tuple(state[name].shape) != tuple(ref.shape):
+            raise InputError(f"{path}: --init weights do not fit the {config.model!r} model this "
+                             f"run builds (tensor {name}); check the model overrides")
+    return state, {"file": path.name, "training": meta.get("training")}
+
+
 def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float,
-         progress) -> TrainResult:
+         progress, init=None) -> TrainResult:
     device = resolve_device(config.device)
     precision = resolve_precision(config.precision, device)
 
@@ -786,7 +819,7 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
         rank0 = group is None or group.rank == 0
         return _run_rank(config, run_dir, log if rank0 else _NullLog(), ckpt, t_start, ts,
                          val if rank0 else None, device, precision, shapes, n_centres,
-                         steps_per_epoch, group)
+                         steps_per_epoch, group, init)
 
     if config.processes == 1:
         return rank_main(None)
@@ -803,7 +836,7 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
 
 
 def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, shapes, n_centres,
-              steps_per_epoch, group) -> TrainResult:
+              steps_per_epoch, group, init=None) -> TrainResult:
     """Build the model and the loader and train: the whole run, or one rank's part of it."""
     from .models import build_model, mambahfit_loss
 
@@ -817,6 +850,9 @@ def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, s
         model.load_state_dict(ckpt["model"])
         for key, value in ckpt["state"].items():
             setattr(state, key, value)
+    elif init is not None:
+        model.load_state_dict(init[0])
+        state.init_from = init[1]
     # The loader's worker processes are forked here, before anything touches CUDA.
     loader = None
     if state.epoch < config.epochs:
@@ -855,7 +891,7 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                    "steps_per_epoch": steps_per_epoch, "device": str(device), "precision": precision,
                    "train_step": step_kind,
                    "threads": torch.get_num_threads(), "processes": config.processes,
-                   "model": config.model,
+                   "model": config.model, "init_from": state.init_from,
                    "n_params": sum(p.numel() for p in model.parameters()),
                    "shapes": [s.name for s in shapes]})
     if rank0:
@@ -1176,7 +1212,7 @@ def train_from_args(args: Dict[str, Any], progress: Optional[ProgressFn] = None)
 
 _MIB = 1 << 20
 #: Config fields that describe a machine rather than the recipe (paths, device, threads, limits).
-LOCAL_FIELDS = ("data", "lists", "meshes", "cache_dir", "out", "resume", "max_minutes", "max_steps",
+LOCAL_FIELDS = ("data", "lists", "meshes", "cache_dir", "init_weights", "out", "resume", "max_minutes", "max_steps",
                 "device", "precision", "train_step", "num_threads", "processes", "loader_workers",
                 "prefetch",
                 "checkpoint_minutes", "log_every", "val_data", "val_list", "val_queries",

@@ -16,6 +16,8 @@
 # which also apply on resume, and those marked +, which change a resumed run's recipe when set
 # explicitly — the log's "resume" record lists what changed):
 #   MODEL=ours-l                 ours | ours-l
+#   INIT=                        weights file to start from (pcnormal train --init), e.g. a
+#                                shipped file, when the run folder of the last run is gone
 #   MESHES=<repo>/../shared/data/meshes/train      mesh folder(s), ':'-separated, sampled in memory
 #                                exactly as `pcnormal make-dataset` would ("" for none)
 #   DENSITY=0                    1: also the two varying-density copies of every mesh
@@ -76,6 +78,7 @@ trap on_signal TERM INT HUP
 
 export PCN_RUN_DIR="$RUN_DIR" \
     PCN_MODEL="${MODEL:-ours-l}" \
+    PCN_INIT="${INIT:-}" \
     PCN_MESHES="${MESHES-$SHARED/data/meshes/train}" \
     PCN_DENSITY="${DENSITY:-0}" \
     PCN_DATA="${DATA-$SHARED/data/pcpnet-train}" \
@@ -126,7 +129,7 @@ else:
                 patches_per_shape=int(env["PCN_PPS"]), batch_size=int(env["PCN_BATCH"]),
                 lr=float(env["PCN_LR"]), milestones=env["PCN_MILESTONES"],
                 patch_schedule=env["PCN_SCHEDULE"] or None, seed=int(env["PCN_SEED"]),
-                log_every=1)
+                log_every=1, init_weights=env["PCN_INIT"] or None)
     if env["PCN_VAL_DIR"]:
         args.update(val_data=env["PCN_VAL_DIR"], val_list=env["PCN_VAL_LIST"],
                     val_queries=int(env["PCN_VAL_Q"]))

@@ -324,3 +324,48 @@ def test_default_threads_leave_busy_cores_alone(data_dir, tmp_path, monkeypatch)
     start = [r for r in seen if r["kind"] == "start"]
     assert start and start[0]["threads"] == 1
     assert torch.get_num_threads() == before
+
+
+def test_init_starts_a_new_run_from_a_weights_file(data_dir, tmp_path):
+    from pcnormal.models import read_weights_metadata
+
+    first = tmp_path / "first"
+    tr.train(config(data_dir, first, max_steps=3))
+    weights = first / tr.WEIGHTS
+    # lr so small that one Adam step cannot move a parameter visibly: the run starts at the file.
+    second = tmp_path / "second"
+    res = tr.train(config(data_dir, second, init_weights=str(weights), lr=1e-12, max_steps=1))
+    assert res.global_step == 1
+    a, b = params(first), params(second)
+    moved = [k for k in a if a[k].is_floating_point() and "running" not in k
+             and not torch.allclose(a[k], b[k], atol=1e-6)]
+    assert moved == []
+    meta = read_weights_metadata(second / tr.WEIGHTS)["metadata"]["training"]
+    assert meta["init_from"]["file"] == tr.WEIGHTS
+    assert meta["init_from"]["training"]["steps"] == 3
+    assert meta["steps"] == 1
+    # Without --init the same run starts elsewhere (the seeded random initialisation).
+    third = tmp_path / "third"
+    tr.train(config(data_dir, third, seed=6, lr=1e-12, max_steps=1))
+    c = params(third)
+    assert any(not torch.allclose(a[k], c[k], atol=1e-6) for k in a if a[k].is_floating_point())
+    # Resuming the second run keeps its provenance and ignores the file.
+    weights.unlink()
+    tr.train(tr.resume_config(second, max_steps=1))
+    meta = read_weights_metadata(second / tr.WEIGHTS)["metadata"]["training"]
+    assert meta["init_from"]["training"]["steps"] == 3 and meta["steps"] == 2
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(init_weights="/nonexistent/w.safetensors"), "--init weights file not found"),
+    (dict(model="ours"), "weights are for model 'ours-l', not 'ours'"),
+    (dict(model_overrides={"n_blocks": 2}), "do not fit"),
+])
+def test_bad_init_weights(data_dir, tmp_path, change, message):
+    run = tmp_path / "src"
+    tr.train(config(data_dir, run, max_steps=1))
+    kw = dict(init_weights=str(run / tr.WEIGHTS), max_steps=1)
+    kw.update(change)
+    with pytest.raises(InputError, match=message):
+        tr.train(config(data_dir, tmp_path / "run", **kw))
+    assert not (tmp_path / "run" / tr.CHECKPOINT).exists()

@@ -50,6 +50,9 @@ def _display(quiet: bool):
               help="Run folder for checkpoints, logs and weights [default: runs/train].")
 @click.option("--resume", type=click.Path(file_okay=False), default=None,
               help="Continue the run in this folder exactly where it stopped.")
+@click.option("--init", "init_weights", type=click.Path(dir_okay=False), default=None,
+              help="Start a new run from this weights file (fine-tuning; e.g. the shipped "
+                   "weights on your own data). The optimiser starts fresh.")
 @click.option("--epochs", type=click.IntRange(1), default=None, help="[default: 900]")
 @click.option("--patches-per-shape", type=click.IntRange(1), default=None, help="[default: 1000]")
 @click.option("--batch-size", type=click.IntRange(1), default=None, help="[default: 100]")
