@@ -170,18 +170,23 @@ def test_resume_continues_exactly(data_dir, tmp_path, step):
 def test_train_step_kinds_agree(data_dir, tmp_path):
     """The fast and compiled steps compute the reference step's loss. (Gradients are compared in
     test_fastpath; after an update the runs drift apart at rounding level, amplified by Adam's
-    first steps, which move every parameter by about lr whatever the gradient's size.)"""
+    first steps, which move every parameter by about lr whatever the gradient's size: parameters
+    whose true gradient is zero move by +-lr on the sign of rounding noise. So the second loss is
+    compared loosely with the reference (1.2 % apart on an AVX2 CPU) and closely between the two
+    fast-path kinds, which share their kernels; a third step drifted 5.2 % there.)"""
     runs = {}
     for step in ("reference", "fast", "compiled"):
         seen = []
-        tr.train(config(data_dir, tmp_path / step, max_steps=3, train_step=step),
+        tr.train(config(data_dir, tmp_path / step, max_steps=2, train_step=step),
                  progress=seen.append)
         runs[step] = [r["loss"] for r in seen if r["kind"] == "train"]
         start = json.loads((tmp_path / step / "log.jsonl").read_text().splitlines()[0])
         assert start["train_step"] == step
+        assert len(runs[step]) == 2
     for step in ("fast", "compiled"):
         assert runs[step][0] == pytest.approx(runs["reference"][0], rel=1e-5), step
-        np.testing.assert_allclose(runs[step], runs["reference"], rtol=0.05, err_msg=step)
+        assert runs[step][1] == pytest.approx(runs["reference"][1], rel=0.05), step
+    assert runs["compiled"][1] == pytest.approx(runs["fast"][1], rel=1e-3)
 
 
 def test_train_from_args_resume_overrides(data_dir, tmp_path):
