@@ -62,6 +62,16 @@ def _angles(a, b):
 # ------------------------------------------------------------------------------------------------
 # kernels
 # ------------------------------------------------------------------------------------------------
+def test_kernel_build_is_named_for_the_instruction_set():
+    """-march=native binaries must not be shared between CPUs through one cache folder."""
+    here = kernels.extension_name()
+    assert here == kernels.extension_name() and here.startswith("pcnormal_cpu_kernels_")
+    avx2 = kernels.extension_name("x86_64|avx avx2 fma sse4_2")
+    avx512 = kernels.extension_name("x86_64|avx avx2 avx512f fma sse4_2")
+    assert avx2 != avx512
+    assert kernels.extension_name("x86_64|avx avx2 avx512f fma sse4_2") == avx512
+
+
 @needs_kernels
 def test_cpp_knn_matches_torch_knn_and_puts_self_first():
     pos = _patches(128, q=4)

@@ -2,7 +2,10 @@
 
 The kernels live in ``_cpu_kernels.cpp`` next to this file and are compiled on first use with
 ``torch.utils.cpp_extension.load_inline`` (needs a C++ compiler and ninja; the build, ~30-60 s, is
-cached under ``~/.cache/torch_extensions`` or ``$TORCH_EXTENSIONS_DIR``). When the build is not
+cached under ``~/.cache/torch_extensions`` or ``$TORCH_EXTENSIONS_DIR``, in a folder named for this
+CPU's instruction set: the build uses ``-march=native``, so a cache shared between machines, a
+home directory on a cluster's nodes say, must not hand one CPU's binary to another, where AVX-512
+code would die of an illegal instruction). When the build is not
 possible, :func:`available` is False and callers fall back to the pure-torch implementations; nothing
 is printed.
 
@@ -59,6 +62,30 @@ def _flags():
     return flags
 
 
+def _cpu_features() -> str:
+    """What ``-march=native`` depends on: the architecture and, on Linux, the CPU's flags."""
+    import platform
+
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("flags", "Features")):
+                    flags = " ".join(sorted(set(line.split(":", 1)[1].split())))
+                    break
+    except OSError:
+        pass
+    return f"{platform.machine()}|{flags or platform.processor()}"
+
+
+def extension_name(features: Optional[str] = None) -> str:
+    """The build's name (its cache folder): one per instruction set, see the module docstring."""
+    import hashlib
+
+    text = _cpu_features() if features is None else features
+    return "pcnormal_cpu_kernels_" + hashlib.sha1(text.encode()).hexdigest()[:10]
+
+
 def load():
     """The compiled extension module, or None when it cannot be built (reason: :func:`build_error`)."""
     global _ext, _tried, _error
@@ -79,7 +106,7 @@ def load():
                 src = _SRC.read_text(encoding="utf-8")
                 buf = io.StringIO()
                 with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
-                    _ext = load_inline(name="pcnormal_cpu_kernels", cpp_sources=[_DECLS, src],
+                    _ext = load_inline(name=extension_name(), cpp_sources=[_DECLS, src],
                                        functions=["scan_fwd", "scan_bwd", "knn_patch",
                                                   "bn_train_fwd", "bn_train_bwd"],
                                        extra_cflags=_flags(), extra_ldflags=["-fopenmp"],
