@@ -1198,6 +1198,9 @@ def train_from_args(args: Dict[str, Any], progress: Optional[ProgressFn] = None)
     if isinstance(given.get("milestones"), str):
         given["milestones"] = [int(m) for m in given["milestones"].replace(" ", "").split(",") if m]
     run = given.pop("resume", None)
+    if run is not None and "init_weights" in given:
+        raise InputError("--init starts a new run from a weights file; --resume continues a run "
+                         "from its checkpoint: give one of them")
     if run is not None:
         given.pop("out", None)
         config = resume_config(run, **given)

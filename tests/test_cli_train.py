@@ -63,6 +63,15 @@ def test_make_dataset_train_resume_estimate(dataset, tmp_path):
     assert len(resume) == 1 and resume[0]["changed"]["epochs"] == [1, 2]
     assert [r["step"] for r in log if r["kind"] == "train"] == [2, 4]     # one record per epoch here
 
+    # Fine-tuning: a new run that starts from the first run's weights file.
+    ft = tmp_path / "ft"
+    res = run("train", "--data", dataset, "--list", "trainingset_no_noise.txt", "--out", ft,
+              "--init", out / "model.safetensors", "--epochs", 1, *SMALL)
+    assert res.exit_code == 0, res.output
+    start = _log(ft)[0]
+    assert start["init_from"]["file"] == "model.safetensors"
+    assert start["init_from"]["training"]["steps"] == 4
+
     # The run's weights are what `estimate --weights` takes, at the N it trained at.
     cloud = dataset / "ball.xyz"
     res = run("estimate", cloud, "--weights", out / "model.safetensors", "-o", tmp_path / "n.xyz",
@@ -89,6 +98,8 @@ def test_train_with_two_processes(dataset, tmp_path):
     (["--data", "{set}", "--list", "trainingset_no_noise.txt", "--processes", "9"],
      "at least --processes"),
     (["--resume", "{tmp}/no-run"], "no training checkpoint"),
+    (["--data", "{set}", "--list", "trainingset_no_noise.txt", "--init", "{tmp}/w.safetensors"],
+     "--init weights file not found"),
 ])
 def test_train_errors_are_one_line(dataset, tmp_path, args, message):
     args = [a.format(tmp=tmp_path, set=dataset) for a in args]

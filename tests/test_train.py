@@ -374,3 +374,9 @@ def test_bad_init_weights(data_dir, tmp_path, change, message):
     with pytest.raises(InputError, match=message):
         tr.train(config(data_dir, tmp_path / "run", **kw))
     assert not (tmp_path / "run" / tr.CHECKPOINT).exists()
+
+
+def test_init_and_resume_are_exclusive(tmp_path):
+    with pytest.raises(InputError, match="give one of them"):
+        tr.train_from_args({"resume": str(tmp_path),
+                            "init_weights": str(tmp_path / "w.safetensors")})
