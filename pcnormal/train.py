@@ -754,11 +754,11 @@ def train(config: TrainConfig, progress: Optional[ProgressFn] = None) -> TrainRe
     """
     t_start = time.monotonic()
     config.validate()
+    init = None if config.resume else initial_weights(config)   # before the run folder exists
     run_dir = _check_run_dir(config)
     log = RunLog(run_dir, progress)
 
     ckpt = load_checkpoint(run_dir) if config.resume else None
-    init = initial_weights(config) if ckpt is None else None
     threads_before = torch.get_num_threads()
     torch.set_num_threads(int(config.num_threads) if config.num_threads else
                           1 if config.processes > 1 else network_threads())

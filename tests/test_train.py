@@ -373,7 +373,7 @@ def test_bad_init_weights(data_dir, tmp_path, change, message):
     kw.update(change)
     with pytest.raises(InputError, match=message):
         tr.train(config(data_dir, tmp_path / "run", **kw))
-    assert not (tmp_path / "run" / tr.CHECKPOINT).exists()
+    assert not (tmp_path / "run").exists()                  # no half-made run folder
 
 
 def test_init_and_resume_are_exclusive(tmp_path):
