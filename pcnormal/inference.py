@@ -23,6 +23,7 @@ import torch
 
 from .errors import PcnormalError
 from .patches import build_index, extract_patches, to_world
+from .threads import cpu_flags
 
 __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_bf16",
            "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES"]
@@ -38,14 +39,9 @@ COMPILE_MIN_QUERIES = 4_000
 @functools.lru_cache(maxsize=1)
 def cpu_has_bf16() -> bool:
     """True when the CPU has native bf16 matrix support (AMX-BF16 or AVX512-BF16)."""
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"amx_bf16", "avx512_bf16"})
-    except OSError:
-        pass
+    flags = cpu_flags()
+    if flags:
+        return bool(flags & {"amx_bf16", "avx512_bf16"})
     try:  # non-Linux: torch's dispatch level; AMX implies bf16 tiles
         return "AMX" in str(torch.backends.cpu.get_cpu_capability()).upper()
     except Exception:  # noqa: BLE001

@@ -1,4 +1,5 @@
-"""How many CPU threads the network gets when the user names none (inference and training).
+"""How many CPU threads the network gets when the user names none (inference and training), and
+the CPU's instruction-set flags (:func:`cpu_flags`, for the bf16 and build-cache decisions).
 
 OpenMP teams wait for their slowest thread at every op, so a team larger than the cores other
 jobs leave free runs far slower than a small one: on the project's 2-core machine, with a training
@@ -8,6 +9,7 @@ instead of 5 s.
 """
 from __future__ import annotations
 
+import functools
 import os
 
 
@@ -23,3 +25,17 @@ def network_threads() -> int:
     except (AttributeError, OSError):
         busy = 0
     return max(1, min(cpus, cpus - busy))
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_flags() -> frozenset:
+    """The CPU's feature flags from /proc/cpuinfo (x86 ``flags``, Arm ``Features``); empty when
+    unknown (not Linux)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith(("flags", "Features")):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()

@@ -46,7 +46,7 @@ import torch
 from .datasets import Shape, load_dataset, sample_mesh_shapes
 from .errors import InputError, PcnormalError
 from .parallel import DataParallel, apply_step, fork_group
-from .threads import network_threads
+from .threads import cpu_flags, network_threads
 
 __all__ = ["TrainConfig", "TrainResult", "train", "train_from_args", "resume_config",
            "parse_patch_schedule", "lr_at", "patch_size_at", "TrainingSet", "load_checkpoint",
@@ -448,14 +448,7 @@ class ValidationSet:
 
 def cpu_has_amx() -> bool:
     """Whether this CPU has AMX bf16 tiles (Linux /proc/cpuinfo); False when unknown."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    return "amx_bf16" in line.split()
-    except OSError:
-        pass
-    return False
+    return "amx_bf16" in cpu_flags()
 
 
 def resolve_device(device: str) -> torch.device:

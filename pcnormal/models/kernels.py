@@ -66,16 +66,9 @@ def _cpu_features() -> str:
     """What ``-march=native`` depends on: the architecture and, on Linux, the CPU's flags."""
     import platform
 
-    flags = ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith(("flags", "Features")):
-                    flags = " ".join(sorted(set(line.split(":", 1)[1].split())))
-                    break
-    except OSError:
-        pass
-    return f"{platform.machine()}|{flags or platform.processor()}"
+    from ..threads import cpu_flags
+
+    return f"{platform.machine()}|{' '.join(sorted(cpu_flags())) or platform.processor()}"
 
 
 def extension_name(features: Optional[str] = None) -> str:
