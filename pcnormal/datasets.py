@@ -541,17 +541,46 @@ def find_meshes(meshes_dir: PathLike) -> list[Path]:
     return paths
 
 
+def random_stretch(rng: np.random.Generator, max_stretch: float) -> np.ndarray:
+    """A random symmetric 3x3 matrix ``R diag(s) R^T``: scaling by ``s_i`` along three random
+    orthogonal axes, each ``log s_i`` uniform in ``[-log max_stretch, log max_stretch]``."""
+    if not max_stretch >= 1.0:
+        raise InputError(f"the largest stretch must be >= 1, got {max_stretch}")
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))                       # uniform over rotations and reflections
+    s = np.exp(rng.uniform(-np.log(max_stretch), np.log(max_stretch), size=3))
+    return (q * s) @ q.T
+
+
+def stretched_name(name: str, copy: int) -> str:
+    """The cloud name of a mesh's ``copy``-th stretched copy (``copy`` >= 1)."""
+    return f"{name}_stretch{copy}"
+
+
 def mesh_clouds(path: PathLike, points: int = 100_000, seed: int = 0,
-                density_variants: bool = False) -> tuple[list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], dict]:
+                density_variants: bool = False, stretch_copy: int = 0,
+                max_stretch: float = 1.5) -> tuple[list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], dict]:
     """The clouds :func:`make_dataset` writes for one mesh, in memory.
 
     Returns ``[(name, points (P,3) float64, normals (P,3) float64, pidx (Q,) int64), ...]`` (clean,
     the three white-noise copies, then the density copies if asked) and a manifest entry with the
     normalisation (centre, diagonal) of the mesh.  A pure function of (mesh, points, seed, name).
+
+    ``stretch_copy = c >= 1`` gives the clouds of a new shape instead: the mesh stretched by
+    :func:`random_stretch` (a random anisotropic scaling, up to ``max_stretch`` along each of
+    three random axes, drawn from (seed, mesh name, c)) before sampling, so its curvatures and
+    edge angles are new while its normals stay exact (they come from the stretched mesh).  Its
+    clouds are named ``NAME_stretch{c}...``; the unstretched clouds do not depend on it.
     """
     path = Path(path)
     name = path.stem
     vertices, faces = read_mesh(path)
+    stretch = None
+    if stretch_copy:
+        stretch = random_stretch(np.random.default_rng(
+            np.random.SeedSequence([seed, zlib.crc32(name.encode()), stretch_copy])), max_stretch)
+        vertices = vertices @ stretch.T
+        name = stretched_name(name, stretch_copy)
     try:
         sampler = MeshSampler(vertices, faces)
     except InputError as err:
@@ -574,31 +603,46 @@ def mesh_clouds(path: PathLike, points: int = 100_000, seed: int = 0,
         out.append((cloud_name, p, n, pidx.astype(np.int64)))
     info = {"source": path.name, "centre": sampler.centre.tolist(), "diagonal": sampler.diagonal,
             "faces": int(len(faces)), "dropped_zero_area_faces": sampler.dropped_faces}
+    if stretch is not None:
+        info["stretch"] = stretch.tolist()          # applied to the vertices before normalising
     return out, info
+
+
+def _mesh_jobs(paths: Sequence[Path], stretched_copies: int,
+               max_stretch: float) -> list[tuple[Path, int]]:
+    """(mesh, copy) pairs: copy 0 is the mesh itself, 1..K its stretched copies."""
+    if int(stretched_copies) != stretched_copies or stretched_copies < 0:
+        raise InputError(f"stretched copies must be an integer >= 0, got {stretched_copies}")
+    if stretched_copies and not max_stretch >= 1.0:
+        raise InputError(f"the largest stretch must be >= 1, got {max_stretch}")
+    return [(p, c) for p in paths for c in range(int(stretched_copies) + 1)]
 
 
 def sample_mesh_shapes(meshes_dir: PathLike, points: int = 100_000, seed: int = 0,
                        density_variants: bool = False,
                        progress: Optional[Callable[[int], None]] = None,
-                       workers: int = 0) -> list[Shape]:
+                       workers: int = 0, stretched_copies: int = 0,
+                       max_stretch: float = 1.5) -> list[Shape]:
     """The clouds ``make_dataset`` would write for every mesh in ``meshes_dir``, as :class:`Shape`
     objects in memory (coordinates not rounded to the files' 6 decimals).  ``workers > 1``
-    samples the meshes in that many processes; the result is the same."""
+    samples the meshes in that many processes; the result is the same.  ``progress(1)`` is
+    called after each mesh and after each stretched copy."""
     if points < 1:
         raise InputError(f"points per cloud must be positive, got {points}")
-    paths = find_meshes(meshes_dir)
-    if workers > 1 and len(paths) > 1:
+    import functools
+
+    jobs = _mesh_jobs(find_meshes(meshes_dir), stretched_copies, max_stretch)
+    job = functools.partial(_mesh_job, points=points, seed=seed,
+                            density_variants=density_variants, max_stretch=max_stretch)
+    if workers > 1 and len(jobs) > 1:
         import concurrent.futures as cf
-        import functools
         import multiprocessing
 
-        job = functools.partial(mesh_clouds, points=points, seed=seed,
-                                density_variants=density_variants)
         with cf.ProcessPoolExecutor(max_workers=workers,
                                     mp_context=multiprocessing.get_context("fork")) as pool:
-            results = list(pool.map(job, paths))
+            results = list(pool.map(job, jobs))
     else:
-        results = (mesh_clouds(path, points, seed, density_variants) for path in paths)
+        results = (job(j) for j in jobs)
     shapes = []
     for clouds, _ in results:
         for name, p, n, pidx in clouds:
@@ -612,9 +656,15 @@ def sample_mesh_shapes(meshes_dir: PathLike, points: int = 100_000, seed: int = 
     return shapes
 
 
+def _mesh_job(path_copy: tuple[Path, int], points: int, seed: int, density_variants: bool,
+              max_stretch: float):
+    return mesh_clouds(path_copy[0], points, seed, density_variants, path_copy[1], max_stretch)
+
+
 def make_dataset(meshes_dir: PathLike, out_dir: PathLike, points: int = 100_000, seed: int = 0,
                  density_variants: bool = False,
-                 progress: Optional[Callable[[int], None]] = None) -> list[str]:
+                 progress: Optional[Callable[[int], None]] = None,
+                 stretched_copies: int = 0, max_stretch: float = 1.5) -> list[str]:
     """Sample a PCPNet-layout training set from every mesh in ``meshes_dir``.
 
     For each mesh ``NAME`` it writes ``NAME`` (clean) and ``NAME_noise_white_{1.00e-02,5.00e-02,
@@ -627,11 +677,15 @@ def make_dataset(meshes_dir: PathLike, out_dir: PathLike, points: int = 100_000,
     plus white noise).  Output is identical for the same seed, whatever else is in the folder,
     and the clean/noisy clouds do not depend on ``density_variants``.
 
-    ``progress(1)`` is called after each mesh.  Returns the names of the clouds written.
+    ``stretched_copies = K`` adds K new shapes per mesh, each the mesh under a random anisotropic
+    stretch of up to ``max_stretch`` (see :func:`mesh_clouds`), with the same set of clouds each,
+    named ``NAME_stretch{1..K}...``; the manifest records each stretch matrix.
+
+    ``progress(1)`` is called after each mesh and each stretched copy.  Returns the names of the clouds written.
     """
     if points < 1:
         raise InputError(f"--points must be positive, got {points}")
-    mesh_paths = find_meshes(meshes_dir)
+    jobs = _mesh_jobs(find_meshes(meshes_dir), stretched_copies, max_stretch)
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -640,13 +694,15 @@ def make_dataset(meshes_dir: PathLike, out_dir: PathLike, points: int = 100_000,
     written, clean, whitenoise = [], [], []
     manifest = {"points": points, "seed": seed, "crease_angle_deg": CREASE_ANGLE_DEG,
                 "noise_sigma_fraction_of_diagonal": {s: sig for s, sig in NOISE_LEVELS},
-                "density_variants": bool(density_variants), "shapes": {}}
-    for path in mesh_paths:
-        clouds, info = mesh_clouds(path, points, seed, density_variants)
+                "density_variants": bool(density_variants),
+                "stretched_copies": int(stretched_copies), "max_stretch": float(max_stretch),
+                "shapes": {}}
+    for path, copy in jobs:
+        clouds, info = mesh_clouds(path, points, seed, density_variants, copy, max_stretch)
         for cloud_name, p, n, pidx in clouds:
             write_shape(out_dir, cloud_name, p, n, pidx)
             written.append(cloud_name)
-        name = path.stem
+        name = stretched_name(path.stem, copy) if copy else path.stem
         clean.append(name)
         whitenoise += [name] + [name + s for s, _ in NOISE_LEVELS]
         manifest["shapes"][name] = info

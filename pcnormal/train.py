@@ -86,6 +86,8 @@ class TrainConfig:
     mesh_points: int = 100_000                         # points per cloud sampled from a mesh
     mesh_seed: int = 0                                 # make-dataset's --seed for those
     mesh_density_variants: bool = False                # also the two varying-density copies
+    mesh_stretched_copies: int = 0                     # K randomly stretched copies of each mesh
+    mesh_max_stretch: float = 1.5                      # ... up to this factor along each axis
     cache_dir: Optional[str] = None                    # optional parse cache (never the data folders)
     # --- model -----------------------------------------------------------------------------------
     model: str = "ours-l"                              # "ours" | "ours-l"
@@ -145,9 +147,12 @@ class TrainConfig:
                                 ("log-every", self.log_every, 1), ("val-every", self.val_every, 1),
                                 ("prefetch", self.prefetch, 1), ("val-queries", self.val_queries, 1),
                                 ("loader-workers", self.loader_workers, 0),
-                                ("processes", self.processes, 1)):
+                                ("processes", self.processes, 1),
+                                ("stretched-copies", self.mesh_stretched_copies, 0)):
             if int(value) != value or value < lo:
                 raise InputError(f"--{name} must be an integer >= {lo}, got {value}")
+        if not (self.mesh_max_stretch >= 1 and math.isfinite(self.mesh_max_stretch)):
+            raise InputError(f"--max-stretch must be >= 1, got {self.mesh_max_stretch}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise InputError(f"--lr must be positive, got {self.lr}")
         if self.weight_decay < 0:
@@ -275,7 +280,9 @@ def load_training_shapes(config: TrainConfig) -> List[Shape]:
     for mesh_dir in config.meshes:
         shapes += sample_mesh_shapes(mesh_dir, points=config.mesh_points, seed=config.mesh_seed,
                                      density_variants=config.mesh_density_variants,
-                                     workers=config.loader_workers)
+                                     workers=config.loader_workers,
+                                     stretched_copies=config.mesh_stretched_copies,
+                                     max_stretch=config.mesh_max_stretch)
     names = [s.name for s in shapes]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
@@ -641,6 +648,10 @@ def _weights_metadata(config: TrainConfig, state: "_State") -> Dict[str, Any]:
         "patches_per_shape": config.patches_per_shape, "train_seconds": round(state.train_seconds, 1),
         "compute_seconds": {k: round(v, 1) for k, v in state.compute_seconds.items()},
         "data": [list(p) for p in zip(config.data, config.lists)], "meshes": config.meshes,
+        "mesh_sampling": {"points": config.mesh_points, "seed": config.mesh_seed,
+                          "density_variants": config.mesh_density_variants,
+                          "stretched_copies": config.mesh_stretched_copies,
+                          "max_stretch": config.mesh_max_stretch},
         "best_val_rmse": state.best_val, "init_from": state.init_from}}
 
 

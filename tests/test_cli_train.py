@@ -108,3 +108,28 @@ def test_train_errors_are_one_line(dataset, tmp_path, args, message):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("pcnormal: error:") and message in lines[0]
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_stretched_copies_from_make_dataset_and_train(dataset, tmp_path):
+    meshes = dataset.parent / "meshes"
+    res = run("make-dataset", meshes, tmp_path / "set", "--points", 800, "--seed", 3,
+              "--stretched-copies", 1, "--max-stretch", 1.8, "--quiet")
+    assert res.exit_code == 0, res.output
+    names = (tmp_path / "set" / "trainingset_no_noise.txt").read_text().split()
+    assert names == ["ball", "ball_stretch1", "cube", "cube_stretch1"]
+    # The unstretched clouds are those of the fixture's run (same seed, same meshes).
+    assert (tmp_path / "set" / "cube.xyz").read_bytes() == (dataset / "cube.xyz").read_bytes()
+    assert (tmp_path / "set" / "cube_stretch1.xyz").read_bytes() != (dataset / "cube.xyz").read_bytes()
+
+    out = tmp_path / "run"
+    res = run("train", "--meshes", meshes, "--stretched-copies", 1, "--max-stretch", 1.8,
+              "--density-variants", "--out", out, "--epochs", 1, *SMALL)
+    assert res.exit_code == 0, res.output
+    assert _log(out)[0]["n_shapes"] == 2 * 2 * 6            # meshes x (itself + copy) x clouds
+    from pcnormal.models import read_weights_metadata
+    sampling = read_weights_metadata(out / "model.safetensors")["metadata"]["training"]["mesh_sampling"]
+    assert sampling["stretched_copies"] == 1 and sampling["max_stretch"] == 1.8
+    assert sampling["density_variants"] is True
+
+    res = run("make-dataset", meshes, tmp_path / "bad", "--max-stretch", 0.5, "--quiet")
+    assert res.exit_code == 2 and "0.5" in res.stderr

@@ -292,3 +292,61 @@ def test_make_dataset_errors(tmp_path):
     write_ply(bad / "tri.ply", CUBE_V[:3], [[0, 1, 7]])
     with pytest.raises(InputError, match="vertex that does not exist"):
         ds.make_dataset(bad, tmp_path / "out")
+
+
+def test_stretched_copy_is_a_new_shape_with_exact_normals(mesh_dir, tmp_path):
+    """A stretched ball is an ellipsoid: its clouds carry the ellipsoid's normals, not the
+    ball's radial ones, and the unstretched clouds are the same with or without copies."""
+    out, plain = tmp_path / "out", tmp_path / "plain"
+    calls = []
+    names = ds.make_dataset(mesh_dir, out, points=4000, seed=2, stretched_copies=2,
+                            max_stretch=2.0, progress=calls.append)
+    ds.make_dataset(mesh_dir, plain, points=4000, seed=2)
+    assert calls == [1] * 6                                   # 2 meshes x (itself + 2 copies)
+    assert names[:8] == ["ball", "ball_noise_white_1.00e-02", "ball_noise_white_5.00e-02",
+                         "ball_noise_white_1.00e-01", "ball_stretch1",
+                         "ball_stretch1_noise_white_1.00e-02", "ball_stretch1_noise_white_5.00e-02",
+                         "ball_stretch1_noise_white_1.00e-01"]
+    assert len(names) == 24
+    assert ds.read_list(out / "trainingset_no_noise.txt") == [
+        "ball", "ball_stretch1", "ball_stretch2", "cube", "cube_stretch1", "cube_stretch2"]
+    for name in ("ball.xyz", "cube_noise_white_1.00e-01.xyz", "ball.normals"):
+        assert (out / name).read_bytes() == (plain / name).read_bytes()
+    import json
+    manifest = json.loads((out / "make_dataset.json").read_text())
+    assert manifest["stretched_copies"] == 2 and manifest["max_stretch"] == 2.0
+    a1 = np.array(manifest["shapes"]["ball_stretch1"]["stretch"])
+    a2 = np.array(manifest["shapes"]["ball_stretch2"]["stretch"])
+    assert not np.allclose(a1, a2)
+    for a in (a1, a2):
+        np.testing.assert_allclose(a, a.T)
+        assert np.all(np.linalg.eigvalsh(a) >= 0.5 - 1e-12) and np.all(np.linalg.eigvalsh(a) <= 2.0)
+    info = manifest["shapes"]["ball_stretch1"]
+    s = ds.load_shape(out, "ball_stretch1")
+    # The ball is 3 u + 1 (|u| = 1); stretched, w = A (3 u + 1); w = p * diagonal + centre.
+    w = s.points * info["diagonal"] + np.array(info["centre"])
+    inv = np.linalg.inv(a1)
+    exact = (inv @ (w @ inv.T - 1.0).T).T                     # gradient of |A^-1 w - 1|^2
+    exact /= np.linalg.norm(exact, axis=1, keepdims=True)
+
+    def worst(n):
+        return np.degrees(np.arccos(np.clip(np.abs(np.einsum("nd,nd->n", n, exact)), 0, 1))).max()
+
+    assert worst(s.normals) < 3.0
+    centre = (a1 @ np.ones(3) - np.array(info["centre"])) / info["diagonal"]
+    radial = s.points - centre
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    assert worst(radial) > 5.0                                # so the check above can fail
+    mem = {x.name: x for x in ds.sample_mesh_shapes(mesh_dir, points=4000, seed=2,
+                                                     stretched_copies=2, max_stretch=2.0)}
+    assert sorted(mem) == sorted(names)
+    np.testing.assert_allclose(mem["cube_stretch2"].points,
+                               ds.load_shape(out, "cube_stretch2").points, atol=6e-7)
+
+
+def test_stretched_copies_errors(mesh_dir, tmp_path):
+    with pytest.raises(InputError, match="largest stretch must be >= 1"):
+        ds.make_dataset(mesh_dir, tmp_path / "a", points=100, stretched_copies=1, max_stretch=0.5)
+    with pytest.raises(InputError, match="stretched copies must be an integer >= 0"):
+        ds.sample_mesh_shapes(mesh_dir, points=100, stretched_copies=-1)
+    assert not (tmp_path / "a").exists()

@@ -17,15 +17,23 @@ from . import options
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--density-variants", is_flag=True,
               help="Also write the gradient and striped varying-density copies.")
+@click.option("--stretched-copies", type=click.IntRange(0), default=0, show_default=True,
+              help="K more shapes per mesh: the mesh under a random anisotropic stretch (up to "
+                   "--max-stretch along each of three random axes), sampled the same way.")
+@click.option("--max-stretch", type=click.FloatRange(1.0), default=1.5, show_default=True,
+              help="Largest stretch factor along an axis.")
 @options.quiet
 @options.user_errors
-def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, quiet):
+def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretched_copies,
+                     max_stretch, quiet):
     """Sample every mesh in MESHES_DIR (area-uniform, crease-aware normals) into OUT_DIR: clean
     plus white noise at 0.12%, 0.6% and 1.2% of the bounding-box diagonal, with list files."""
-    from ..datasets import make_dataset
+    from ..datasets import find_meshes, make_dataset
 
-    n_meshes = sum(1 for _ in Path(meshes_dir).glob("*.ply"))
-    with progress_bar("sampling meshes", total=n_meshes, quiet=quiet) as bar:
+    n_meshes = len(find_meshes(meshes_dir))
+    with progress_bar("sampling meshes", total=n_meshes * (stretched_copies + 1),
+                      quiet=quiet) as bar:
         names = make_dataset(meshes_dir, out_dir, points=points, seed=seed,
-                             density_variants=density_variants, progress=bar)
+                             density_variants=density_variants, progress=bar,
+                             stretched_copies=stretched_copies, max_stretch=max_stretch)
     stderr_console(quiet).print(f"wrote {len(names)} clouds to {out_dir}")

@@ -44,6 +44,13 @@ def _display(quiet: bool):
 @click.option("--list", "lists", multiple=True, help="List of shape names for each --data.")
 @click.option("--meshes", multiple=True, type=click.Path(file_okay=False),
               help="Mesh folder sampled in memory as `pcnormal make-dataset` would (repeatable).")
+@click.option("--density-variants", "mesh_density_variants", is_flag=True, default=None,
+              help="With --meshes: also the gradient and striped varying-density copies.")
+@click.option("--stretched-copies", "mesh_stretched_copies", type=click.IntRange(0), default=None,
+              help="With --meshes: K more shapes per mesh, each randomly stretched "
+                   "(see make-dataset) [default: 0].")
+@click.option("--max-stretch", "mesh_max_stretch", type=click.FloatRange(1.0), default=None,
+              help="Largest stretch factor along an axis [default: 1.5].")
 @click.option("--model", type=click.Choice(["ours-l", "ours"]), default=None,
               help="Variant [default: ours-l].")
 @click.option("--out", type=click.Path(file_okay=False), default=None,
