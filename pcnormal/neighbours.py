@@ -21,6 +21,7 @@ Conventions
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator
 from typing import Optional, Tuple
 
@@ -64,6 +65,8 @@ class KNNIndex:
         Bounding-box centre subtracted from every point (world = centred + centre).
     centred_points : (P, 3) float64
         The cloud in the centred frame, in cloud order; estimators compute in this frame.
+        Made from :attr:`local_points` on first use and kept (the patch pipeline and the
+        classical estimators never need it, so a training set of many clouds holds one copy).
     local_points : (P, 3) float64
         ``centred_points[order]``: the same points in the index's internal order.
     order : (P,) int64
@@ -80,16 +83,20 @@ class KNNIndex:
             raise ValueError("cannot build a neighbour index on an empty point cloud")
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         self.centre = 0.5 * (lo + hi)
-        self.centred_points = np.ascontiguousarray(pts - self.centre)
-        self.order = np.argsort(_morton_codes(self.centred_points, hi - lo), kind="stable")
+        centred = pts - self.centre
+        self.order = np.argsort(_morton_codes(centred, hi - lo), kind="stable")
         self.rank = np.empty_like(self.order)
         self.rank[self.order] = np.arange(len(self.order))
-        self.local_points = np.ascontiguousarray(self.centred_points[self.order])
+        self.local_points = np.ascontiguousarray(centred[self.order])
         self.tree = cKDTree(self.local_points, leafsize=LEAFSIZE)
+
+    @functools.cached_property
+    def centred_points(self) -> np.ndarray:
+        return np.ascontiguousarray(self.local_points[self.rank])
 
     @property
     def n_points(self) -> int:
-        return int(self.centred_points.shape[0])
+        return int(self.local_points.shape[0])
 
     def __len__(self) -> int:
         return self.n_points

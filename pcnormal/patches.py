@@ -93,7 +93,9 @@ def extract_patches(points: np.ndarray, index, query_idx: np.ndarray, patch_size
         index = build_index(points)
     query_idx = np.asarray(query_idx, dtype=np.int64).reshape(-1)
     n = int(patch_size)
-    cloud = index.centred_points                                          # (P, 3) float64
+    # Gathered in the index's spatial order (local positions): the same float64 coordinates as
+    # index.centred_points, from memory that neighbours share.
+    cloud = index.local_points                                            # (P, 3) float64
     p_total = cloud.shape[0]
     k = min(n, p_total)
     q = query_idx.shape[0]
@@ -101,11 +103,13 @@ def extract_patches(points: np.ndarray, index, query_idx: np.ndarray, patch_size
         return Patches(np.zeros((0, n, 3), np.float32), np.zeros((0, 3, 3), np.float32),
                        None if normals is None else np.zeros((0, 3), np.float32),
                        np.zeros(0), np.zeros((0, n), np.int64))
-    dist, idx = index.query(query_idx, k, workers=workers)               # (Q, k) nearest-first
+    local_q = index.rank[query_idx]
+    dist, local = index.query_local(local_q, k, workers=workers)          # (Q, k) nearest-first
     if k < n:                                                             # repeat cyclically
-        idx = idx[:, np.arange(n) % k]
+        local = local[:, np.arange(n) % k]
     radius = dist[:, -1].astype(np.float64)                               # (Q,)
-    pos = cloud[idx] - cloud[query_idx][:, None, :]                       # (Q, N, 3) float64
+    pos = np.take(cloud, local, axis=0) - cloud[local_q][:, None, :]      # (Q, N, 3) float64
+    idx = index.order[local]                                              # cloud indices
     scale = np.where(radius > 0.0, radius, 1.0)
     pos /= scale[:, None, None]
     rot = pca_frames(pos)                                                 # (Q, 3, 3)

@@ -290,6 +290,24 @@ def load_training_shapes(config: TrainConfig) -> List[Shape]:
     return shapes
 
 
+def release_free_memory() -> None:
+    """Hand the C heap's free pages back to the OS (glibc's ``malloc_trim``; a no-op elsewhere).
+
+    Sampling and indexing hundreds of clouds leaves their temporaries as free holes in the heap,
+    which glibc keeps: measured on 24 clouds of 100k points, 12.7 MB per cloud before, 9.5 after.
+    Called once the training set is built, before the data-parallel ranks fork and share it.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return
+    trim(0)
+
+
 class TrainingSet:
     """Clouds with their kd-trees, the per-epoch centre sampler and the batch builder."""
 
@@ -302,15 +320,18 @@ class TrainingSet:
             if len(s) < min_points:
                 raise InputError(f"training shape {s.name!r} has {len(s)} points, fewer than the "
                                  f"patch size {min_points}")
-        self.shapes = list(shapes)
-        self.trees = [build_tree(s.points) for s in self.shapes]
-        sizes = np.array([len(s) for s in self.shapes], dtype=np.int64)
-        self.ends = np.cumsum(sizes)
-        self.starts = self.ends - sizes
+        # Only the names, normals and kd-trees are kept: an index holds the points (in its own
+        # order), so the shapes' own coordinate arrays can be freed once the set is built.
+        self.names = [s.name for s in shapes]
+        self.normals = [s.normals for s in shapes]
+        self.trees = [build_tree(s.points) for s in shapes]
+        self.sizes = np.array([len(s) for s in shapes], dtype=np.int64)
+        self.ends = np.cumsum(self.sizes)
+        self.starts = self.ends - self.sizes
         self.total = int(self.ends[-1])
 
     def centres_per_epoch(self, per_shape: int) -> int:
-        return int(sum(min(per_shape, len(s)) for s in self.shapes))
+        return int(np.minimum(self.sizes, per_shape).sum())
 
     def epoch_centres(self, epoch: int, seed: int, per_shape: int) -> np.ndarray:
         """Global point ids of epoch ``epoch``'s centres, in training order (a pure function)."""
@@ -328,9 +349,8 @@ class TrainingSet:
         nrm = np.empty((len(gids), 3), np.float32)
         for s in np.unique(shape_of):
             rows = np.flatnonzero(shape_of == s)
-            shape = self.shapes[s]
-            p = extract_patches(shape.points, self.trees[s], local[rows], patch_size=patch_size,
-                                normals=shape.normals, workers=1)
+            p = extract_patches(None, self.trees[s], local[rows], patch_size=patch_size,
+                                normals=self.normals[s], workers=1)
             pos[rows] = p.pos
             nrm[rows] = p.normal
         return pos, nrm
@@ -804,9 +824,9 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
     device = resolve_device(config.device)
     precision = resolve_precision(config.precision, device)
 
-    shapes = load_training_shapes(config)
     max_n = max(n for _, n in config.schedule())
-    ts = TrainingSet(shapes, min_points=max_n)
+    ts = TrainingSet(load_training_shapes(config), min_points=max_n)
+    release_free_memory()
     val = None
     if config.val_data is not None:
         val = ValidationSet(load_dataset(config.val_data, config.val_list,
@@ -822,7 +842,7 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
     def rank_main(group: Optional[DataParallel]):
         rank0 = group is None or group.rank == 0
         return _run_rank(config, run_dir, log if rank0 else _NullLog(), ckpt, t_start, ts,
-                         val if rank0 else None, device, precision, shapes, n_centres,
+                         val if rank0 else None, device, precision, n_centres,
                          steps_per_epoch, group, init)
 
     if config.processes == 1:
@@ -839,7 +859,7 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
     return result
 
 
-def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, shapes, n_centres,
+def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, n_centres,
               steps_per_epoch, group, init=None) -> TrainResult:
     """Build the model and the loader and train: the whole run, or one rank's part of it."""
     from .models import build_model, mambahfit_loss
@@ -866,14 +886,14 @@ def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, s
                              shard=(0, 1) if group is None else (group.rank, group.world))
     try:
         return _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, device,
-                     precision, shapes, n_centres, steps_per_epoch, mambahfit_loss, group)
+                     precision, n_centres, steps_per_epoch, mambahfit_loss, group)
     finally:
         if loader is not None:
             loader.close()
 
 
 def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, device, precision,
-          shapes, n_centres, steps_per_epoch, mambahfit_loss, group=None) -> TrainResult:
+          n_centres, steps_per_epoch, mambahfit_loss, group=None) -> TrainResult:
     rank0 = group is None or group.rank == 0
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -890,14 +910,14 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                    "train_step": step_kind, "threads": torch.get_num_threads(),
                    "processes": config.processes})
     else:
-        log.write({"kind": "start", "step": 0, "epoch": 0, "n_shapes": len(shapes),
+        log.write({"kind": "start", "step": 0, "epoch": 0, "n_shapes": len(ts.names),
                    "n_points": ts.total, "centres_per_epoch": n_centres,
                    "steps_per_epoch": steps_per_epoch, "device": str(device), "precision": precision,
                    "train_step": step_kind,
                    "threads": torch.get_num_threads(), "processes": config.processes,
                    "model": config.model, "init_from": state.init_from,
                    "n_params": sum(p.numel() for p in model.parameters()),
-                   "shapes": [s.name for s in shapes]})
+                   "shapes": ts.names})
     if rank0:
         _atomic_write_text(run_dir / CONFIG, json.dumps(config.to_dict(), indent=1) + "\n")
 

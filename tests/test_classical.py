@@ -90,6 +90,15 @@ def test_index_is_centred_float64():
     np.testing.assert_allclose(index.centre, off, atol=0.1)
 
 
+def test_index_keeps_one_copy_of_the_points():
+    p, _ = sphere(500)
+    p = p + np.array([3.0, -1.0, 2.0])
+    index = build_tree(p)
+    assert "centred_points" not in vars(index)          # made on first use only
+    np.testing.assert_array_equal(index.centred_points, p - index.centre)   # the same bits
+    np.testing.assert_array_equal(index.local_points, index.centred_points[index.order])
+
+
 def test_batches_cover_queries():
     p, _ = sphere(3000)
     index = build_tree(p)
