@@ -1,7 +1,6 @@
 """``pcnormal make-dataset``: sample PCPNet-layout training clouds from triangle meshes."""
 from __future__ import annotations
 
-
 import click
 
 from ..progress import progress_bar, stderr_console
