@@ -272,11 +272,50 @@ def lr_at(config: TrainConfig, epoch: int) -> float:
 # Data
 # ---------------------------------------------------------------------------------------------
 
+#: Peak memory per training point while the set is built (points, normals, kd-tree and the heap
+#: the sampling leaves behind): measured 12.7 MB per 100k-point cloud before the trim, 9.5 after.
+BYTES_PER_TRAINING_POINT = 130
+
+
+def available_memory() -> Optional[int]:
+    """Bytes the kernel says can be allocated without swapping (Linux MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(n_points: int, what: str, available: Optional[int] = None) -> None:
+    """Refuse, with the numbers, a training set that cannot fit: better than being killed by the
+    OOM killer after minutes of sampling."""
+    available = available_memory() if available is None else available
+    need = int(n_points) * BYTES_PER_TRAINING_POINT
+    if available is not None and need > available:
+        gib = 1 << 30
+        raise InputError(f"{what}: {n_points:,} points need about {need / gib:.1f} GiB of memory "
+                         f"to train on, {available / gib:.1f} GiB is available (use fewer "
+                         f"--stretched-copies, no --density-variants, or fewer meshes)")
+
+
 def load_training_shapes(config: TrainConfig) -> List[Shape]:
     """Every training cloud named by the config: PCPNet folders, then mesh folders."""
+    from .datasets import DENSITY_VARIANTS, NOISE_LEVELS, find_meshes
+
     shapes: List[Shape] = []
     for data_dir, list_file in zip(config.data, config.lists):
         shapes += load_dataset(data_dir, list_file, cache_dir=config.cache_dir)
+    per_mesh = ((1 + len(NOISE_LEVELS) + (len(DENSITY_VARIANTS) if config.mesh_density_variants
+                                          else 0))
+                * (1 + config.mesh_stretched_copies) * config.mesh_points)
+    n_meshes = sum(len(find_meshes(m)) for m in config.meshes)
+    if n_meshes:
+        # The loaded PCPNet clouds already hold their points; their kd-trees are still to come.
+        check_memory(n_meshes * per_mesh + sum(len(s) for s in shapes) // 2,
+                     f"{n_meshes} meshes x {per_mesh // config.mesh_points} clouds")
     for mesh_dir in config.meshes:
         shapes += sample_mesh_shapes(mesh_dir, points=config.mesh_points, seed=config.mesh_seed,
                                      density_variants=config.mesh_density_variants,

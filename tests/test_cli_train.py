@@ -133,3 +133,20 @@ def test_stretched_copies_from_make_dataset_and_train(dataset, tmp_path):
 
     res = run("make-dataset", meshes, tmp_path / "bad", "--max-stretch", 0.5, "--quiet")
     assert res.exit_code == 2 and "0.5" in res.stderr
+
+
+def test_training_set_too_big_for_memory_is_refused_before_sampling(dataset, tmp_path, monkeypatch):
+    import pcnormal.train as tr
+
+    monkeypatch.setattr(tr, "available_memory", lambda: 50 << 20)      # 50 MiB
+    sampled = []
+    monkeypatch.setattr(tr, "sample_mesh_shapes", lambda *a, **k: sampled.append(1) or [])
+    res = run("train", "--meshes", dataset.parent / "meshes", "--stretched-copies", 3,
+              "--out", tmp_path / "run", *SMALL)
+    assert res.exit_code == 1 and not sampled
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "2 meshes x 16 clouds" in lines[0]
+    assert "GiB of memory" in lines[0] and "0.0 GiB is available" in lines[0]
+    with pytest.raises(tr.InputError):
+        tr.check_memory(10**9, "x", available=10**9)
+    tr.check_memory(10**6, "x", available=10**9)                         # fits: no error
