@@ -608,6 +608,12 @@ def mesh_clouds(path: PathLike, points: int = 100_000, seed: int = 0,
     return out, info
 
 
+def clouds_per_mesh(density_variants: bool = False, stretched_copies: int = 0) -> int:
+    """How many clouds :func:`sample_mesh_shapes` / :func:`make_dataset` make from one mesh."""
+    per_shape = 1 + len(NOISE_LEVELS) + (len(DENSITY_VARIANTS) if density_variants else 0)
+    return per_shape * (1 + int(stretched_copies))
+
+
 def _mesh_jobs(paths: Sequence[Path], stretched_copies: int,
                max_stretch: float) -> list[tuple[Path, int]]:
     """(mesh, copy) pairs: copy 0 is the mesh itself, 1..K its stretched copies."""

@@ -303,19 +303,17 @@ def check_memory(n_points: int, what: str, available: Optional[int] = None) -> N
 
 def load_training_shapes(config: TrainConfig) -> List[Shape]:
     """Every training cloud named by the config: PCPNet folders, then mesh folders."""
-    from .datasets import DENSITY_VARIANTS, NOISE_LEVELS, find_meshes
+    from .datasets import clouds_per_mesh, find_meshes
 
     shapes: List[Shape] = []
     for data_dir, list_file in zip(config.data, config.lists):
         shapes += load_dataset(data_dir, list_file, cache_dir=config.cache_dir)
-    per_mesh = ((1 + len(NOISE_LEVELS) + (len(DENSITY_VARIANTS) if config.mesh_density_variants
-                                          else 0))
-                * (1 + config.mesh_stretched_copies) * config.mesh_points)
+    clouds = clouds_per_mesh(config.mesh_density_variants, config.mesh_stretched_copies)
     n_meshes = sum(len(find_meshes(m)) for m in config.meshes)
     if n_meshes:
         # The loaded PCPNet clouds already hold their points; their kd-trees are still to come.
-        check_memory(n_meshes * per_mesh + sum(len(s) for s in shapes) // 2,
-                     f"{n_meshes} meshes x {per_mesh // config.mesh_points} clouds")
+        check_memory(n_meshes * clouds * config.mesh_points + sum(len(s) for s in shapes) // 2,
+                     f"{n_meshes} meshes x {clouds} clouds")
     for mesh_dir in config.meshes:
         shapes += sample_mesh_shapes(mesh_dir, points=config.mesh_points, seed=config.mesh_seed,
                                      density_variants=config.mesh_density_variants,
