@@ -838,12 +838,11 @@ def initial_weights(config: TrainConfig) -> Optional[Tuple[Dict[str, torch.Tenso
     if config.init_weights is None:
         return None
     from .errors import WeightsError
-    from .models import build_model, load_weights, read_weights_metadata
+    from .models import build_model, load_weights
 
     path = Path(config.init_weights)
     try:
         source = load_weights(path, variant=config.model)
-        meta = read_weights_metadata(path)["metadata"]
     except WeightsError as err:
         raise InputError(f"--init: {err}") from None
     state = {k: v.float() if v.is_floating_point() else v
@@ -853,7 +852,7 @@ def initial_weights(config: TrainConfig) -> Optional[Tuple[Dict[str, torch.Tenso
         if name not in state or tuple(state[name].shape) != tuple(ref.shape):
             raise InputError(f"{path}: --init weights do not fit the {config.model!r} model this "
                              f"run builds (tensor {name}); check the model overrides")
-    return state, {"file": path.name, "training": meta.get("training")}
+    return state, {"file": path.name, "training": source.weights_metadata.get("training")}
 
 
 def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float,
