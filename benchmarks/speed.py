@@ -1,6 +1,7 @@
 """Throughput of MambaH-Fit on this machine: the plain reference vs the fast path, side by side.
 
-    python benchmarks/speed.py --quick            # ~3 min: Ours-L and Ours, N = 700
+    python benchmarks/speed.py --quick            # ~3 min: Ours-L and Ours, N = 700, the
+                                                  # precisions --precision auto can pick here
     python benchmarks/speed.py                    # more batch sizes, fp32 and bf16, part-wise compile
     python benchmarks/speed.py --json out.json    # also write the result dict
 
@@ -257,14 +258,16 @@ def _angles(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
 def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 700,
                         infer_batches: Sequence[int] = (8, 64),
                         train_batches: Sequence[int] = (16, 32),
-                        precisions: Sequence[str] = ("fp32", "mixed", "fast", "bf16"),
+                        precisions: Optional[Sequence[str]] = None,
                         threads: int = 2, repeats: int = 3, quick: bool = False,
                         compile: bool = True, cloud: Optional[str] = DEFAULT_CLOUD,
                         weights: Union[None, str, Sequence[str]] = None, ref_batch: int = 8,
                         micro_batch: int = fastpath.DEFAULT_MICRO_BATCH,
                         progress=None) -> Dict[str, Any]:
     """Measure; returns a JSON-serialisable dict (see the module docstring). ``weights``: a
-    trained weights file, or several; each variant uses the one of its own kind, if any."""
+    trained weights file, or several; each variant uses the one of its own kind, if any.
+    ``precisions``: the fast path's precisions to time [default: all four; with ``quick``, those
+    ``--precision auto`` can pick on this CPU]."""
     say = progress or (lambda msg: None)
     files = [weights] if isinstance(weights, (str, Path)) else list(weights or [])
     trained = {}
@@ -272,16 +275,24 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
         if Path(f).exists():
             trained.setdefault(_weights_variant(f), str(f))
     acc_n = 128
+    bf16_hw = fastpath.resolve_fast_precision("auto", torch.device("cpu")) != "fp32"
     if quick:
         infer_batches, train_batches, repeats = (32,), (16,), 2
-        precisions = tuple(p for p in precisions if p in ("mixed", "fast", "bf16")) or ("fp32",)
         ref_batch, acc_n = min(ref_batch, 4), 64
+        if precisions is None:
+            # What --precision auto can pick on this CPU: the bf16 modes where the hardware has
+            # bf16 (AMX/AVX512-BF16), else fp32 alone (emulated bf16 is slower than fp32 there).
+            precisions = ("mixed", "fast", "bf16") if bf16_hw else ("fp32",)
+    if precisions is None:
+        precisions = ("fp32", "mixed", "fast", "bf16")
+    unknown = [p for p in precisions if p not in ("fp32", "mixed", "fast", "bf16")]
+    if unknown:
+        raise ValueError(f"unknown precision(s) {unknown}: use fp32, mixed, fast, bf16")
     t_start = time.perf_counter()
     out: Dict[str, Any] = {
         "machine": {"threads": threads, "torch": torch.__version__,
                     "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
-                    "bf16_hardware": fastpath.resolve_fast_precision("auto", torch.device("cpu"))
-                    != "fp32", "cpp_kernels": kernels.available(),
+                    "bf16_hardware": bf16_hw, "cpp_kernels": kernels.available(),
                     "cpp_kernels_error": kernels.build_error(),
                     "loadavg": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
         "n": n, "quick": quick, "variants": {}}
@@ -503,7 +514,11 @@ def format_report(r: Dict[str, Any]) -> str:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="one batch size, bf16 only (~3 min)")
+    ap.add_argument("--quick", action="store_true",
+                    help="one batch size; only the precisions --precision auto can pick on this "
+                         "CPU: mixed/fast/bf16 with bf16 hardware, else fp32 (~3 min)")
+    ap.add_argument("--precisions", default=None,
+                    help="comma-separated fast-path precisions to time (fp32,mixed,fast,bf16)")
     ap.add_argument("--variants", default="ours-l,ours")
     ap.add_argument("--n", type=int, default=700)
     ap.add_argument("--threads", type=int, default=2)
@@ -516,6 +531,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = ap.parse_args(argv)
     r = run_speed_benchmark(variants=[v for v in args.variants.split(",") if v], n=args.n,
                             threads=args.threads, repeats=args.repeats, quick=args.quick,
+                            precisions=(None if args.precisions is None
+                                        else [p for p in args.precisions.split(",") if p]),
                             compile=not args.no_compile, cloud=args.cloud, weights=args.weights,
                             progress=lambda m: print(m, file=sys.stderr, flush=True))
     print(format_report(r))

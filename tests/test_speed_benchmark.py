@@ -31,3 +31,25 @@ def test_speed_benchmark_quick_run(speed, tmp_path):
                                                   "head"}
     text = speed.format_report(r)
     assert "== ours-l" in text and "x ref (wall)" in text and "breakdown reference fp32" in text
+
+
+def test_speed_benchmark_quick_times_what_auto_can_pick(speed, tmp_path):
+    r = speed.run_speed_benchmark(variants=["ours-l"], n=32, quick=True, compile=False,
+                                  threads=1, cloud=str(tmp_path / "no-such-cloud.xyz"))
+    timed = {x["precision"] for x in r["variants"]["ours-l"]["inference"]
+             if x["impl"] != "reference"}
+    expected = {"mixed", "fast", "bf16"} if r["machine"]["bf16_hardware"] else {"fp32"}
+    assert timed == expected
+
+
+def test_speed_benchmark_explicit_precisions(speed, tmp_path):
+    r = speed.run_speed_benchmark(variants=["ours-l"], n=32, quick=True, compile=False,
+                                  threads=1, cloud=str(tmp_path / "no-such-cloud.xyz"),
+                                  precisions=["fp32", "mixed"])
+    res = r["variants"]["ours-l"]
+    assert {x["precision"] for x in res["inference"] if x["impl"] != "reference"} == {"fp32",
+                                                                                      "mixed"}
+    assert set(res["accuracy_by_precision"]) == {"fp32", "mixed"}
+    with pytest.raises(ValueError, match="unknown precision"):
+        speed.run_speed_benchmark(variants=["ours-l"], n=32, quick=True, compile=False,
+                                  precisions=["fp16"])
