@@ -36,7 +36,8 @@ prepare)
 import json, os, shutil, subprocess, sys, tarfile
 from pathlib import Path
 from pcnormal.datasets import find_meshes, read_list, resolve_list
-from pcnormal.train import export_for_transfer, load_checkpoint
+from pcnormal.train import load_checkpoint
+from pcnormal.transfer import export_for_transfer
 
 run, pack = Path(sys.argv[1]), Path(sys.argv[2])
 MIB = 1 << 20
@@ -103,7 +104,8 @@ run)
 import json, os, sys, tarfile, time
 from pathlib import Path
 import torch
-from pcnormal.train import (export_for_transfer, import_transfer, read_log, resume_config, train)
+from pcnormal.train import read_log, resume_config, train
+from pcnormal.transfer import export_for_transfer, import_transfer
 
 minutes, pack, out = float(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
 t0 = time.time()
@@ -167,7 +169,8 @@ import)
 import json, sys
 from pathlib import Path
 from pcnormal.errors import PcnormalError
-from pcnormal.train import import_transfer, load_checkpoint
+from pcnormal.train import load_checkpoint
+from pcnormal.transfer import import_transfer
 src, run = Path(sys.argv[1]), Path(sys.argv[2])
 try:
     import_transfer(src, run, force=bool(int(__import__("os").environ.get("FORCE", "0"))))

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from pcnormal import train as tr
+from pcnormal import transfer
 from pcnormal.datasets import load_dataset
 from pcnormal.errors import InputError
 
@@ -232,19 +233,19 @@ def test_transfer_roundtrip(data_dir, tmp_path):
     tr.train(config(data_dir, run, max_steps=1))
     size = (run / "checkpoint.pt").stat().st_size
     out = tmp_path / "out"
-    names = tr.export_for_transfer(run, out, part_bytes=size // 3, total_bytes=10 * size)
+    names = transfer.export_for_transfer(run, out, part_bytes=size // 3, total_bytes=10 * size)
     parts = [n for n in names if n.startswith("checkpoint.pt.part-")]
     assert len(parts) >= 3 and all((out / n).stat().st_size <= size // 3 for n in names)
     assert "model-fp16.safetensors" in names
     back = tmp_path / "back"
-    tr.import_transfer(out, back)
+    transfer.import_transfer(out, back)
     a, b = params(run), params(back)
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
     # Too little room for the full checkpoint: Adam's moments travel in bf16, and still resume.
     small = tmp_path / "small"
-    tr.export_for_transfer(run, small, part_bytes=size, total_bytes=int(0.8 * size))
-    tr.import_transfer(small, tmp_path / "back2")
+    transfer.export_for_transfer(run, small, part_bytes=size, total_bytes=int(0.8 * size))
+    transfer.import_transfer(small, tmp_path / "back2")
     assert tr.load_checkpoint(tmp_path / "back2")["compacted"] is True
     res = tr.train(tr.resume_config(tmp_path / "back2", max_steps=1))
     assert res.global_step == 2
