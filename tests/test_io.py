@@ -685,7 +685,7 @@ def test_write_into_missing_folder_or_directory(tmp_path):
                  "does not exist")
     (tmp_path / "d.ply").mkdir()
     expect_error(lambda: pio.write(cloud, None, tmp_path / "d.ply"), tmp_path, "directory")
-    expect_error(lambda: pio.write(cloud, None, tmp_path / "o.las"), tmp_path, "unknown")
+    expect_error(lambda: pio.write(cloud, None, tmp_path / "o.e57"), tmp_path, "unknown")
 
 
 def test_write_checks_normals_shape(tmp_path):
@@ -780,14 +780,14 @@ def test_missing_file_directory_unknown_extension(tmp_path):
     expect_error(lambda: pio.read(tmp_path / "none.ply"), tmp_path / "none.ply", "no such file")
     (tmp_path / "dir.ply").mkdir()
     expect_error(lambda: pio.read(tmp_path / "dir.ply"), tmp_path / "dir.ply", "directory")
-    las = tmp_path / "scan.las"
-    las.write_bytes(b"LASF....")
-    expect_error(lambda: pio.read(las), las, "unknown file format", ".las")
+    e57 = tmp_path / "scan.e57"
+    e57.write_bytes(b"ASTM-E57....")
+    expect_error(lambda: pio.read(e57), e57, "unknown file format", ".e57")
     noext = tmp_path / "scan"
     noext.write_text("1 2 3\n")
     expect_error(lambda: pio.read(noext), noext, "no extension")
     assert len(pio.read(noext, "xyz")) == 1  # fmt overrides
-    expect_error(lambda: pio.read(noext, "las"), noext, "unknown format")
+    expect_error(lambda: pio.read(noext, "e57"), noext, "unknown format")
 
 
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,

@@ -13,7 +13,7 @@ from ..estimate import METHODS, ORIENTATIONS, default_method, estimate
 from ..progress import progress_bar, stderr_console
 from . import options
 
-FORMATS = ["ply", "xyz", "pcd"]
+FORMATS = ["ply", "xyz", "pcd", "las", "laz"]
 # A job this large with the default (learned) method gets a warning on the CPU: the fast path runs
 # at roughly 50-140 patches/s on a 2-core AMX machine (README, Speed), i.e. hours per million points.
 LARGE_CPU_JOB = 1_000_000
@@ -58,7 +58,7 @@ CPU_PATCHES_PER_S = 100
 def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpoint,
                  input_format, output_format, drop_invalid, overwrite, model, weights, device,
                  batch_size, precision, threads, quiet):
-    """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, or - for stdin).
+    """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, LAS/LAZ, or - for stdin).
 
     Several INPUTs are done one after the other in one process (the network is loaded, and on
     the CPU compiled, once); every output is checked before the first is computed.
