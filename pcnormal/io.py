@@ -302,7 +302,7 @@ def read(path: PathLike, fmt: Optional[str] = None, *, drop_invalid: bool = Fals
         elif kind == "xyz":
             cloud = _read_xyz(_read_all(f, name), name)
         elif kind in ("las", "laz"):
-            cloud = _read_las(_read_all(f, name), name)
+            cloud = _read_las(f, name)
         else:
             cloud = _read_pcd(_read_all(f, name), name)
     finally:
@@ -1043,10 +1043,10 @@ def _las_normal_dims(las) -> Optional[tuple[str, str, str]]:
     return None
 
 
-def _read_las(data: bytes, name: str) -> PointCloud:
+def _read_las(f: BinaryIO, name: str) -> PointCloud:
     laspy = _laspy(name)
     try:
-        las = laspy.read(_io.BytesIO(data))
+        las = laspy.read(f)           # from the open file: no second copy of its bytes
     except Exception as err:  # noqa: BLE001 - laspy raises many kinds for a bad file
         text = _one_line(err)
         if "LazBackend" in text or "lazrs" in text or "laszip" in text:
