@@ -1046,11 +1046,14 @@ def _las_normal_dims(las) -> Optional[tuple[str, str, str]]:
 def _read_las(f: BinaryIO, name: str) -> PointCloud:
     laspy = _laspy(name)
     try:
-        las = laspy.read(f)           # from the open file: no second copy of its bytes
+        las = laspy.read(f, closefd=False)      # from the open file, which read() closes
     except Exception as err:  # noqa: BLE001 - laspy raises many kinds for a bad file
         text = _one_line(err)
         if "LazBackend" in text or "lazrs" in text or "laszip" in text:
             raise InputError(f"{name}: LAZ needs a decompressor (pip install lazrs)") from None
+        short = _las_truncation(laspy, f)
+        if short:
+            raise InputError(f"{name}: truncated LAS/LAZ file ({short})") from None
         raise InputError(f"{name}: not a readable LAS/LAZ file ({text})") from None
     n = int(len(las.points))
     if n == 0:
@@ -1064,6 +1067,23 @@ def _read_las(f: BinaryIO, name: str) -> PointCloud:
         normals = np.column_stack([np.asarray(las[d], dtype=np.float64) for d in ndims])
     return PointCloud(points=points, normals=normals, properties=_las_properties(las, points, ndims),
                       fmt="las", meta={"las": las})
+
+
+def _las_truncation(laspy, f: BinaryIO) -> Optional[str]:
+    """Why a file whose header reads is too short for the points it declares, or None."""
+    try:
+        size = f.seek(0, os.SEEK_END)
+        f.seek(0)
+        header = laspy.LasHeader.read_from(f)
+    except Exception:  # noqa: BLE001 - not even a header: not a truncation
+        return None
+    n = int(header.point_count)
+    if header.are_points_compressed:
+        return f"its header declares {n} compressed points; the data ends early"
+    need = int(header.offset_to_point_data) + n * int(header.point_format.size)
+    if size < need:
+        return f"{size} bytes, but its header declares {n} points, which need {need}"
+    return None
 
 
 def _las_properties(las, points: np.ndarray, ndims) -> np.ndarray:

@@ -148,6 +148,12 @@ def test_las_errors_are_one_line_and_leave_no_file(tmp_path, monkeypatch):
     with pytest.raises(InputError, match=r"notlas\.laz: not a readable LAS/LAZ file"):
         pio.read(other)
     make_las(tmp_path / "scan.las")
+    make_las(tmp_path / "scan.laz")
+    for ext in ("las", "laz"):
+        whole = (tmp_path / f"scan.{ext}").read_bytes()
+        (tmp_path / f"cut.{ext}").write_bytes(whole[: len(whole) // 2])
+        with pytest.raises(InputError, match=rf"cut\.{ext}: truncated LAS/LAZ file \(.*{P}"):
+            pio.read(tmp_path / f"cut.{ext}")
     cloud = pio.read(tmp_path / "scan.las")
     far = cloud.take(np.arange(P))
     far.points = far.points + np.array([0.0, 0.0, 1e7])     # beyond the file's int32 range
