@@ -121,12 +121,13 @@ class PointCloud:
         (``x y z`` and any normals included; native byte order). None for XYZ input. Treat it as
         read-only: :func:`write` takes coordinates from ``points`` and normals from its argument.
     fmt : str or None
-        Source format (``"ply"``, ``"xyz"``, ``"pcd"``), None for a cloud built from arrays.
+        Source format (``"ply"``, ``"xyz"``, ``"pcd"``, ``"las"`` for LAS and LAZ), None for a
+        cloud built from arrays.
     source : Path or None
         The file it was read from (None for stdin or arrays); :func:`write` refuses to replace it.
     meta : dict
         Format-specific data: PLY comments, obj_info and other elements; PCD version, viewpoint and
-        organised width/height.
+        organised width/height; a LAS/LAZ source's laspy record (``"las"``: header, VLRs, points).
     """
 
     points: np.ndarray
@@ -1046,7 +1047,7 @@ def _las_normal_dims(las) -> Optional[tuple[str, str, str]]:
 def _read_las(f: BinaryIO, name: str) -> PointCloud:
     laspy = _laspy(name)
     try:
-        las = laspy.read(f, closefd=False)      # from the open file, which read() closes
+        las = laspy.read(f, closefd=False)      # from the open file; read() closes it
     except Exception as err:  # noqa: BLE001 - laspy raises many kinds for a bad file
         text = _one_line(err)
         if "LazBackend" in text or "lazrs" in text or "laszip" in text:
