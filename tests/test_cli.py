@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
 from pcnormal import io
@@ -159,6 +160,9 @@ def test_large_default_job_on_cpu_warns_about_time(tmp_path, monkeypatch):
     path = write_xyz(tmp_path / "small.xyz", sphere(60)[0])
     res = run("estimate", path, "-o", tmp_path / "a.xyz", "--device", "cpu")
     assert res.exit_code == 0 and "MambaH-Fit (the default) on 60 points takes about" in res.output
+    from pcnormal.inference import resolve_precision
+    rate = est_cli.CPU_PATCHES_PER_S[resolve_precision("auto", torch.device("cpu"))]
+    assert f"at ~{rate} patches/s" in res.output              # the rate of this CPU's arithmetic
     res = run("estimate", path, "-o", tmp_path / "b.xyz", "--method", "pca")
     assert res.exit_code == 0 and "takes about" not in res.output    # asked for: no advice
 

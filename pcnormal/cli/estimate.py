@@ -15,9 +15,10 @@ from . import options
 
 FORMATS = ["ply", "xyz", "pcd", "las", "laz"]
 # A job this large with the default (learned) method gets a warning on the CPU: the fast path runs
-# at roughly 50-140 patches/s on a 2-core AMX machine (README, Speed), i.e. hours per million points.
+# at roughly 50-140 patches/s on a 2-core AMX machine with bf16 and about 50 in fp32 on a 2-core
+# AVX2 machine (README, Speed), i.e. hours per million points.
 LARGE_CPU_JOB = 1_000_000
-CPU_PATCHES_PER_S = 100
+CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
 
 
 @click.command("estimate")
@@ -132,12 +133,14 @@ def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indi
                      quiet)
 
     if defaulted and method == "mambahfit" and n_query >= LARGE_CPU_JOB:
-        from ..inference import resolve_device
+        from ..inference import resolve_device, resolve_precision
 
-        if resolve_device(device).type == "cpu":
-            hours = n_query / CPU_PATCHES_PER_S / 3600
+        dev = resolve_device(device)
+        if dev.type == "cpu":
+            rate = CPU_PATCHES_PER_S[resolve_precision("auto", dev)]
+            hours = n_query / rate / 3600
             options.warn(f"{input_path}: MambaH-Fit (the default) on {n_query:,} points takes about "
-                         f"{hours:.0f} h on a CPU at ~{CPU_PATCHES_PER_S} patches/s; --method pca "
+                         f"{hours:.0f} h on this CPU at ~{rate} patches/s; --method pca "
                          f"takes minutes, --query-indices estimates a subset", quiet)
 
     t0 = time.perf_counter()
