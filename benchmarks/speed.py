@@ -283,9 +283,10 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
             # What --precision auto can pick on this CPU: the bf16 modes where the hardware has
             # bf16 (AMX/AVX512-BF16), else fp32 alone (emulated bf16 is slower than fp32 there).
             precisions = ("mixed", "fast", "bf16") if bf16_hw else ("fp32",)
+    known = tuple(p for p in fastpath.PRECISIONS if p != "auto")      # fp32, mixed, fast, bf16
     if precisions is None:
-        precisions = ("fp32", "mixed", "fast", "bf16")
-    unknown = [p for p in precisions if p not in ("fp32", "mixed", "fast", "bf16")]
+        precisions = known
+    unknown = [p for p in precisions if p not in known]
     if unknown:
         raise ValueError(f"unknown precision(s) {unknown}: use fp32, mixed, fast, bf16")
     t_start = time.perf_counter()

@@ -1044,13 +1044,18 @@ def _las_normal_dims(las) -> Optional[tuple[str, str, str]]:
     return None
 
 
+def _no_laz_backend(text: str) -> bool:
+    """Whether a laspy error message says that no LAZ (de)compressor is installed."""
+    return "LazBackend" in text or "lazrs" in text or "laszip" in text
+
+
 def _read_las(f: BinaryIO, name: str) -> PointCloud:
     laspy = _laspy(name)
     try:
         las = laspy.read(f, closefd=False)      # from the open file; read() closes it
     except Exception as err:  # noqa: BLE001 - laspy raises many kinds for a bad file
         text = _one_line(err)
-        if "LazBackend" in text or "lazrs" in text or "laszip" in text:
+        if _no_laz_backend(text):
             raise InputError(f"{name}: LAZ needs a decompressor (pip install lazrs)") from None
         short = _las_truncation(laspy, f)
         if short:
@@ -1100,12 +1105,11 @@ def _las_properties(las, points: np.ndarray, ndims) -> np.ndarray:
         if ndims is not None and dim in ndims:
             cols.append((("nx", "ny", "nz")[ndims.index(dim)], np.asarray(las[dim])))
             continue
-        col = np.asarray(las[dim])
-        if col.ndim != 1 or col.dtype.kind not in "biuf":
-            continue
         if dim in colour:
             continue
-        cols.append((dim, col))
+        col = np.asarray(las[dim])
+        if col.ndim == 1 and col.dtype.kind in "biuf":
+            cols.append((dim, col))
     if all(c in names for c in colour):
         rgb = [np.asarray(las[c]).astype(np.uint16) for c in colour]
         shift = 8 if max(int(c.max(initial=0)) for c in rgb) > 255 else 0
@@ -1137,6 +1141,7 @@ def _las_scale(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 def _las_output(cloud: PointCloud, normals: Optional[np.ndarray], name: str):
     """The laspy LasData to write: the source's record for a LAS/LAZ cloud, else a new one."""
     laspy = _laspy(name)
+    lo, hi = cloud.points.min(axis=0), cloud.points.max(axis=0)
     src = cloud.meta.get("las") if cloud.fmt == "las" else None
     if src is not None:
         # A copy of the header too: adding the normal dimensions changes it, and the source's
@@ -1144,8 +1149,7 @@ def _las_output(cloud: PointCloud, normals: Optional[np.ndarray], name: str):
         out = laspy.LasData(copy.deepcopy(src.header), points=src.points.copy())
         ndims = _las_normal_dims(out)
     else:
-        out, ndims = _las_from_columns(laspy, cloud, name), None
-    lo, hi = cloud.points.min(axis=0), cloud.points.max(axis=0)
+        out, ndims = _las_from_columns(laspy, cloud, lo, hi, name), None
     scales, offsets = np.asarray(out.header.scales), np.asarray(out.header.offsets)
     for bound in (lo, hi):
         q = np.round((bound - offsets) / scales)
@@ -1162,8 +1166,9 @@ def _las_output(cloud: PointCloud, normals: Optional[np.ndarray], name: str):
     return out
 
 
-def _las_from_columns(laspy, cloud: PointCloud, name: str):
-    """A LAS 1.4 record (point format 6, 7 with colour) for a cloud from another format."""
+def _las_from_columns(laspy, cloud: PointCloud, lo: np.ndarray, hi: np.ndarray, name: str):
+    """A LAS 1.4 record (point format 6, 7 with colour) for a cloud from another format whose
+    coordinates span ``lo``..``hi``."""
     props = cloud.properties
     columns: list[tuple[str, np.ndarray]] = []
     colour = None
@@ -1185,7 +1190,6 @@ def _las_from_columns(laspy, cloud: PointCloud, name: str):
             colour = [by_name.pop(c) for c in ("red", "green", "blue")]
             columns = [(n, c) for n, c in columns if n not in ("red", "green", "blue")]
     header = laspy.LasHeader(point_format=7 if colour else 6, version="1.4")
-    lo, hi = cloud.points.min(axis=0), cloud.points.max(axis=0)
     header.scales = _las_scale(lo, hi)
     header.offsets = np.floor(lo / header.scales) * header.scales
     standard = set(header.point_format.standard_dimension_names)
@@ -1248,7 +1252,7 @@ def _write_las(las, f: BinaryIO, compress: bool, name: str) -> None:
             f.write(buf.getvalue())
     except Exception as err:  # noqa: BLE001 - laspy's errors, e.g. no LAZ backend
         text = _one_line(err)
-        if compress and ("LazBackend" in text or "lazrs" in text or "laszip" in text):
+        if compress and _no_laz_backend(text):
             raise InputError(f"{name}: writing LAZ needs a compressor (pip install lazrs)") from None
         raise InputError(f"{name}: cannot write LAS ({text})") from None
 
