@@ -62,7 +62,6 @@ import re
 import sys
 import tempfile
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO, Iterator, Optional, Union
 
@@ -106,7 +105,6 @@ _TEXT_CHUNK_ROWS = 100_000
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(eq=False)
 class PointCloud:
     """A point cloud with everything needed to write its other properties back.
 
@@ -120,6 +118,8 @@ class PointCloud:
         Every per-point property of the source, in file order with the file's names and types
         (``x y z`` and any normals included; native byte order). None for XYZ input. Treat it as
         read-only: :func:`write` takes coordinates from ``points`` and normals from its argument.
+        For a LAS/LAZ source it is built from the laspy record on first access (so that a large
+        tile read only to be estimated and written back as LAS does not hold its points twice).
     fmt : str or None
         Source format (``"ply"``, ``"xyz"``, ``"pcd"``, ``"las"`` for LAS and LAZ), None for a
         cloud built from arrays.
@@ -130,25 +130,39 @@ class PointCloud:
         organised width/height; a LAS/LAZ source's laspy record (``"las"``: header, VLRs, points).
     """
 
-    points: np.ndarray
-    normals: Optional[np.ndarray] = None
-    properties: Optional[np.ndarray] = field(default=None, repr=False)
-    fmt: Optional[str] = None
-    source: Optional[Path] = None
-    meta: dict = field(default_factory=dict, repr=False)
-
-    def __post_init__(self) -> None:
-        self.points = np.asarray(self.points, dtype=np.float64)
+    def __init__(self, points: np.ndarray, normals: Optional[np.ndarray] = None,
+                 properties: Optional[np.ndarray] = None, fmt: Optional[str] = None,
+                 source: Optional[Path] = None, meta: Optional[dict] = None) -> None:
+        self.points = np.asarray(points, dtype=np.float64)
         if self.points.ndim != 2 or self.points.shape[1] != 3:
             raise ValueError(f"points must have shape (P, 3), got {self.points.shape}")
-        if self.normals is not None:
-            self.normals = np.asarray(self.normals, dtype=np.float64)
-            if self.normals.shape != self.points.shape:
-                raise ValueError(
-                    f"normals must have shape {self.points.shape}, got {self.normals.shape}"
-                )
-        if self.properties is not None and self.properties.shape != (len(self.points),):
+        if normals is not None:
+            normals = np.asarray(normals, dtype=np.float64)
+            if normals.shape != self.points.shape:
+                raise ValueError(f"normals must have shape {self.points.shape}, got {normals.shape}")
+        self.normals = normals
+        self.properties = properties
+        self.fmt = fmt
+        self.source = source
+        self.meta = {} if meta is None else meta
+
+    @property
+    def properties(self) -> Optional[np.ndarray]:
+        if self._properties is None and self.fmt == "las" and "las" in self.meta:
+            las = self.meta["las"]
+            self._properties = _las_properties(las, self.points, _las_normal_dims(las))
+        return self._properties
+
+    @properties.setter
+    def properties(self, value: Optional[np.ndarray]) -> None:
+        if value is not None and value.shape != (len(self.points),):
             raise ValueError("properties must have one record per point")
+        self._properties = value
+
+    def __repr__(self) -> str:
+        normals = None if self.normals is None else self.normals.shape
+        return (f"PointCloud({len(self)} points, normals={normals}, fmt={self.fmt!r}, "
+                f"source={self.source!r})")
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -179,7 +193,7 @@ class PointCloud:
         return PointCloud(
             points=self.points[idx],
             normals=None if self.normals is None else self.normals[idx],
-            properties=None if self.properties is None else self.properties[idx],
+            properties=None if self._properties is None else self._properties[idx],
             fmt=self.fmt,
             source=self.source,
             meta=meta,
@@ -1071,8 +1085,8 @@ def _read_las(f: BinaryIO, name: str) -> PointCloud:
     normals = None
     if ndims is not None:
         normals = np.column_stack([np.asarray(las[d], dtype=np.float64) for d in ndims])
-    return PointCloud(points=points, normals=normals, properties=_las_properties(las, points, ndims),
-                      fmt="las", meta={"las": las})
+    # properties: built from the record when first asked for (PointCloud.properties)
+    return PointCloud(points=points, normals=normals, fmt="las", meta={"las": las})
 
 
 def _las_truncation(laspy, f: BinaryIO) -> Optional[str]:

@@ -102,6 +102,23 @@ def test_las_subset_keeps_the_chosen_points_dimensions(tmp_path):
     assert np.allclose(back.header.mins, np.asarray(pio.read(tmp_path / "part.las").points).min(0))
 
 
+def test_las_properties_are_built_on_first_access_and_follow_a_subset(tmp_path):
+    src, _ = make_las(tmp_path / "scan.las")
+    cloud = pio.read(tmp_path / "scan.las")
+    assert cloud._properties is None                     # not held twice until asked for
+    idx = np.array([5, 2, 399])
+    part = cloud.take(idx)
+    assert part._properties is None
+    props = cloud.properties
+    assert props is cloud.properties                     # built once
+    assert np.array_equal(props["x"], cloud.points[:, 0])
+    assert np.array_equal(props["intensity"], np.asarray(src.intensity))
+    assert np.array_equal(props["gps_time"], np.asarray(src.gps_time))
+    sub = part.properties
+    assert np.array_equal(sub, props[idx])
+    assert np.array_equal(cloud.take(idx).properties, sub)          # sliced once built
+
+
 def test_las_to_ply_and_back(tmp_path):
     src, exact = make_las(tmp_path / "scan.las")
     pio.write(pio.read(tmp_path / "scan.las"), exact, tmp_path / "scan.ply")
