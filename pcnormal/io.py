@@ -22,7 +22,9 @@ Formats (chosen from the file extension, case-insensitive; an explicit ``fmt`` o
   ``nx ny nz`` or ``normal_x normal_y normal_z``, any case) and written as float32 extra bytes
   ``NormalX NormalY NormalZ``, three separate dimensions as the LAS working group advises. A
   LAS/LAZ source is written back with its header, VLRs and every point dimension unchanged;
-  ``.laz`` output is compressed. From other formats, LAS output is version 1.4, point format 6
+  ``.laz`` output is compressed. A LAS 1.0–1.3 source keeps its version: its points grow by the
+  12 bytes of the normals, described by an extra-bytes VLR, which the LAS 1.4 specification
+  defines and laspy writes and reads in the older versions too. From other formats, LAS output is version 1.4, point format 6
   (7 with colour), per axis the finest power-of-ten scale at which the cloud's extent fits in
   int32 and that float64 still resolves at the cloud's coordinates (1e-9 for a unit cloud at
   the origin, 1e-6 at UTM northings), and the other numeric properties as extra bytes (those
