@@ -24,11 +24,12 @@ Formats (chosen from the file extension, case-insensitive; an explicit ``fmt`` o
   LAS/LAZ source is written back with its header, VLRs and every point dimension unchanged;
   ``.laz`` output is compressed. A LAS 1.0–1.3 source keeps its version: its points grow by the
   12 bytes of the normals, described by an extra-bytes VLR, which the LAS 1.4 specification
-  defines and laspy writes and reads in the older versions too. From other formats, LAS output is version 1.4, point format 6
-  (7 with colour), per axis the finest power-of-ten scale at which the cloud's extent fits in
-  int32 and that float64 still resolves at the cloud's coordinates (1e-9 for a unit cloud at
-  the origin, 1e-6 at UTM northings), and the other numeric properties as extra bytes (those
-  named like a standard dimension go there when their values fit its type).
+  defines and laspy writes and reads in the older versions too. From other formats, LAS output
+  is version 1.4, point format 6 (7 with colour), per axis the finest power-of-ten scale at
+  which the cloud's extent fits in int32 and that float64 still resolves at the cloud's
+  coordinates (1e-9 for a unit cloud at the origin, 1e-6 at UTM northings), and the other numeric
+  properties as extra bytes (those named like a standard dimension go there when their values
+  fit its type).
 
 Conventions:
 
