@@ -22,6 +22,8 @@
 #                                exactly as `pcnormal make-dataset` would ("" for none)
 #   DENSITY=0                    1: also the two varying-density copies of every mesh
 #   STRETCHED_COPIES=0 MAX_STRETCH=1.5   K randomly stretched copies of every mesh (more shapes)
+#   MESH_SEED=0                  make-dataset's --seed for MESHES: another seed draws new
+#                                samples, noise and stretches of the same meshes
 #   DATA=<repo>/../shared/data/pcpnet-train        PCPNet-layout folder(s), ':'-separated ...
 #   LISTS=trainingset_partial.txt                  ... and their list files, ':'-separated
 #   + EPOCHS=40 PATCHES_PER_SHAPE=100 BATCH_SIZE=32 LR=5e-4 + MILESTONES=24,32,36
@@ -83,6 +85,7 @@ export PCN_RUN_DIR="$RUN_DIR" \
     PCN_MESHES="${MESHES-$SHARED/data/meshes/train}" \
     PCN_DENSITY="${DENSITY:-0}" \
     PCN_STRETCH_K="${STRETCHED_COPIES:-0}" PCN_STRETCH_MAX="${MAX_STRETCH:-1.5}" \
+    PCN_MESH_SEED="${MESH_SEED:-0}" \
     PCN_DATA="${DATA-$SHARED/data/pcpnet-train}" \
     PCN_LISTS="${LISTS-trainingset_partial.txt}" \
     PCN_EPOCHS="${EPOCHS:-40}" \
@@ -128,7 +131,8 @@ else:
     args.update(out=run, model=env["PCN_MODEL"], meshes=split(env["PCN_MESHES"]),
                 mesh_density_variants=env["PCN_DENSITY"] == "1",
                 mesh_stretched_copies=int(env["PCN_STRETCH_K"]),
-                mesh_max_stretch=float(env["PCN_STRETCH_MAX"]), data=split(env["PCN_DATA"]),
+                mesh_max_stretch=float(env["PCN_STRETCH_MAX"]),
+                mesh_seed=int(env["PCN_MESH_SEED"]), data=split(env["PCN_DATA"]),
                 lists=split(env["PCN_LISTS"]), epochs=int(env["PCN_EPOCHS"]),
                 patches_per_shape=int(env["PCN_PPS"]), batch_size=int(env["PCN_BATCH"]),
                 lr=float(env["PCN_LR"]), milestones=env["PCN_MILESTONES"],

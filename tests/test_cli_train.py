@@ -135,6 +135,33 @@ def test_stretched_copies_from_make_dataset_and_train(dataset, tmp_path):
     assert res.exit_code == 2 and "0.5" in res.stderr
 
 
+def test_mesh_seed_draws_new_clouds_of_the_same_meshes(dataset, tmp_path, monkeypatch):
+    """--mesh-seed is make-dataset's --seed: the run trains on those clouds, and says so."""
+    import pcnormal.train as tr
+    from pcnormal.models import read_weights_metadata
+
+    drawn = {}
+    real = tr.sample_mesh_shapes
+
+    def sample(*args, **kwargs):
+        shapes = real(*args, **kwargs)
+        drawn[kwargs["seed"]] = {s.name: s.points for s in shapes}
+        return shapes
+
+    monkeypatch.setattr(tr, "sample_mesh_shapes", sample)
+    meshes = dataset.parent / "meshes"
+    for seed, args in ((0, []), (7, ["--mesh-seed", 7])):
+        res = run("train", "--meshes", meshes, "--out", tmp_path / f"run{seed}", "--epochs", 1,
+                  *args, *SMALL)
+        assert res.exit_code == 0, res.output
+        meta = read_weights_metadata(tmp_path / f"run{seed}" / "model.safetensors")
+        assert meta["metadata"]["training"]["mesh_sampling"]["seed"] == seed
+    assert drawn[0].keys() == drawn[7].keys()
+    assert all(not np.allclose(drawn[0][n], drawn[7][n]) for n in drawn[0])
+    again = {s.name: s.points for s in real(meshes, points=100_000, seed=7)}
+    assert all(np.array_equal(again[n], drawn[7][n]) for n in again)
+
+
 def test_training_set_too_big_for_memory_is_refused_before_sampling(dataset, tmp_path, monkeypatch):
     import pcnormal.train as tr
 

@@ -51,6 +51,9 @@ def _display(quiet: bool):
                    "(see make-dataset) [default: 0].")
 @click.option("--max-stretch", "mesh_max_stretch", type=click.FloatRange(1.0), default=None,
               help="Largest stretch factor along an axis [default: 1.5].")
+@click.option("--mesh-seed", "mesh_seed", type=int, default=None,
+              help="With --meshes: make-dataset's --seed, so a run can draw new samples, noise "
+                   "and stretches of the same meshes [default: 0].")
 @click.option("--model", type=click.Choice(["ours-l", "ours"]), default=None,
               help="Variant [default: ours-l].")
 @click.option("--out", type=click.Path(file_okay=False), default=None,
