@@ -55,7 +55,7 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
              model: Optional[str] = None, weights: Optional[str | Path] = None,
              device: str = "auto", batch_size: Optional[int] = None, precision: str = "auto",
              threads: Optional[int] = None, index=None,
-             progress: Optional[ProgressFn] = None) -> np.ndarray:
+             progress: Optional[ProgressFn] = None, views: int = 1) -> np.ndarray:
     """Estimate unit normals for a point cloud.
 
     Args:
@@ -74,6 +74,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         threads: CPU threads for kNN and the network (default: all cores).
         index: a prebuilt :func:`pcnormal.neighbours.build_tree` index of ``points`` to reuse.
         progress: optional ``progress(n_done)`` callable, advanced per batch of queries.
+        views: mambahfit only: average over this many flips of each patch's frame (1-4; see
+            :func:`pcnormal.inference.mambahfit_normals`), at that many times the cost.
 
     Returns:
         (Q, 3) float64 unit normals in world coordinates, one per query point.
@@ -84,6 +86,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
     method = default_method() if method is None else method
     if method not in METHODS:
         raise PcnormalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if views != 1 and method != "mambahfit":
+        raise PcnormalError(f"views applies to the mambahfit method only, not {method!r}")
     if orient not in ORIENTATIONS:
         raise PcnormalError(f"unknown orientation {orient!r}; choose one of {', '.join(ORIENTATIONS)}")
     points = np.asarray(points, dtype=np.float64)
@@ -110,7 +114,7 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
                                         progress=progress, **kw)
     else:
         normals = _mambahfit(points, query, index, model, weights, device, batch_size,
-                             precision, threads, progress)
+                             precision, threads, progress, views)
 
     if orient != "none":
         qpoints = points if query is None else points[query]
@@ -140,7 +144,7 @@ def _load_model(path: str, mtime_ns: int, size: int, variant: Optional[str]):
 
 
 def _mambahfit(points, query, index, variant, weights, device, batch_size, precision, threads,
-               progress):
+               progress, views=1):
     import torch
 
     from .inference import mambahfit_normals
@@ -154,6 +158,6 @@ def _mambahfit(points, query, index, variant, weights, device, batch_size, preci
     torch.set_num_threads(int(threads) if threads is not None else network_threads())
     try:
         return mambahfit_normals(points, net, query_idx=query, index=index, device=device,
-                                 precision=precision, progress=progress, **kw)
+                                 precision=precision, progress=progress, views=views, **kw)
     finally:
         torch.set_num_threads(before)                     # no lasting side effect on the caller

@@ -22,11 +22,11 @@ import numpy as np
 import torch
 
 from .errors import PcnormalError
-from .patches import build_index, extract_patches, to_world
+from .patches import FRAME_FLIPS, build_index, extract_patches, flip_frames, to_world
 from .threads import cpu_flags
 
 __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_bf16",
-           "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES"]
+           "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES", "MAX_VIEWS", "average_views"]
 
 DEFAULT_BATCH_SIZE = 64
 # compile="auto" compiles only for jobs at least this large. Compiling costs 25-35 s (1 thread;
@@ -34,6 +34,9 @@ DEFAULT_BATCH_SIZE = 64
 # Ours-L at N = 448, 1 thread beside a training job) took 131 s compiled, compile included, against
 # 154 s eager, so compiling pays from about 3,500 queries.
 COMPILE_MIN_QUERIES = 4_000
+# views > 1 averages the predictions over the first ``views`` sign patterns of the frame's x and
+# y axes (patches.FRAME_FLIPS): test-time augmentation, ``views`` times the network's work.
+MAX_VIEWS = len(FRAME_FLIPS)
 
 
 @functools.lru_cache(maxsize=1)
@@ -92,7 +95,7 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
                       progress: Optional[Callable[[int], None]] = None,
                       patch_size: Optional[int] = None, workers: int = -1,
                       fast: Optional[bool] = None,
-                      compile: Union[bool, str] = "auto") -> np.ndarray:
+                      compile: Union[bool, str] = "auto", views: int = 1) -> np.ndarray:
     """Unit, unoriented normals (Q, 3) float64 in the world frame at ``points[query_idx]``.
 
     Parameters
@@ -113,6 +116,10 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     fast : use :mod:`pcnormal.fastpath` (default: on the CPU).
     compile : fast path only: True | False | "auto" (compile when there are at least
         :data:`COMPILE_MIN_QUERIES` queries). A failed compile falls back to eager silently.
+    views : 1 (the canonical frame) to :data:`MAX_VIEWS`: also run each patch with its frame's x
+        and/or y axis flipped and average the predictions (:func:`average_views`), at ``views``
+        times the cost. It pays only with weights trained with ``augment="flips"``; the model
+        file's metadata says how it was trained.
     """
     points = np.asarray(points)
     if index is None:
@@ -122,6 +129,9 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
         query_idx = np.arange(n_points, dtype=np.int64)
     query_idx = np.asarray(query_idx, dtype=np.int64).reshape(-1)
     n = int(patch_size if patch_size is not None else model.cfg.patch_size)
+    views = int(views)
+    if not 1 <= views <= MAX_VIEWS:
+        raise PcnormalError(f"views must be between 1 and {MAX_VIEWS}, got {views}")
     dev = resolve_device(device)
     prec = resolve_precision(precision, dev)
     batch_size = max(1, int(batch_size))
@@ -156,9 +166,13 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
             start, stop, patches = nxt.result()
             if i + 1 < len(starts):
                 nxt = pool.submit(build, starts[i + 1])
-            pos = torch.from_numpy(patches.pos).to(dev, non_blocking=True)
-            pred = run(pos)                                               # (b, 3) in the frame
-            pred = pred.float().cpu().numpy().astype(np.float64)
+            preds = []
+            for signs in FRAME_FLIPS[:views]:
+                view = patches.pos if views == 1 else flip_frames(patches.pos, signs)[0]
+                pos = torch.from_numpy(view).to(dev, non_blocking=True)
+                pred = run(pos).float().cpu().numpy().astype(np.float64)  # (b, 3) in the view
+                preds.append(pred * signs)                                # back in the frame
+            pred = preds[0] if views == 1 else average_views(np.stack(preds))
             out[start:stop] = to_world(_fix_degenerate(pred), patches.rot)
             if progress is not None:
                 progress(stop - start)
@@ -188,6 +202,15 @@ def _fast_fn(model, prec: str, do_compile: bool):
     fn = make_inference_fn(model, precision=prec, compile=do_compile)
     per_model[key] = (sig, fn)
     return fn
+
+
+def average_views(preds: np.ndarray) -> np.ndarray:
+    """Unoriented mean of V predictions per query, (V, Q, 3) → (Q, 3): each unit prediction is
+    signed to agree with the first view's, then they are summed (normalised by the caller)."""
+    norm = np.linalg.norm(preds, axis=2, keepdims=True)
+    unit = preds / np.where(norm > 0.0, norm, 1.0)
+    agree = np.einsum("vqi,qi->vq", unit, unit[0])
+    return np.einsum("vq,vqi->qi", np.where(agree < 0.0, -1.0, 1.0), unit)
 
 
 def _fix_degenerate(pred: np.ndarray) -> np.ndarray:

@@ -34,7 +34,8 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["Patches", "extract_patches", "pca_frames", "to_world", "build_index"]
+__all__ = ["Patches", "extract_patches", "pca_frames", "to_world", "build_index", "flip_frames",
+           "FRAME_FLIPS"]
 
 
 @dataclass
@@ -126,3 +127,25 @@ def to_world(pred: np.ndarray, rot: np.ndarray) -> np.ndarray:
     pred = np.asarray(pred, dtype=np.float64)
     rot = np.asarray(rot, dtype=np.float64)
     return np.einsum("qj,qij->qi", pred, rot)
+
+
+# The four sign patterns of the frame's x and y axes (z, the normal's axis, keeps its sign):
+# the canonical frame first. Each is a reflection or a half-turn about z, so a patch seen through
+# one is the same surface in an equally valid PCA frame: only the sign convention of the module
+# docstring picks the first.
+FRAME_FLIPS = np.array([[1, 1, 1], [-1, 1, 1], [1, -1, 1], [-1, -1, 1]], dtype=np.float32)
+
+
+def flip_frames(pos: np.ndarray, signs: np.ndarray, normal: Optional[np.ndarray] = None):
+    """Patches (Q, N, 3) and optional normals (Q, 3) with each frame's axes scaled by ``signs``.
+
+    ``signs`` is (Q, 3) or (3,) of ±1. Returns new arrays ``(pos, normal)``; applying the same
+    signs again restores the input. Used for flip augmentation in training and for averaging
+    predictions over :data:`FRAME_FLIPS` at inference.
+    """
+    signs = np.asarray(signs, dtype=pos.dtype)
+    out = pos * (signs[:, None, :] if signs.ndim == 2 else signs)
+    if normal is None:
+        return out, None
+    return out, normal * signs.astype(normal.dtype)
+

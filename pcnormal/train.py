@@ -3,7 +3,8 @@
 The defaults of :class:`TrainConfig` are the paper's recipe (spec section 1): batch 100, Adam at
 lr 5e-4 without weight decay, 900 epochs, lr × 0.2 at epochs 200/400/600/800 with a floor of 1e-6,
 N = 700, seed 2022, no gradient clipping, and every epoch 1000 patch centres per shape on average,
-drawn uniformly without replacement from the union of all points of all shapes.
+drawn uniformly without replacement from the union of all points of all shapes. No augmentation
+(HSurf-Net's choice); ``augment="flips"`` is this project's option for view averaging at inference.
 
 How a run is laid out (``RUN_DIR``)::
 
@@ -71,6 +72,7 @@ CHECKPOINT_VERSION = 1
 #: one-off compile of ~1 min per patch size). "auto": "compiled" on the CPU, "reference" on CUDA
 #: (where mamba_ssm's fused kernels serve the reference model).
 TRAIN_STEPS = ("auto", "reference", "fast", "compiled")
+AUGMENTS = ("none", "flips")
 
 
 @dataclass
@@ -103,6 +105,9 @@ class TrainConfig:
     patch_size: int = 700                              # N (and the model's inference N)
     patch_schedule: Optional[str] = None               # "epoch:N,...", e.g. "0:256,30:448,60:700"
     seed: int = 2022
+    augment: str = "none"                              # "none" (the paper: no augmentation) |
+                                                       #   "flips": each patch's frame x/y axes
+                                                       #   flipped at random (patches.FRAME_FLIPS)
     # --- run control -----------------------------------------------------------------------------
     out: str = "runs/train"
     resume: Optional[str] = None                       # RUN_DIR to continue (set by resume_config)
@@ -157,6 +162,8 @@ class TrainConfig:
             raise InputError(f"--weight-decay must be >= 0, got {self.weight_decay}")
         if not 0 < self.gamma <= 1:
             raise InputError(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.augment not in AUGMENTS:
+            raise InputError(f"--augment must be one of {', '.join(AUGMENTS)}, got {self.augment!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise InputError(f"--precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.train_step not in TRAIN_STEPS:
@@ -373,9 +380,11 @@ class TrainingSet:
         rng = np.random.default_rng([int(seed), int(epoch), 0x5A3D])
         return rng.choice(self.total, size=self.centres_per_epoch(per_shape), replace=False)
 
-    def build_batch(self, gids: np.ndarray, patch_size: int) -> Tuple[np.ndarray, np.ndarray]:
-        """Patches (B, N, 3) float32 and ground-truth normals (B, 3) float32, PCA frame."""
-        from .patches import extract_patches
+    def build_batch(self, gids: np.ndarray, patch_size: int,
+                    signs: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+        """Patches (B, N, 3) float32 and ground-truth normals (B, 3) float32, PCA frame; with
+        ``signs`` (B, 3) each patch's frame axes are flipped by its row (flip augmentation)."""
+        from .patches import extract_patches, flip_frames
 
         gids = np.asarray(gids, dtype=np.int64)
         shape_of = np.searchsorted(self.ends, gids, side="right")
@@ -388,6 +397,8 @@ class TrainingSet:
                                 normals=self.normals[s], workers=1)
             pos[rows] = p.pos
             nrm[rows] = p.normal
+        if signs is not None:
+            pos, nrm = flip_frames(pos, signs, nrm)
         return pos, nrm
 
 
@@ -402,9 +413,9 @@ def _worker_init(ts: Optional[TrainingSet]) -> None:
     torch.set_num_threads(1)
 
 
-def _worker_build(gids: np.ndarray, patch_size: int):
+def _worker_build(gids: np.ndarray, patch_size: int, signs: Optional[np.ndarray]):
     t0 = time.perf_counter()
-    pos, nrm = _WORKER_SET.build_batch(gids, patch_size)
+    pos, nrm = _WORKER_SET.build_batch(gids, patch_size, signs)
     return pos, nrm, time.perf_counter() - t0
 
 
@@ -414,6 +425,10 @@ class _Task:
     step: int          # index within the epoch
     gids: np.ndarray
     patch_size: int
+    signs: Optional[np.ndarray] = None   # (B, 3) frame flips (augment="flips"), else None
+
+    def shard(self, sel: slice):
+        return self.gids[sel], self.patch_size, None if self.signs is None else self.signs[sel]
 
 
 class BatchLoader:
@@ -437,16 +452,15 @@ class BatchLoader:
             ctx = multiprocessing.get_context("fork")
             self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                                initializer=_worker_init, initargs=(None,))
-            self._submit = lambda t: self.pool.submit(_worker_build, t.gids[self._sel], t.patch_size)
+            self._submit = lambda t: self.pool.submit(_worker_build, *t.shard(self._sel))
         else:
             self.pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="pcnormal-loader")
-            self._submit = lambda t: self.pool.submit(self._thread_build, t.gids[self._sel],
-                                                      t.patch_size)
+            self._submit = lambda t: self.pool.submit(self._thread_build, *t.shard(self._sel))
         self._fill()
 
-    def _thread_build(self, gids, patch_size):
+    def _thread_build(self, gids, patch_size, signs):
         t0 = time.perf_counter()
-        pos, nrm = self.ts.build_batch(gids, patch_size)
+        pos, nrm = self.ts.build_batch(gids, patch_size, signs)
         return pos, nrm, time.perf_counter() - t0
 
     def _fill(self) -> None:
@@ -710,8 +724,20 @@ def _tasks(ts: TrainingSet, config: TrainConfig, steps_per_epoch: int, epoch: in
         centres = ts.epoch_centres(epoch, config.seed, config.patches_per_shape)
         n = patch_size_at(config, epoch)
         for k in range(step, steps_per_epoch):
-            yield _Task(epoch, k, centres[k * b:(k + 1) * b] if len(centres) >= b else centres, n)
+            gids = centres[k * b:(k + 1) * b] if len(centres) >= b else centres
+            yield _Task(epoch, k, gids, n, _flip_signs(config, epoch, k, len(gids)))
         epoch, step = epoch + 1, 0
+
+
+def _flip_signs(config: TrainConfig, epoch: int, step: int, n: int) -> Optional[np.ndarray]:
+    """The (n, 3) frame flips of batch (epoch, step) under augment="flips" (a pure function of
+    the seed and the position, so a resumed run and every data-parallel rank draw the same)."""
+    if config.augment != "flips":
+        return None
+    from .patches import FRAME_FLIPS
+
+    rng = np.random.default_rng([int(config.seed), int(epoch), int(step), 0xF11B5])
+    return FRAME_FLIPS[rng.integers(0, len(FRAME_FLIPS), size=n)]
 
 
 def train(config: TrainConfig, progress: Optional[ProgressFn] = None) -> TrainResult:

@@ -204,6 +204,20 @@ def test_mambahfit_needs_weights_and_runs_with_saved_ones(tmp_path):
               wfile, "--model", "ours")
     assert res.exit_code == 1 and "tiny.safetensors" in res.output
     assert not (tmp_path / "x.ply").exists()
+    # --views: the library's flip averaging, through the CLI; classical methods refuse it
+    res = run("estimate", path, "-o", tmp_path / "v.xyz", "--method", "mambahfit", "--weights",
+              wfile, "--precision", "fp32", "--views", "4", "--quiet")
+    assert res.exit_code == 0, res.output
+    from pcnormal.estimate import estimate
+    want = estimate(io.read(path).points, method="mambahfit", weights=wfile, precision="fp32",
+                    views=4)
+    got = io.read(tmp_path / "v.xyz").normals
+    assert np.abs(np.sum(got * want, axis=1)).min() > 1 - 1e-5
+    res = run("estimate", path, "-o", tmp_path / "p.xyz", "--method", "pca", "--views", "2")
+    assert res.exit_code == 2 and "--views" in res.output
+    assert not (tmp_path / "p.xyz").exists()
+    res = run("estimate", path, "-o", tmp_path / "p.xyz", "--views", "5")
+    assert res.exit_code == 2 and not (tmp_path / "p.xyz").exists()
 
 
 def _pcpnet_folder(root: Path) -> Path:

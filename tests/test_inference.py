@@ -58,6 +58,41 @@ def test_query_subset_and_patch_size_override(model):
     assert mambahfit_normals(pts, model, query_idx=np.array([], dtype=int)).shape == (0, 3)
 
 
+def test_views_average_flipped_frames(model):
+    from pcnormal.inference import average_views
+    from pcnormal.patches import FRAME_FLIPS, flip_frames
+
+    pts = sphere(300, seed=2)[0]
+    q = np.arange(0, 300, 7)
+    one = mambahfit_normals(pts, model, query_idx=q, device="cpu", precision="fp32")
+    np.testing.assert_allclose(mambahfit_normals(pts, model, query_idx=q, device="cpu",
+                                                 precision="fp32", views=1), one, atol=0)
+    four = mambahfit_normals(pts, model, query_idx=q, device="cpu", precision="fp32", views=4)
+    np.testing.assert_allclose(np.linalg.norm(four, axis=1), 1.0, atol=1e-12)
+    # by hand: each view's prediction mapped back to the frame, signed to agree, summed
+    p = extract_patches(pts, build_tree(pts), q, patch_size=64)
+    preds = []
+    for signs in FRAME_FLIPS:
+        with torch.no_grad():
+            n, _ = model(torch.from_numpy(flip_frames(p.pos, signs)[0]))
+        preds.append(n.numpy().astype(np.float64) * signs)
+    unit = [x / np.linalg.norm(x, axis=1, keepdims=True) for x in preds]
+    ref = sum(u * np.sign(np.sum(u * unit[0], axis=1, keepdims=True)) for u in unit)
+    ref = to_world(ref, p.rot)
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    np.testing.assert_allclose(four, ref, atol=1e-5)
+    assert np.abs(np.sum(four * one, axis=1)).min() < 1 - 1e-6   # the views did change it
+    # unoriented: a view whose sign is opposite still adds up
+    u = np.array([[0.0, 0.0, 1.0]])
+    v = np.array([[0.0, 0.6, -0.8]])
+    np.testing.assert_allclose(average_views(np.stack([u, -u, 2 * u])), 3 * u)
+    np.testing.assert_allclose(average_views(np.stack([u, v])), u + (-v))
+    with pytest.raises(PcnormalError, match="views"):
+        mambahfit_normals(pts, model, query_idx=q, views=5)
+    with pytest.raises(PcnormalError, match="views"):
+        est.estimate(pts, method="pca", views=2)
+
+
 def test_cloud_smaller_than_patch(model):
     pts = sphere(20, seed=2)[0]
     out = mambahfit_normals(pts, model, device="cpu", precision="fp32")

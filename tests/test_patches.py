@@ -126,3 +126,24 @@ def test_rotation_invariance_through_the_model():
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.1
     n_d = predict(np.r_[np.zeros((40, 3)), pts[:200]], q=np.arange(0, 240, 7))  # duplicates
     assert np.isfinite(n_d).all()
+
+
+def test_frame_flips_are_valid_frames_and_their_own_inverse():
+    from pcnormal.patches import FRAME_FLIPS, flip_frames
+
+    np.testing.assert_array_equal(FRAME_FLIPS[0], [1, 1, 1])
+    assert len(np.unique(FRAME_FLIPS, axis=0)) == 4 and (FRAME_FLIPS[:, 2] == 1).all()
+    pts, nrm = _surface(500, seed=3)
+    p = extract_patches(pts, None, np.arange(10), patch_size=64, normals=nrm)
+    signs = FRAME_FLIPS[np.arange(10) % 4]
+    fpos, fn = flip_frames(p.pos, signs, p.normal)
+    # the flipped patch is the same surface seen in the frame R·diag(signs): world normal unchanged
+    np.testing.assert_allclose(to_world(fn, p.rot * signs[:, None, :]), nrm[:10], atol=1e-6)
+    np.testing.assert_allclose(np.einsum("qni,qji->qnj", fpos, p.rot * signs[:, None, :]),
+                               np.einsum("qni,qji->qnj", p.pos, p.rot), atol=1e-6)
+    back, nback = flip_frames(fpos, signs, fn)
+    np.testing.assert_array_equal(back, p.pos)
+    np.testing.assert_array_equal(nback, p.normal)
+    one, none = flip_frames(p.pos, FRAME_FLIPS[1])
+    assert none is None and (one[..., 0] == -p.pos[..., 0]).all()
+

@@ -142,6 +142,40 @@ def test_training_lowers_the_loss(data_dir, tmp_path, step):
     assert meta["steps"] == 24 and meta["patches_seen"] == 24 * 8
 
 
+def test_flip_augmentation_flips_frames_deterministically(data_dir, tmp_path):
+    from pcnormal.patches import FRAME_FLIPS, flip_frames
+
+    cfg = config(data_dir, tmp_path / "run", augment="flips")
+    ts = tr.TrainingSet(load_dataset(data_dir, "train.txt"), min_points=N)
+    signs = tr._flip_signs(cfg, 3, 1, 64)
+    assert signs.shape == (64, 3) and (signs[:, 2] == 1).all()
+    np.testing.assert_array_equal(signs, tr._flip_signs(cfg, 3, 1, 64))     # pure function
+    assert not np.array_equal(signs, tr._flip_signs(cfg, 3, 2, 64))
+    assert len(np.unique(signs, axis=0)) == len(FRAME_FLIPS)               # all four are drawn
+    assert tr._flip_signs(config(data_dir, tmp_path / "r2"), 3, 1, 64) is None
+    gids = ts.epoch_centres(0, 5, 4)[:8]
+    pos, nrm = ts.build_batch(gids, N)
+    fpos, fnrm = ts.build_batch(gids, N, signs[:8])
+    want_pos, want_nrm = flip_frames(pos, signs[:8], nrm)
+    np.testing.assert_array_equal(fpos, want_pos)
+    np.testing.assert_array_equal(fnrm, want_nrm)
+    assert (fpos[signs[:8, 0] < 0, :, 0] == -pos[signs[:8, 0] < 0, :, 0]).all()
+
+
+def test_resume_continues_exactly_with_flip_augmentation(data_dir, tmp_path):
+    kw = dict(patches_per_shape=4, augment="flips")
+    tr.train(config(data_dir, tmp_path / "full", max_steps=3, **kw))
+    tr.train(config(data_dir, tmp_path / "part", max_steps=2, **kw))
+    tr.train(tr.resume_config(tmp_path / "part", max_steps=1))
+    a, b = params(tmp_path / "full"), params(tmp_path / "part")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    # and the flips change what is trained on
+    tr.train(config(data_dir, tmp_path / "plain", max_steps=3, patches_per_shape=4))
+    c = params(tmp_path / "plain")
+    assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
+
+
 @pytest.mark.parametrize("step", ["fast", "reference"])
 def test_resume_continues_exactly(data_dir, tmp_path, step):
     # 2 steps per epoch and a patch-size change at epoch 1, so the 3 steps cross both.
@@ -259,6 +293,7 @@ def test_transfer_roundtrip(data_dir, tmp_path):
     (dict(patch_size=30), "multiple of 4"),
     (dict(precision="fp8"), "--precision"),
     (dict(train_step="turbo"), "--train-step"),
+    (dict(augment="rotations"), "--augment"),
     (dict(val_data="/x"), "--val and --val-list together"),
 ])
 def test_bad_configs_give_clear_errors(data_dir, tmp_path, change, message):

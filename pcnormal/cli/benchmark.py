@@ -30,7 +30,7 @@ from . import options
 @options.quiet
 @options.user_errors
 def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, per_shape, model,
-                  weights, device, batch_size, precision, threads, quiet):
+                  weights, device, batch_size, precision, views, threads, quiet):
     """Unoriented RMSE (degrees) per shape and per category (None, Low, Med, High, Stripe, Grad,
     Avg) and PGP at 5–30°, on a PCPNet-layout DIR (NAME.xyz, NAME.normals, NAME.pidx, lists)."""
     list_path = Path(list_file) if Path(list_file).is_file() else Path(data_dir) / list_file
@@ -41,13 +41,13 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, per_s
     for method in methods or ("pca", "jet"):
         opts = {"k": k, "max_queries": max_queries}
         if method == "mambahfit":
-            opts.update(model=model, weights=weights, precision=precision)
+            opts.update(model=model, weights=weights, precision=precision, views=views)
 
         def estimator(points, query, method=method):
             return estimate(points, method=method, k=k, query_indices=query,
                             model=model, weights=weights,
                             device=device, batch_size=batch_size, precision=precision,
-                            threads=threads)
+                            threads=threads, views=views if method == "mambahfit" else 1)
 
         with progress_bar(f"{method} benchmark", total=len(names), quiet=quiet) as bar:
             res = run_benchmark(data_dir, names, estimator, method=method, options=opts,

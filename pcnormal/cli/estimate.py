@@ -58,7 +58,7 @@ CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
 @options.user_errors
 def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpoint,
                  input_format, output_format, drop_invalid, overwrite, model, weights, device,
-                 batch_size, precision, threads, quiet):
+                 batch_size, precision, views, threads, quiet):
     """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, LAS/LAZ, or - for stdin).
 
     Several INPUTs are done one after the other in one process (the network is loaded, and on
@@ -97,13 +97,15 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
     method = method or default_method()
     if method == "mambahfit" and k is not None:
         options.warn("-k applies to pca and jet only; MambaH-Fit uses its own patch size", quiet)
+    if method != "mambahfit" and views != 1:
+        raise click.UsageError("--views applies to --method mambahfit only")
     for inp, out in zip(inputs, outputs):
         _estimate_one(inp, out, method, defaulted, k=k, order=order,
                       query_indices=query_indices, orient=orient, viewpoint=vp,
                       input_format=input_format, output_format=output_format,
                       drop_invalid=drop_invalid, overwrite=overwrite, model=model, weights=weights,
-                      device=device, batch_size=batch_size, precision=precision, threads=threads,
-                      quiet=quiet)
+                      device=device, batch_size=batch_size, precision=precision, views=views,
+                      threads=threads, quiet=quiet)
 
 
 def _output_paths(inputs, output, output_format) -> list:
@@ -124,7 +126,7 @@ def _output_paths(inputs, output, output_format) -> list:
 
 def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indices, orient,
                   viewpoint, input_format, output_format, drop_invalid, overwrite, model, weights,
-                  device, batch_size, precision, threads, quiet) -> None:
+                  device, batch_size, precision, views, threads, quiet) -> None:
     cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
     query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
     n_query = len(cloud) if query is None else len(query)
@@ -138,7 +140,7 @@ def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indi
         dev = resolve_device(device)
         if dev.type == "cpu":
             rate = CPU_PATCHES_PER_S[resolve_precision("auto", dev)]
-            hours = n_query / rate / 3600
+            hours = n_query * views / rate / 3600
             options.warn(f"{input_path}: MambaH-Fit (the default) on {n_query:,} points takes about "
                          f"{hours:.0f} h on this CPU at ~{rate} patches/s; --method pca "
                          f"takes minutes, --query-indices estimates a subset", quiet)
@@ -148,7 +150,7 @@ def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indi
         normals = estimate(cloud.points, method=method, k=k, order=order, query_indices=query,
                            orient=orient, viewpoint=viewpoint, model=model, weights=weights,
                            device=device, batch_size=batch_size, precision=precision,
-                           threads=threads, progress=progress)
+                           views=views, threads=threads, progress=progress)
     seconds = time.perf_counter() - t0
     result = cloud if query is None else cloud.take(query)
     io.write(result, normals, output, output_format, overwrite=overwrite)

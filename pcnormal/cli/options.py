@@ -30,10 +30,16 @@ weights = click.option("--weights", type=click.Path(dir_okay=False), default=Non
 batch_size = click.option("--batch-size", type=click.IntRange(1), default=None,
                           help="Patches per network batch [default: chosen for the device].")
 
+views = click.option("--views", type=click.IntRange(1, 4), default=1, show_default=True,
+                     help="MambaH-Fit: average over this many flips of each patch's PCA frame "
+                          "(x, y, both), at that many times the cost. Pays with weights trained "
+                          "with --augment flips (see the model card).")
+
 
 def network(fn):
-    """All MambaH-Fit options at once: --model, --weights, --device, --batch-size, --precision."""
-    for opt in (precision, batch_size, device, weights, model):
+    """All MambaH-Fit options at once: --model, --weights, --device, --batch-size, --precision,
+    --views."""
+    for opt in (views, precision, batch_size, device, weights, model):
         fn = opt(fn)
     return fn
 

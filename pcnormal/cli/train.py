@@ -88,6 +88,9 @@ def _display(quiet: bool):
 @click.option("--val-queries", type=click.IntRange(1), default=None,
               help="First K .pidx points per validation shape [default: 500].")
 @click.option("--seed", type=int, default=None, help="[default: 2022]")
+@click.option("--augment", type=click.Choice(["none", "flips"]), default=None,
+              help="flips: flip each training patch's PCA-frame x and y axes at random, which "
+                   "`estimate --views 4` averages over [default: none, the paper's recipe].")
 @click.option("--processes", type=click.IntRange(1), default=None,
               help="Data-parallel training processes on this CPU, each on a share of every batch "
                    "(gradients summed; BatchNorm uses each share's statistics), one thread "
