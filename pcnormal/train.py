@@ -631,7 +631,7 @@ def _weights_metadata(config: TrainConfig, state: "_State") -> Dict[str, Any]:
                           "density_variants": config.mesh_density_variants,
                           "stretched_copies": config.mesh_stretched_copies,
                           "max_stretch": config.mesh_max_stretch},
-        "best_val_rmse": state.best_val, "init_from": state.init_from}}
+        "augment": config.augment, "best_val_rmse": state.best_val, "init_from": state.init_from}}
 
 
 def export_weights(model, path: Path, metadata: Dict[str, Any], half: bool = False) -> None:

@@ -247,6 +247,24 @@ def test_benchmark_prints_paper_table_and_json(tmp_path):
     assert abs(pca["table"]["Avg"] - (pca["table"]["None"] + pca["table"]["Low"]) / 2) < 1e-9
 
 
+def test_benchmark_views_label_the_mambahfit_row(tmp_path):
+    import torch
+
+    from pcnormal.models import build_model, save_weights
+
+    data = _pcpnet_folder(tmp_path)
+    torch.manual_seed(0)
+    wfile = save_weights(build_model("ours-l", patch_size=64, n_blocks=1), tmp_path / "t.safetensors")
+    res = run("benchmark", data, "--method", "pca", "--method", "mambahfit", "--weights", wfile,
+              "--views", "2", "--max-queries", "8", "--precision", "fp32", "--quiet",
+              "--json", tmp_path / "r.json")
+    assert res.exit_code == 0, res.output
+    assert "| pca | " in res.output and "| mambahfit (2 views) | " in res.output
+    import json
+    payload = json.loads((tmp_path / "r.json").read_text())
+    assert payload[1]["options"]["views"] == 2 and "views" not in payload[0]["options"]
+
+
 def test_benchmark_missing_list(tmp_path):
     res = run("benchmark", tmp_path, "--list", "nope.txt")
     assert res.exit_code == 1 and "nope.txt" in res.output

@@ -50,7 +50,8 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, per_s
                             threads=threads, views=views if method == "mambahfit" else 1)
 
         with progress_bar(f"{method} benchmark", total=len(names), quiet=quiet) as bar:
-            res = run_benchmark(data_dir, names, estimator, method=method, options=opts,
+            label = f"{method} ({views} views)" if method == "mambahfit" and views > 1 else method
+            res = run_benchmark(data_dir, names, estimator, method=label, options=opts,
                                 max_queries=max_queries,
                                 on_shape=(lambda _s: bar(1)) if bar else None)
         results.append(res)
