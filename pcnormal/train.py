@@ -872,8 +872,11 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
         _set_rng_state(ckpt["rng"])
-        changed = {k: [ckpt["config"].get(k), v] for k, v in config.to_dict().items()
-                   if ckpt["config"].get(k) != v and k not in ("resume", "out")}
+        # Through TrainConfig, so a field added since the checkpoint was written (at its default,
+        # e.g. augment) does not show as a change.
+        saved = TrainConfig.from_dict(ckpt["config"]).to_dict()
+        changed = {k: [saved[k], v] for k, v in config.to_dict().items()
+                   if saved[k] != v and k not in ("resume", "out")}
         log.truncate_after(state.global_step)
         log.write({"kind": "resume", "step": state.global_step, "epoch": state.epoch,
                    "step_in_epoch": state.step_in_epoch, "changed": changed,
