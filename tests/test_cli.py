@@ -320,3 +320,22 @@ def test_several_inputs_refuse_a_file_name_for_the_folder(tmp_path):
     res = run("estimate", pa, pb, "--method", "pca", "-o", tmp_path / "both.ply", "--quiet")
     assert res.exit_code == 1 and "must be a folder" in res.stderr
     assert not (tmp_path / "both.ply").exists()
+
+
+def test_cli_choices_match_the_library():
+    """The CLI spells some library constants out (so `--help` needs no torch import); they must agree."""
+    import click
+
+    from pcnormal.inference import MAX_VIEWS
+    from pcnormal.models.config import VARIANTS
+    from pcnormal.train import AUGMENTS
+
+    def param(command, name):
+        return next(p for p in cli.commands[command].params if p.name == name)
+
+    for command in ("estimate", "benchmark"):
+        views = param(command, "views").type
+        assert isinstance(views, click.IntRange) and (views.min, views.max) == (1, MAX_VIEWS)
+    for command in ("estimate", "benchmark", "train"):
+        assert sorted(param(command, "model").type.choices) == sorted(VARIANTS)
+    assert sorted(param("train", "augment").type.choices) == sorted(AUGMENTS)
