@@ -33,7 +33,8 @@ batch_size = click.option("--batch-size", type=click.IntRange(1), default=None,
 views = click.option("--views", type=click.IntRange(1, 4), default=1, show_default=True,
                      help="MambaH-Fit: average over this many flips of each patch's PCA frame "
                           "(x, y, both), at that many times the cost. Pays with weights trained "
-                          "with --augment flips (see the model card).")
+                          "with --augment flips, as the shipped Ours-L file is (see its model "
+                          "card).")
 
 
 def network(fn):
