@@ -94,11 +94,25 @@ def plot_curve(run_dir) -> bool:
         return False
     records = read_log(run_dir)
     tr = [r for r in records if r.get("kind") == "train"]
-    ep = [r for r in records if r.get("kind") == "epoch" and r.get("val_rmse") is not None]
+    epochs = [r for r in records if r.get("kind") == "epoch"]
+    ep = [r for r in epochs if r.get("val_rmse") is not None]
     if not tr:
         return False
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    axes[0].plot([r["patches_seen"] for r in tr], [r["loss"] for r in tr], lw=0.8)
+    seen = np.array([r["patches_seen"] for r in tr], dtype=np.float64)
+    loss = np.array([r["loss"] for r in tr], dtype=np.float64)
+    axes[0].plot(seen, loss, lw=0.5, alpha=0.4, label="per step")
+    window = min(50, len(loss))                # one step's loss is too noisy to show the trend
+    if window > 1:
+        smooth = np.convolve(loss, np.ones(window) / window, mode="valid")
+        axes[0].plot(seen[window - 1:], smooth, lw=1.5, label=f"mean of {window} steps")
+    for r in epochs:                           # the epoch means, drawn over the epoch's patches
+        if r.get("loss_mean") is not None:
+            start = max([e["patches_seen"] for e in epochs if e["patches_seen"] < r["patches_seen"]]
+                        + [0])
+            axes[0].hlines(r["loss_mean"], start, r["patches_seen"], colors="k", lw=1.2,
+                           label="epoch mean" if r is epochs[0] else None)
+    axes[0].legend(fontsize=8)
     axes[0].set_yscale("log")
     axes[0].set_xlabel("patches seen")
     axes[0].set_ylabel("training loss")
@@ -108,6 +122,9 @@ def plot_curve(run_dir) -> bool:
     axes[1].set_ylabel("learning rate")
     if ep:
         axes[2].plot([r["epoch"] for r in ep], [r["val_rmse"] for r in ep], marker="o")
+    else:
+        axes[2].text(0.5, 0.5, "no validation set\n(pcnormal train --val DIR --val-list FILE)",
+                     ha="center", va="center", transform=axes[2].transAxes)
     axes[2].set_xlabel("epoch")
     axes[2].set_ylabel("validation RMSE (deg)")
     fig.tight_layout()

@@ -320,6 +320,23 @@ def test_curve_png_when_matplotlib_is_installed(data_dir, tmp_path):
     assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
 
 
+@pytest.mark.parametrize("with_val", [False, True])
+def test_curve_png_with_epoch_means_and_validation(tmp_path, with_val):
+    pytest.importorskip("matplotlib")
+    from pcnormal.runlog import CURVE, plot_curve
+
+    rows = [{"kind": "train", "step": i + 1, "epoch": i // 60, "patches_seen": 64 * (i + 1),
+             "loss": 0.04 - 1e-4 * i, "lr": 5e-4 if i < 60 else 1e-4} for i in range(120)]
+    for e in range(2):
+        rows.append({"kind": "epoch", "epoch": e, "step": 60 * (e + 1),
+                     "patches_seen": 64 * 60 * (e + 1), "loss_mean": 0.037 - 0.004 * e,
+                     **({"val_rmse": 9.0 - e} if with_val else {})})
+    (tmp_path / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert plot_curve(tmp_path)
+    assert (tmp_path / CURVE).stat().st_size > 1000
+    assert not list(tmp_path.glob(".*tmp*"))
+
+
 def test_train_on_a_mesh_folder_and_cli_style_args(tmp_path):
     from plyfile import PlyData, PlyElement
 
