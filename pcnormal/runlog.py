@@ -106,12 +106,13 @@ def plot_curve(run_dir) -> bool:
     if window > 1:
         smooth = np.convolve(loss, np.ones(window) / window, mode="valid")
         axes[0].plot(seen[window - 1:], smooth, lw=1.5, label=f"mean of {window} steps")
-    for r in epochs:                           # the epoch means, drawn over the epoch's patches
+    start, label = 0, "epoch mean"             # each epoch's mean, drawn over its patches (the
+    for r in epochs:                           # log is in order: resume truncates it first)
         if r.get("loss_mean") is not None:
-            start = max([e["patches_seen"] for e in epochs if e["patches_seen"] < r["patches_seen"]]
-                        + [0])
             axes[0].hlines(r["loss_mean"], start, r["patches_seen"], colors="k", lw=1.2,
-                           label="epoch mean" if r is epochs[0] else None)
+                           label=label)
+            label = None
+        start = r["patches_seen"]
     axes[0].legend(fontsize=8)
     axes[0].set_yscale("log")
     axes[0].set_xlabel("patches seen")
