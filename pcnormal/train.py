@@ -46,6 +46,7 @@ import torch
 
 from .datasets import Shape, load_dataset, sample_mesh_shapes
 from .errors import InputError
+from .heap import keep_freed_memory, release_free_memory
 from .parallel import DataParallel, apply_step, fork_group
 from .runlog import LOG, ProgressFn, RunLog, atomic_write_text, plot_curve, read_log
 from .threads import cpu_flags, network_threads
@@ -330,24 +331,6 @@ def load_training_shapes(config: TrainConfig) -> List[Shape]:
         dup = next(n for n in names if names.count(n) > 1)
         raise InputError(f"training shape {dup!r} comes from two sources; each name must be unique")
     return shapes
-
-
-def release_free_memory() -> None:
-    """Hand the C heap's free pages back to the OS (glibc's ``malloc_trim``; a no-op elsewhere).
-
-    Sampling and indexing hundreds of clouds leaves their temporaries as free holes in the heap,
-    which glibc keeps: measured on 24 clouds of 100k points, 12.7 MB per cloud before, 9.5 after.
-    Called once the training set is built, before the data-parallel ranks fork and share it.
-    """
-    import ctypes
-    import ctypes.util
-
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        trim = libc.malloc_trim
-    except (OSError, AttributeError):
-        return
-    trim(0)
 
 
 class TrainingSet:
@@ -797,6 +780,9 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
     max_n = max(n for _, n in config.schedule())
     ts = TrainingSet(load_training_shapes(config), min_points=max_n)
     release_free_memory()
+    # Every step allocates and frees the same large buffers: keep them (pcnormal.heap). Set
+    # before the ranks fork, so they inherit it.
+    keep_freed_memory()
     val = None
     if config.val_data is not None:
         val = ValidationSet(load_dataset(config.val_data, config.val_list,

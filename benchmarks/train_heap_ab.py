@@ -1,0 +1,80 @@
+"""glibc's default heap against pcnormal.heap.keep_freed_memory: an interleaved A/B per training step.
+
+One compiled training step takes turns under the two heap policies (A B, B A, ...) on the same
+batch, in one process, so that the drift of a shared machine hits both alike. Per step it reports
+wall time, user and system CPU time and minor page faults (getrusage), then the medians. glibc
+only (mallopt); switching back to the defaults trims the heap, as a fresh process would start.
+
+    python benchmarks/train_heap_ab.py --batch 32 --rounds 8       # one rank of the campaign
+"""
+import argparse
+import ctypes
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _patches import synthetic_patches  # noqa: E402
+
+from pcnormal.fastpath import TrainStep  # noqa: E402
+from pcnormal.heap import keep_freed_memory  # noqa: E402
+from pcnormal.models import build_model  # noqa: E402
+
+# glibc's defaults (mallopt(3)): at most 65,536 mmap'd chunks, trim above 128 KiB.
+M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+
+
+def glibc_defaults(libc) -> None:
+    libc.mallopt(M_MMAP_MAX, 65536)
+    libc.mallopt(M_TRIM_THRESHOLD, 128 * 1024)
+    libc.malloc_trim(0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default="ours-l")
+    ap.add_argument("--n", type=int, default=700)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--rounds", type=int, default=8)
+    ap.add_argument("--precision", default="fp32")
+    args = ap.parse_args()
+    libc = ctypes.CDLL("libc.so.6")
+    torch.set_num_threads(1)
+    pos = synthetic_patches(args.batch, args.n).numpy().astype(np.float32)
+    gt = np.tile(np.array([[0, 0, 1]], np.float32), (args.batch, 1))
+    torch.manual_seed(0)
+    net = build_model(args.variant, patch_size=args.n).train()
+    step = TrainStep(net, torch.optim.Adam(net.parameters(), lr=1e-6),
+                     precision=args.precision, compile=True)
+    step(pos, gt)                                                       # compiles
+    step(pos, gt)
+    runs = {"default": [], "keep": []}
+    for r in range(args.rounds):
+        for name in (("default", "keep") if r % 2 == 0 else ("keep", "default")):
+            if name == "keep":
+                if not keep_freed_memory():
+                    sys.exit("keep_freed_memory() did not apply (not glibc, or MALLOC_* is set)")
+            else:
+                glibc_defaults(libc)
+            a = resource.getrusage(resource.RUSAGE_SELF)
+            t0 = time.perf_counter()
+            step(pos, gt)
+            wall = time.perf_counter() - t0
+            b = resource.getrusage(resource.RUSAGE_SELF)
+            runs[name].append((wall, b.ru_utime - a.ru_utime, b.ru_stime - a.ru_stime,
+                               b.ru_minflt - a.ru_minflt))
+            print(f"round {r} {name:7s} wall {wall:6.2f} s  user {runs[name][-1][1]:6.2f} s  "
+                  f"sys {runs[name][-1][2]:5.2f} s  faults {runs[name][-1][3]}", flush=True)
+    for name, v in runs.items():
+        wall, user, sys_, faults = (statistics.median(x[i] for x in v) for i in range(4))
+        print(f"{name}: median wall {wall:.2f} s ({args.batch / wall:.1f} patches/s), "
+              f"user {user:.2f} s, sys {sys_:.2f} s, faults {faults:.0f}")
+
+
+if __name__ == "__main__":
+    main()
