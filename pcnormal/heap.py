@@ -7,8 +7,8 @@ time. Measured on the 2-core AMD EPYC with the compiled Ours-L step (one rank of
 batch 32, N = 700, fp32, beside the campaign's two ranks): 130,000–300,000 page faults and
 0.9–1.8 s of system time per step of 6–8 s of user time with glibc's defaults; with
 :func:`keep_freed_memory`, no faults and 0.01–0.03 s, for 9 % more peak memory (2.55 → 2.79 GB).
-In an interleaved A/B in one process (8 steps each), the median step took 8.60 → 7.83 CPU-s
-(system 2.10 → 0.14 s) and 31.1 → 26.1 s of wall time on the loaded machine.
+In an interleaved A/B in one process (``benchmarks/train_heap_ab.py``) on the idle machine, the
+median step took 7.68 → 6.23 s of wall time (1.23x), system time 1.40 → 0.09 s, user time equal.
 """
 from __future__ import annotations
 
