@@ -779,14 +779,14 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
 
     max_n = max(n for _, n in config.schedule())
     ts = TrainingSet(load_training_shapes(config), min_points=max_n)
-    release_free_memory()
-    # Every step allocates and frees the same large buffers: keep them (pcnormal.heap). Set
-    # before the ranks fork, so they inherit it.
-    keep_freed_memory()
     val = None
     if config.val_data is not None:
         val = ValidationSet(load_dataset(config.val_data, config.val_list,
                                          cache_dir=config.cache_dir), config.val_queries, config.seed)
+    release_free_memory()
+    # Every step allocates and frees the same large buffers: keep them from now on
+    # (pcnormal.heap). Set once the data is loaded and before the ranks fork, so they inherit it.
+    keep_freed_memory()
     n_centres = ts.centres_per_epoch(config.patches_per_shape)
     steps_per_epoch = max(1, n_centres // config.batch_size)
     if config.processes > 1 and min(n_centres, config.batch_size) < config.processes:
