@@ -8,7 +8,6 @@ only (mallopt); switching back to the defaults trims the heap, as a fresh proces
     python benchmarks/train_heap_ab.py --batch 32 --rounds 8       # one rank of the campaign
 """
 import argparse
-import ctypes
 import resource
 import statistics
 import sys
@@ -22,18 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _patches import synthetic_patches  # noqa: E402
 
 from pcnormal.fastpath import TrainStep  # noqa: E402
-from pcnormal.heap import keep_freed_memory  # noqa: E402
+from pcnormal.heap import keep_freed_memory, restore_default_heap  # noqa: E402
 from pcnormal.models import build_model  # noqa: E402
-
-# glibc's defaults (mallopt(3)): at most 65,536 mmap'd chunks, trim above 128 KiB.
-M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
-
-
-def glibc_defaults(libc) -> None:
-    libc.mallopt(M_MMAP_MAX, 65536)
-    libc.mallopt(M_TRIM_THRESHOLD, 128 * 1024)
-    libc.malloc_trim(0)
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -43,7 +32,6 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--precision", default="fp32")
     args = ap.parse_args()
-    libc = ctypes.CDLL("libc.so.6")
     torch.set_num_threads(1)
     pos = synthetic_patches(args.batch, args.n).numpy().astype(np.float32)
     gt = np.tile(np.array([[0, 0, 1]], np.float32), (args.batch, 1))
@@ -56,11 +44,8 @@ def main() -> None:
     runs = {"default": [], "keep": []}
     for r in range(args.rounds):
         for name in (("default", "keep") if r % 2 == 0 else ("keep", "default")):
-            if name == "keep":
-                if not keep_freed_memory():
-                    sys.exit("keep_freed_memory() did not apply (not glibc, or MALLOC_* is set)")
-            else:
-                glibc_defaults(libc)
+            if not (keep_freed_memory() if name == "keep" else restore_default_heap()):
+                sys.exit("the heap policy did not apply (not glibc, or MALLOC_* is set)")
             a = resource.getrusage(resource.RUSAGE_SELF)
             t0 = time.perf_counter()
             step(pos, gt)

@@ -17,9 +17,11 @@ import ctypes.util
 import os
 from typing import Optional
 
-# mallopt(3) parameter numbers (glibc's malloc.h).
+# mallopt(3) parameter numbers (glibc's malloc.h), and glibc's defaults for them.
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
+_DEFAULT_TRIM_THRESHOLD = 128 * 1024
+_DEFAULT_MMAP_MAX = 65536
 # Settings a user may have chosen themselves, which keep_freed_memory then leaves alone.
 _USER_SETTINGS = ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_")
 
@@ -38,8 +40,7 @@ def release_free_memory() -> None:
 
     Sampling and indexing hundreds of clouds leaves their temporaries as free holes in the heap,
     which glibc keeps: measured on 24 clouds of 100k points, 12.7 MB per cloud before, 9.5 after.
-    Training calls it once the training set is built, before the data-parallel ranks fork and
-    share it.
+    Training calls it once its data is loaded, before the data-parallel ranks fork and share it.
     """
     libc = _glibc()
     if libc is not None:
@@ -65,3 +66,16 @@ def keep_freed_memory() -> bool:
         return False
     return bool(libc.mallopt(_M_MMAP_MAX, 0)) and \
         bool(libc.mallopt(_M_TRIM_THRESHOLD, ctypes.c_int(2 ** 31 - 1)))
+
+
+def restore_default_heap() -> bool:
+    """Undo :func:`keep_freed_memory`: glibc's default mmap and trim settings, then a trim (as a
+    fresh process would start). For A/B measurements (``benchmarks/train_heap_ab.py``). Returns
+    whether it applied (glibc only)."""
+    libc = _glibc()
+    if libc is None:
+        return False
+    ok = bool(libc.mallopt(_M_MMAP_MAX, _DEFAULT_MMAP_MAX)) and \
+        bool(libc.mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD))
+    libc.malloc_trim(0)
+    return ok
