@@ -72,6 +72,36 @@ def test_kernel_build_is_named_for_the_instruction_set():
     assert kernels.extension_name("x86_64|avx avx2 avx512f fma sse4_2") == avx512
 
 
+def test_a_lock_left_by_a_killed_build_is_removed(tmp_path):
+    """torch waits forever on a build lock; one that no process holds open is stale."""
+    lock = tmp_path / "lock"
+    assert kernels.clear_stale_lock(lock) is False  # nothing to remove
+    lock.touch()
+    assert kernels.clear_stale_lock(lock, settle_s=0.0) is True
+    assert not lock.exists()
+
+
+def test_a_lock_held_by_a_live_build_is_kept(tmp_path):
+    lock = tmp_path / "lock"
+    fd = os.open(lock, os.O_CREAT | os.O_EXCL)  # what torch's FileBaton does while building
+    try:
+        if not Path("/proc/self/fd").is_dir():
+            pytest.skip("open files cannot be listed here")
+        assert kernels.clear_stale_lock(lock, settle_s=0.0) is False
+        assert lock.exists()
+    finally:
+        os.close(fd)
+    assert kernels.clear_stale_lock(lock, settle_s=0.0) is True
+
+
+def test_the_stale_lock_check_looks_where_torch_builds(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    name = kernels.extension_name()
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "lock").touch()
+    kernels._clear_stale_build_lock(name)
+    assert not (tmp_path / name / "lock").exists()
+
 @needs_kernels
 def test_cpp_knn_matches_torch_knn_and_puts_self_first():
     pos = _patches(128, q=4)

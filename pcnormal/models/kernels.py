@@ -5,7 +5,10 @@ The kernels live in ``_cpu_kernels.cpp`` next to this file and are compiled on f
 cached under ``~/.cache/torch_extensions`` or ``$TORCH_EXTENSIONS_DIR``, in a folder named for this
 CPU's instruction set: the build uses ``-march=native``, so a cache shared between machines, a
 home directory on a cluster's nodes say, must not hand one CPU's binary to another, where AVX-512
-code would die of an illegal instruction). When the build is not
+code would die of an illegal instruction). torch guards a build with a ``lock`` file in that folder
+and waits, without a time limit, while it exists; a build that was killed (Ctrl-C during the first
+``pcnormal estimate``, a CI job cancelled) leaves it behind, so :func:`load` first removes a lock
+that no running process holds open (:func:`clear_stale_lock`). When the build is not
 possible, :func:`available` is False and callers fall back to the pure-torch implementations; nothing
 is printed.
 
@@ -29,7 +32,7 @@ from typing import Optional
 
 import torch
 
-__all__ = ["available", "load", "scan", "knn", "bn_train", "build_error"]
+__all__ = ["available", "load", "scan", "knn", "bn_train", "build_error", "clear_stale_lock"]
 
 _SRC = Path(__file__).with_name("_cpu_kernels.cpp")
 _lock = threading.Lock()
@@ -96,6 +99,7 @@ def load():
 
                 from torch.utils.cpp_extension import load_inline
 
+                _clear_stale_build_lock(extension_name())
                 src = _SRC.read_text(encoding="utf-8")
                 buf = io.StringIO()
                 with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
@@ -111,6 +115,76 @@ def load():
         if _ext is not None:
             _register_ops()
         return _ext
+
+
+def _lock_is_held(path: Path) -> Optional[bool]:
+    """Whether some process of this user has ``path`` open (Linux ``/proc``), None where unknown.
+
+    torch's builder creates its lock with ``os.open`` and keeps that descriptor open until the
+    build ends, so an open descriptor means a live build.
+    """
+    proc = Path("/proc")
+    if not (proc / "self" / "fd").is_dir():
+        return None
+    target = os.path.realpath(path)
+    for fd_dir in proc.glob("[0-9]*/fd"):
+        try:
+            links = list(fd_dir.iterdir())
+        except OSError:  # another user's process, or one that just ended
+            continue
+        for link in links:
+            try:
+                if os.readlink(link) == target:
+                    return True
+            except OSError:
+                continue
+    return False
+
+
+def clear_stale_lock(path: Path, *, max_age_s: float = 3600.0, settle_s: float = 0.2) -> bool:
+    """Remove the build lock ``path`` if the build that made it is gone; True when removed.
+
+    A lock is stale when no process holds it open (checked twice, ``settle_s`` apart, so that a
+    build which is just releasing it is left alone) or, where open files cannot be listed, when
+    it is older than ``max_age_s``.
+    """
+    import time
+
+    try:
+        first = os.stat(path)
+    except FileNotFoundError:
+        return False
+    held = _lock_is_held(path)
+    if held is None:
+        stale = time.time() - first.st_mtime > max_age_s
+    else:
+        if held:
+            return False
+        time.sleep(settle_s)
+        try:
+            again = os.stat(path)
+        except FileNotFoundError:
+            return False
+        stale = again.st_ino == first.st_ino and not _lock_is_held(path)
+    if not stale:
+        return False
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        return False
+    return True
+
+
+def _clear_stale_build_lock(name: str) -> None:
+    # The build folder is torch's choice (TORCH_EXTENSIONS_DIR or its default root); its helper is
+    # private, so a torch without it simply skips the check.
+    try:
+        from torch.utils.cpp_extension import _get_build_directory
+
+        folder = Path(_get_build_directory(name, verbose=False))
+    except Exception:  # noqa: BLE001 - private torch API
+        return
+    clear_stale_lock(folder / "lock")
 
 
 def available() -> bool:
