@@ -94,6 +94,17 @@ def test_a_lock_held_by_a_live_build_is_kept(tmp_path):
     assert kernels.clear_stale_lock(lock, settle_s=0.0) is True
 
 
+def test_another_users_lock_is_judged_by_its_age(tmp_path):
+    """Their open files cannot be seen, so only an old lock of theirs counts as stale."""
+    if not hasattr(os, "geteuid") or os.geteuid() != 0:
+        pytest.skip("needs root to give the lock to another user")
+    lock = tmp_path / "lock"
+    lock.touch()
+    os.chown(lock, os.getuid() + 4321, -1)
+    assert kernels.clear_stale_lock(lock, settle_s=0.0) is False and lock.exists()
+    assert kernels.clear_stale_lock(lock, max_age_s=0.0, settle_s=0.0) is True
+
+
 def test_the_stale_lock_check_looks_where_torch_builds(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     name = kernels.extension_name()

@@ -145,8 +145,9 @@ def clear_stale_lock(path: Path, *, max_age_s: float = 3600.0, settle_s: float =
     """Remove the build lock ``path`` if the build that made it is gone; True when removed.
 
     A lock is stale when no process holds it open (checked twice, ``settle_s`` apart, so that a
-    build which is just releasing it is left alone) or, where open files cannot be listed, when
-    it is older than ``max_age_s``.
+    build which is just releasing it is left alone) or, where open files cannot be listed (other
+    systems, or a lock another user made in a shared ``TORCH_EXTENSIONS_DIR``), when it is older
+    than ``max_age_s``.
     """
     import time
 
@@ -154,7 +155,8 @@ def clear_stale_lock(path: Path, *, max_age_s: float = 3600.0, settle_s: float =
         first = os.stat(path)
     except FileNotFoundError:
         return False
-    held = _lock_is_held(path)
+    mine = not hasattr(os, "getuid") or first.st_uid == os.getuid()
+    held = _lock_is_held(path) if mine else None
     if held is None:
         stale = time.time() - first.st_mtime > max_age_s
     else:
