@@ -113,6 +113,7 @@ def test_the_stale_lock_check_looks_where_torch_builds(tmp_path, monkeypatch):
     kernels._clear_stale_build_lock(name)
     assert not (tmp_path / name / "lock").exists()
 
+
 @needs_kernels
 def test_cpp_knn_matches_torch_knn_and_puts_self_first():
     pos = _patches(128, q=4)
