@@ -8,7 +8,10 @@ batch 32, N = 700, fp32, beside the campaign's two ranks): 130,000–300,000 pag
 0.9–1.8 s of system time per step of 6–8 s of user time with glibc's defaults; with
 :func:`keep_freed_memory`, no faults and 0.01–0.03 s, for 9 % more peak memory (2.55 → 2.79 GB).
 In an interleaved A/B in one process (``benchmarks/train_heap_ab.py``) on the idle machine, the
-median step took 7.68 → 6.23 s of wall time (1.23x), system time 1.40 → 0.09 s, user time equal.
+median step took 7.68 → 6.23 s of wall time (1.23x), system time 1.40 → 0.09 s, user time equal;
+for Ours (N = 448, batch 32) 5.73 → 4.52 s (1.27x). Inference gains too (the CLI sets the policy
+before MambaH-Fit runs; ``benchmarks/infer_heap_ab.py``): Ours-L on 2,000 queries with 2 threads,
+60.2 → 49.8 s (1.21x).
 """
 from __future__ import annotations
 

@@ -27,6 +27,14 @@ def run(*args, input=None):
     return CliRunner().invoke(cli, [str(a) for a in args], input=input, catch_exceptions=False)
 
 
+@pytest.fixture(autouse=True)
+def heap_calls(monkeypatch):
+    """Record the CLI's heap-policy calls instead of changing the test process's heap."""
+    calls = []
+    monkeypatch.setattr("pcnormal.cli.options.keep_freed_memory", lambda: calls.append(1) or True)
+    return calls
+
+
 @pytest.fixture
 def sphere_xyz(tmp_path):
     points, normals = sphere(3000)
@@ -181,12 +189,14 @@ def test_model_ours_runs_the_shipped_ours_weights(tmp_path):
     assert err.mean() < 3.0, err
 
 
-def test_mambahfit_needs_weights_and_runs_with_saved_ones(tmp_path):
+def test_mambahfit_needs_weights_and_runs_with_saved_ones(tmp_path, heap_calls):
     import torch
 
     from pcnormal.models import build_model, save_weights
 
     path = write_xyz(tmp_path / "small.xyz", sphere(200, seed=7)[0])
+    assert run("estimate", path, "-o", tmp_path / "pca.xyz", "--method", "pca").exit_code == 0
+    assert heap_calls == []                     # the heap policy is for the network only
     res = run("estimate", path, "--method", "mambahfit", "--weights", tmp_path / "nope.safetensors")
     assert res.exit_code == 1 and "nope.safetensors" in res.output
 
@@ -200,6 +210,7 @@ def test_mambahfit_needs_weights_and_runs_with_saved_ones(tmp_path):
         assert res.exit_code == 0, res.output
         n = io.read(tmp_path / out).normals
         assert n.shape == (200, 3) and np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-5)
+    assert len(heap_calls) == 3                 # once per mambahfit run of the CLI
     res = run("estimate", path, "-o", tmp_path / "x.ply", "--method", "mambahfit", "--weights",
               wfile, "--model", "ours")
     assert res.exit_code == 1 and "tiny.safetensors" in res.output
@@ -232,11 +243,12 @@ def _pcpnet_folder(root: Path) -> Path:
     return root
 
 
-def test_benchmark_prints_paper_table_and_json(tmp_path):
+def test_benchmark_prints_paper_table_and_json(tmp_path, heap_calls):
     data = _pcpnet_folder(tmp_path)
     res = run("benchmark", data, "--method", "pca", "--method", "jet", "-k", "20",
               "--max-queries", "50", "--json", tmp_path / "r.json", "--quiet", "--per-shape")
     assert res.exit_code == 0, res.output
+    assert heap_calls == []
     assert "| method | None | Low | Med | High | Stripe | Grad | Avg |" in res.output
     import json
     payload = json.loads((tmp_path / "r.json").read_text())
@@ -247,7 +259,7 @@ def test_benchmark_prints_paper_table_and_json(tmp_path):
     assert abs(pca["table"]["Avg"] - (pca["table"]["None"] + pca["table"]["Low"]) / 2) < 1e-9
 
 
-def test_benchmark_views_label_the_mambahfit_row(tmp_path):
+def test_benchmark_views_label_the_mambahfit_row(tmp_path, heap_calls):
     import torch
 
     from pcnormal.models import build_model, save_weights
@@ -260,6 +272,7 @@ def test_benchmark_views_label_the_mambahfit_row(tmp_path):
               "--json", tmp_path / "r.json")
     assert res.exit_code == 0, res.output
     assert "| pca | " in res.output and "| mambahfit (2 views) | " in res.output
+    assert len(heap_calls) == 1
     import json
     payload = json.loads((tmp_path / "r.json").read_text())
     assert payload[1]["options"]["views"] == 2 and "views" not in payload[0]["options"]

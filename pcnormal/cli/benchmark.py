@@ -42,6 +42,7 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, per_s
         opts = {"k": k, "max_queries": max_queries}
         if method == "mambahfit":
             opts.update(model=model, weights=weights, precision=precision, views=views)
+        options.network_heap(method)
 
         def estimator(points, query, method=method):
             return estimate(points, method=method, k=k, query_indices=query,

@@ -95,6 +95,7 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
 
     defaulted = method is None
     method = method or default_method()
+    options.network_heap(method)
     if method == "mambahfit" and k is not None:
         options.warn("-k applies to pca and jet only; MambaH-Fit uses its own patch size", quiet)
     if method != "mambahfit" and views != 1:

@@ -7,6 +7,7 @@ import sys
 import click
 
 from ..errors import PcnormalError
+from ..heap import keep_freed_memory
 
 quiet = click.option("--quiet", "-q", is_flag=True, help="No progress bars or summaries on stderr.")
 threads = click.option("--threads", type=click.IntRange(1), default=None,
@@ -43,6 +44,15 @@ def network(fn):
     for opt in (views, precision, batch_size, device, weights, model):
         fn = opt(fn)
     return fn
+
+
+def network_heap(method: str) -> None:
+    """Before MambaH-Fit runs in the CLI's own process: keep the C heap's freed memory for reuse
+    (:func:`pcnormal.heap.keep_freed_memory`), since every batch allocates and frees the same
+    large buffers. The library leaves a caller's heap alone; the CLI owns its process. Measured
+    in ``benchmarks/infer_heap_ab.py`` (see ``pcnormal.heap``)."""
+    if method == "mambahfit":
+        keep_freed_memory()
 
 
 def warn(message: str, quiet_flag: bool = False) -> None:
