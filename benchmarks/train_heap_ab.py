@@ -24,6 +24,7 @@ from pcnormal.fastpath import TrainStep  # noqa: E402
 from pcnormal.heap import keep_freed_memory, restore_default_heap  # noqa: E402
 from pcnormal.models import build_model  # noqa: E402
 
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variant", default="ours-l")

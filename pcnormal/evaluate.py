@@ -171,4 +171,3 @@ def format_shapes(result: BenchmarkResult) -> str:
         rows.append(f"| {s.name} | {s.category} | {s.n_queries} | {s.rmse:.2f} | "
                     f"{s.rmse_oriented:.2f} | {s.seconds:.1f} |")
     return "\n".join(rows)
-

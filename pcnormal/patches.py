@@ -148,4 +148,3 @@ def flip_frames(pos: np.ndarray, signs: np.ndarray, normal: Optional[np.ndarray]
     if normal is None:
         return out, None
     return out, normal * signs.astype(normal.dtype)
-

@@ -1205,5 +1205,3 @@ def export_run_weights(run_dir, path=None, half: bool = False) -> Path:
     path = run_dir / WEIGHTS if path is None else Path(path)
     export_weights(model, path, _weights_metadata(cfg, _State(**ckpt["state"])), half=half)
     return path
-
-

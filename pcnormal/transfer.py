@@ -43,6 +43,7 @@ def export_for_transfer(run_dir, out_dir, part_bytes: int = 15 * _MIB,
     blob = _serialise(ckpt)
     small = [run_dir / LOG, run_dir / CONFIG]
     small_bytes = sum(p.stat().st_size for p in small if p.is_file())
+
     def fits(n_bytes: int) -> bool:
         return n_bytes + small_bytes <= total_bytes and -(-n_bytes // part_bytes) + 2 <= max_files
 
@@ -114,7 +115,6 @@ def import_transfer(src_dir, run_dir, force: bool = False) -> Path:
     atomic_write_text(run_dir / CONFIG, json.dumps(ckpt["config"], indent=1) + "\n")
     export_run_weights(run_dir)
     return run_dir / CHECKPOINT
-
 
 
 def _serialise(obj) -> bytes:

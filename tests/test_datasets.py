@@ -160,6 +160,7 @@ def icosphere(levels=2):
          [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
          [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
     v = [np.array(x, float) / np.linalg.norm(x) for x in v]
+
     def mid(a, b, cache):
         key = (min(a, b), max(a, b))
         if key not in cache:

@@ -146,4 +146,3 @@ def test_frame_flips_are_valid_frames_and_their_own_inverse():
     np.testing.assert_array_equal(nback, p.normal)
     one, none = flip_frames(p.pos, FRAME_FLIPS[1])
     assert none is None and (one[..., 0] == -p.pos[..., 0]).all()
-
