@@ -8,20 +8,20 @@ both alike. Per run it reports wall time, user and system CPU time and minor pag
     python benchmarks/infer_heap_ab.py --queries 2000 --rounds 3 --threads 2
 """
 import argparse
-import resource
-import statistics
 import sys
-import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from pcnormal.estimate import resolve_weights
-from pcnormal.heap import keep_freed_memory, restore_default_heap
-from pcnormal.inference import mambahfit_normals
-from pcnormal.models import load_weights
-from pcnormal.patches import build_index
-from pcnormal.synthetic import torus
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _heap_ab import heap_ab  # noqa: E402
+
+from pcnormal.estimate import resolve_weights  # noqa: E402
+from pcnormal.inference import mambahfit_normals  # noqa: E402
+from pcnormal.models import load_weights  # noqa: E402
+from pcnormal.patches import build_index  # noqa: E402
+from pcnormal.synthetic import torus  # noqa: E402
 
 
 def main() -> None:
@@ -42,24 +42,7 @@ def main() -> None:
         return mambahfit_normals(pts, net, query_idx=query, index=index, compile=True)
 
     run()                                                               # compiles, warms up
-    runs = {"default": [], "keep": []}
-    for r in range(args.rounds):
-        for name in (("default", "keep") if r % 2 == 0 else ("keep", "default")):
-            if not (keep_freed_memory() if name == "keep" else restore_default_heap()):
-                sys.exit("the heap policy did not apply (not glibc, or MALLOC_* is set)")
-            a = resource.getrusage(resource.RUSAGE_SELF)
-            t0 = time.perf_counter()
-            run()
-            wall = time.perf_counter() - t0
-            b = resource.getrusage(resource.RUSAGE_SELF)
-            runs[name].append((wall, b.ru_utime - a.ru_utime, b.ru_stime - a.ru_stime,
-                               b.ru_minflt - a.ru_minflt))
-            print(f"round {r} {name:7s} wall {wall:6.2f} s  user {runs[name][-1][1]:6.2f} s  "
-                  f"sys {runs[name][-1][2]:5.2f} s  faults {runs[name][-1][3]}", flush=True)
-    for name, v in runs.items():
-        wall, user, sys_, faults = (statistics.median(x[i] for x in v) for i in range(4))
-        print(f"{name}: median wall {wall:.2f} s ({args.queries / wall:.0f} queries/s), "
-              f"user {user:.2f} s, sys {sys_:.2f} s, faults {faults:.0f}")
+    heap_ab(run, args.rounds, args.queries, "queries")
 
 
 if __name__ == "__main__":

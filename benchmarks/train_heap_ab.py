@@ -8,20 +8,17 @@ only (mallopt); switching back to the defaults trims the heap, as a fresh proces
     python benchmarks/train_heap_ab.py --batch 32 --rounds 8       # one rank of the campaign
 """
 import argparse
-import resource
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _heap_ab import heap_ab  # noqa: E402
 from _patches import synthetic_patches  # noqa: E402
 
 from pcnormal.fastpath import TrainStep  # noqa: E402
-from pcnormal.heap import keep_freed_memory, restore_default_heap  # noqa: E402
 from pcnormal.models import build_model  # noqa: E402
 
 
@@ -42,24 +39,7 @@ def main() -> None:
                      precision=args.precision, compile=True)
     step(pos, gt)                                                       # compiles
     step(pos, gt)
-    runs = {"default": [], "keep": []}
-    for r in range(args.rounds):
-        for name in (("default", "keep") if r % 2 == 0 else ("keep", "default")):
-            if not (keep_freed_memory() if name == "keep" else restore_default_heap()):
-                sys.exit("the heap policy did not apply (not glibc, or MALLOC_* is set)")
-            a = resource.getrusage(resource.RUSAGE_SELF)
-            t0 = time.perf_counter()
-            step(pos, gt)
-            wall = time.perf_counter() - t0
-            b = resource.getrusage(resource.RUSAGE_SELF)
-            runs[name].append((wall, b.ru_utime - a.ru_utime, b.ru_stime - a.ru_stime,
-                               b.ru_minflt - a.ru_minflt))
-            print(f"round {r} {name:7s} wall {wall:6.2f} s  user {runs[name][-1][1]:6.2f} s  "
-                  f"sys {runs[name][-1][2]:5.2f} s  faults {runs[name][-1][3]}", flush=True)
-    for name, v in runs.items():
-        wall, user, sys_, faults = (statistics.median(x[i] for x in v) for i in range(4))
-        print(f"{name}: median wall {wall:.2f} s ({args.batch / wall:.1f} patches/s), "
-              f"user {user:.2f} s, sys {sys_:.2f} s, faults {faults:.0f}")
+    heap_ab(lambda: step(pos, gt), args.rounds, args.batch, "patches")
 
 
 if __name__ == "__main__":
