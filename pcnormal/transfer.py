@@ -7,6 +7,7 @@ run folder that ``pcnormal train --resume`` continues. ``scripts/train_on_device
 from __future__ import annotations
 
 import json
+import lzma
 import os
 from pathlib import Path
 from typing import Any, Dict, List
@@ -18,42 +19,47 @@ from .runlog import LOG, atomic_write_text
 from .train import CHECKPOINT, CONFIG, WEIGHTS, atomic_torch_save, export_run_weights, \
     export_weights, load_checkpoint
 
-__all__ = ["export_for_transfer", "import_transfer", "LOCAL_FIELDS"]
+__all__ = ["export_for_transfer", "import_transfer", "incoming_form", "LOCAL_FIELDS"]
 
 _MIB = 1 << 20
 #: Config fields that describe a machine rather than the recipe (paths, device, threads, limits).
-LOCAL_FIELDS = ("data", "lists", "meshes", "cache_dir", "init_weights", "out", "resume", "max_minutes", "max_steps",
-                "device", "precision", "train_step", "num_threads", "processes", "loader_workers",
-                "prefetch",
-                "checkpoint_minutes", "log_every", "val_data", "val_list", "val_queries",
-                "val_every", "val_patch_size", "val_batch_size")
+LOCAL_FIELDS = ("data", "lists", "meshes", "cache_dir", "init_weights", "out", "resume",
+                "max_minutes", "max_steps", "device", "precision", "train_step", "num_threads",
+                "processes", "loader_workers", "prefetch", "checkpoint_minutes", "log_every",
+                "val_data", "val_list", "val_queries", "val_every", "val_patch_size",
+                "val_batch_size")
 
 
 def export_for_transfer(run_dir, out_dir, part_bytes: int = 15 * _MIB,
                         total_bytes: int = 60 * _MIB, max_files: int = 8,
                         include_weights: bool = True) -> List[str]:
     """Copy a run into ``out_dir`` as files of at most ``part_bytes``, ``total_bytes`` in all:
-    the checkpoint split into ``checkpoint.pt.part-NN`` (Adam's moments stored in bf16 when the
-    full checkpoint does not fit; resuming from that is then close to, not bit-identical with,
-    the uninterrupted run), ``model-fp16.safetensors`` when it fits, ``log.jsonl`` and
-    ``config.json``.  Returns the file names written, in order."""
+    the checkpoint split into ``checkpoint.pt.part-NN``, ``model-fp16.safetensors`` when it
+    fits, ``log.jsonl`` and ``config.json``. Returns the file names written, in order.
+
+    The checkpoint goes in the first form that fits, each a little further from the exact run:
+    as it is; with Adam's moments in bf16; that, xz-compressed; and, xz-compressed, with Adam's
+    first moment (momentum) zeroed as well, so that it rebuilds over the next ten or so steps
+    (β₁ = 0.9) while the second moment keeps every step's scale. Only the first resumes
+    bit-identically; ``checkpoint["compacted"]`` and ``checkpoint["momentum_dropped"]`` say which
+    form it was (:func:`incoming_form`)."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = load_checkpoint(run_dir)
-    blob = _serialise(ckpt)
     small = [run_dir / LOG, run_dir / CONFIG]
     small_bytes = sum(p.stat().st_size for p in small if p.is_file())
 
     def fits(n_bytes: int) -> bool:
         return n_bytes + small_bytes <= total_bytes and -(-n_bytes // part_bytes) + 2 <= max_files
 
-    if not fits(len(blob)):
-        ckpt["optimizer"] = _compact_optimizer(ckpt["optimizer"])
-        ckpt["compacted"] = True
-        blob = _serialise(ckpt)
+    blob = _serialise(ckpt)
+    for form in _SMALLER_FORMS:
+        if fits(len(blob)):
+            break
+        blob = form(ckpt)
     if not fits(len(blob)):
         raise PcnormalError(f"{run_dir}: checkpoint is {len(blob) / _MIB:.1f} MiB even compacted; "
-                            f"more than the {total_bytes / _MIB:.0f} MiB that can come back")
+                            f"more than the {total_bytes / _MIB:.0f} MiB allowed")
     written = []
     for i in range(0, len(blob), part_bytes):
         name = f"{CHECKPOINT}.part-{i // part_bytes:02d}"
@@ -92,9 +98,10 @@ def import_transfer(src_dir, run_dir, force: bool = False) -> Path:
         raise InputError(f"{src_dir}: no {CHECKPOINT}.part-* files")
     run_dir.mkdir(parents=True, exist_ok=True)
     tmp = run_dir / f".{CHECKPOINT}.import"
-    with open(tmp, "wb") as fh:
-        for p in parts:
-            fh.write(p.read_bytes())
+    blob = b"".join(p.read_bytes() for p in parts)
+    if blob.startswith(_XZ_MAGIC):
+        blob = lzma.decompress(blob)
+    tmp.write_bytes(blob)
     incoming = load_checkpoint(tmp)
     if (run_dir / CHECKPOINT).is_file():
         local = load_checkpoint(run_dir)
@@ -123,6 +130,39 @@ def _serialise(obj) -> bytes:
     buf = io.BytesIO()
     torch.save(obj, buf)
     return buf.getvalue()
+
+
+def incoming_form(ckpt: Dict[str, Any]) -> str:
+    """Which form of :func:`export_for_transfer` a checkpoint came in: "exact", "bf16-moments"
+    or "bf16-moments, momentum dropped"."""
+    if ckpt.get("momentum_dropped"):
+        return "bf16-moments, momentum dropped"
+    return "bf16-moments" if ckpt.get("compacted") else "exact"
+
+
+def _bf16_moments(ckpt: Dict[str, Any]) -> bytes:
+    ckpt["optimizer"] = _compact_optimizer(ckpt["optimizer"])
+    ckpt["compacted"] = True
+    return _serialise(ckpt)
+
+
+def _xz(ckpt: Dict[str, Any]) -> bytes:
+    return lzma.compress(_serialise(ckpt), preset=_XZ_PRESET)
+
+
+def _no_momentum(ckpt: Dict[str, Any]) -> bytes:
+    for st in ckpt["optimizer"]["state"].values():
+        if torch.is_tensor(st.get("exp_avg")):
+            st["exp_avg"] = torch.zeros_like(st["exp_avg"])     # zeros: next to nothing in xz
+    ckpt["momentum_dropped"] = True
+    return _xz(ckpt)
+
+
+# Each applied to the checkpoint as the previous one left it, while it does not fit.
+_SMALLER_FORMS = (_bf16_moments, _xz, _no_momentum)
+_XZ_MAGIC = b"\xfd7zXZ\x00"
+# Measured on an Ours-L campaign checkpoint with bf16 moments: 22.1 -> 17.7 MiB in 150 s.
+_XZ_PRESET = 6
 
 
 def _compact_optimizer(opt_state: Dict[str, Any]) -> Dict[str, Any]:

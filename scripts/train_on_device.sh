@@ -12,14 +12,19 @@
 #    unpacks, resumes on CUDA (bf16 autocast, patch-building worker processes), stops cleanly
 #    after MINUTES (data loading included), and writes to $OUT, each file <= 15 MiB, at most 8:
 #    checkpoint.pt.part-NN, log.jsonl, config.json, model-fp16.safetensors (when it fits) and
-#    burst.json (device, steps, patches/s).
+#    burst.json (device, steps, patches/s, and the form the checkpoint went in: 64 MiB travel
+#    with the work tree, so a large one goes with Adam's moments in bf16, xz-compressed, or
+#    with its momentum zeroed: pcnormal.transfer.export_for_transfer).
 # 3. Here again:
 #        scripts/train_on_device.sh import FILES_AT RUN_DIR
 #    puts the checkpoint back into RUN_DIR (keeping this machine's paths and settings) and
 #    re-exports model.safetensors; then restart the campaign.
 #
-# Environment: PACK (default runs/device_pack), PYTHON (default python), WORKERS (patch-building
-# processes on the device; default: cores - 2), BURST_LOG_EVERY (default 20 steps).
+# Environment: PACK (default runs/device_pack; inside the repository, git-ignored), PYTHON
+# (default python), WORKERS (patch-building processes on the device; default: cores - 2),
+# BURST_LOG_EVERY (default 20 steps), DEVICE (default cuda if there is one), PRECISION (default
+# auto), BURST_WORK (where the device unpacks; default /tmp/pcn_burst), FORCE=1 (import over a
+# newer local checkpoint).
 set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 PYTHON=${PYTHON:-python}
@@ -92,7 +97,11 @@ total = tree + sum(p.stat().st_size for p in pack.rglob("*") if p.is_file())
 print(f"prepare: {pack} ready; {total / MIB:.1f} MiB travel with the work tree "
       f"(tree {tree / MIB:.1f} MiB); checkpoint files: {', '.join(written)}", file=sys.stderr)
 rel = os.path.relpath(pack, os.getcwd())
-print(f'run(command="bash scripts/train_on_device.sh run 7", carry=["{rel}"], timeout_s=590)')
+if rel.startswith(".."):
+    print(f"prepare: {pack} is outside the repository, so the device tool cannot carry it; "
+          "use a PACK inside it that git ignores (the default, runs/device_pack)", file=sys.stderr)
+else:
+    print(f'run(command="bash scripts/train_on_device.sh run 7", carry=["{rel}"], timeout_s=590)')
 PY
     ;;
 run)
@@ -104,8 +113,8 @@ run)
 import json, os, sys, tarfile, time
 from pathlib import Path
 import torch
-from pcnormal.train import read_log, resume_config, train
-from pcnormal.transfer import export_for_transfer, import_transfer
+from pcnormal.train import load_checkpoint, read_log, resume_config, train
+from pcnormal.transfer import export_for_transfer, import_transfer, incoming_form
 
 minutes, pack, out = float(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
 t0 = time.time()
@@ -134,6 +143,7 @@ for i, tar_name in enumerate(manifest["meshes"]):
     meshes.append(str(d))
 run = work / "run"
 import_transfer(pack / "ckpt", run, force=True)
+form = incoming_form(load_checkpoint(run))
 cuda = torch.cuda.is_available()
 workers = int(os.environ.get("WORKERS") or max(1, (os.cpu_count() or 4) - 2))
 elapsed = (time.time() - t0) / 60
@@ -154,7 +164,7 @@ burst = [r for r in steps if r["time"] >= t0]
 summary = {"device": torch.cuda.get_device_name(0) if cuda else "cpu", "minutes": minutes,
            "stop_reason": res.stop_reason, "global_step": res.global_step,
            "patches_seen": res.patches_seen, "epoch": res.epoch, "step_in_epoch": res.step_in_epoch,
-           "burst_train_records": len(burst), "loader_workers": workers,
+           "burst_train_records": len(burst), "loader_workers": workers, "incoming": form,
            "patches_per_s": [round(r["patches_per_s"], 1) for r in burst[-5:]],
            "wall_s": round(time.time() - t0, 1)}
 written = export_for_transfer(run, out, part_bytes=15 * (1 << 20), total_bytes=60 * (1 << 20),
@@ -184,7 +194,7 @@ if (src / "burst.json").is_file():
 PY
     ;;
 *)
-    sed -n '2,25p' "$0" >&2
+    sed -n '2,27p' "$0" >&2
     exit 2
     ;;
 esac

@@ -285,6 +285,41 @@ def test_transfer_roundtrip(data_dir, tmp_path):
     assert res.global_step == 2
 
 
+def _parts(folder):
+    parts = sorted(folder.glob("checkpoint.pt.part-*"))
+    return b"".join(p.read_bytes() for p in parts)
+
+
+def test_transfer_compresses_then_drops_momentum_when_short_of_room(data_dir, tmp_path,
+                                                                     monkeypatch):
+    monkeypatch.setattr(transfer, "_XZ_PRESET", 0)          # the same forms, faster
+    run = tmp_path / "run"
+    tr.train(config(data_dir, run, max_steps=2))
+    small = sum((run / n).stat().st_size for n in ("log.jsonl", "config.json"))
+    sizes, forms = [], []
+    room = (run / "checkpoint.pt").stat().st_size + small - 1     # the full one does not fit
+    for i in range(3):
+        out = tmp_path / f"out{i}"
+        transfer.export_for_transfer(run, out, part_bytes=room, total_bytes=room)
+        blob = _parts(out)
+        sizes.append(len(blob))
+        back = tmp_path / f"back{i}"
+        transfer.import_transfer(out, back)
+        ckpt = tr.load_checkpoint(back)
+        forms.append((transfer.incoming_form(ckpt), blob.startswith(b"\xfd7zXZ\x00")))
+        room = len(blob) + small - 1                            # next time this one does not fit
+    assert forms == [("bf16-moments", False), ("bf16-moments", True),
+                     ("bf16-moments, momentum dropped", True)]
+    assert sizes[0] > sizes[1] > sizes[2]
+    here, there = tr.load_checkpoint(run)["optimizer"]["state"], ckpt["optimizer"]["state"]
+    for k, st in here.items():
+        assert not there[k]["exp_avg"].any()
+        torch.testing.assert_close(there[k]["exp_avg_sq"].float(),
+                                   st["exp_avg_sq"].bfloat16().float(), rtol=0, atol=0)
+    res = tr.train(tr.resume_config(tmp_path / "back2", max_steps=1))
+    assert res.global_step == 3 and np.isfinite(res.last_loss)
+
+
 @pytest.mark.parametrize("change, message", [
     (dict(data=["/nonexistent/folder"]), "dataset folder not found"),
     (dict(lists=["missing.txt"]), "list file not found"),
