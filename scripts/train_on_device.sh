@@ -24,7 +24,7 @@
 # (default python), WORKERS (patch-building processes on the device; default: cores - 2),
 # BURST_LOG_EVERY (default 20 steps), DEVICE (default cuda if there is one), PRECISION (default
 # auto), BURST_WORK (where the device unpacks; default /tmp/pcn_burst), FORCE=1 (import over a
-# newer local checkpoint).
+# newer local checkpoint), TRAVEL_MIB (what may travel, work tree included; default 63).
 set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 PYTHON=${PYTHON:-python}
@@ -41,6 +41,7 @@ prepare)
 import json, os, shutil, subprocess, sys, tarfile
 from pathlib import Path
 from pcnormal.datasets import find_meshes, read_list, resolve_list
+from pcnormal.errors import PcnormalError
 from pcnormal.train import load_checkpoint
 from pcnormal.transfer import export_for_transfer
 
@@ -87,12 +88,16 @@ tree = sum(os.path.getsize(f) for f in listed if f and os.path.isfile(f))
 ckpt_dir = pack / "ckpt"
 shutil.rmtree(ckpt_dir, ignore_errors=True)
 data_bytes = sum(p.stat().st_size for p in pack.rglob("*") if p.is_file())
-room = 63 * MIB - tree - data_bytes
-if room < 4 * MIB:
-    sys.exit(f"prepare: no room for the checkpoint: work tree {tree / MIB:.1f} MiB + data "
-             f"{data_bytes / MIB:.1f} MiB of the 64 MiB that travel")
-written = export_for_transfer(run, ckpt_dir, part_bytes=room, total_bytes=room, max_files=8,
-                              include_weights=False)
+travel = float(os.environ.get("TRAVEL_MIB") or 63) * MIB  # the device tool's 64 MiB, less a margin
+room = int(travel - tree - data_bytes)
+try:
+    if room < 4 * MIB:
+        raise PcnormalError("no room for the checkpoint")
+    written = export_for_transfer(run, ckpt_dir, part_bytes=room, total_bytes=room, max_files=8,
+                                  include_weights=False)
+except PcnormalError as err:
+    sys.exit(f"prepare: {err} (work tree {tree / MIB:.1f} MiB + data {data_bytes / MIB:.1f} MiB "
+             f"of the {travel / MIB:.0f} MiB that travel); this run cannot travel to the device")
 total = tree + sum(p.stat().st_size for p in pack.rglob("*") if p.is_file())
 print(f"prepare: {pack} ready; {total / MIB:.1f} MiB travel with the work tree "
       f"(tree {tree / MIB:.1f} MiB); checkpoint files: {', '.join(written)}", file=sys.stderr)

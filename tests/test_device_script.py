@@ -64,3 +64,20 @@ def test_prepare_warns_when_the_pack_cannot_travel(tmp_path):
     res = _script("prepare", run, PACK=tmp_path / "pack")
     assert res.returncode == 0, res.stderr
     assert res.stdout == "" and "outside the repository" in res.stderr
+
+
+def test_prepare_says_when_the_checkpoint_cannot_travel(tmp_path):
+    run = tmp_path / "run"
+    tr.train(config(synthetic_set(tmp_path / "data"), run, max_steps=1))
+    pack = REPO / "runs" / f"device_pack_test_{os.getpid()}"
+    listed = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=REPO,
+                            capture_output=True, check=True).stdout.split(b"\0")
+    tree = sum(os.path.getsize(REPO / f.decode()) for f in listed if f
+               and os.path.isfile(REPO / f.decode()))
+    try:
+        # A limit that the work tree and data nearly fill: no room for the checkpoint.
+        res = _script("prepare", run, PACK=pack, TRAVEL_MIB=str(tree / 2**20 + 2))
+    finally:
+        shutil.rmtree(pack, ignore_errors=True)
+    assert res.returncode != 0 and "cannot travel" in res.stderr
+    assert "Traceback" not in res.stderr
