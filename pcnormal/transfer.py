@@ -161,7 +161,7 @@ def _no_momentum(ckpt: Dict[str, Any]) -> bytes:
 # Each applied to the checkpoint as the previous one left it, while it does not fit.
 _SMALLER_FORMS = (_bf16_moments, _xz, _no_momentum)
 _XZ_MAGIC = b"\xfd7zXZ\x00"
-# Measured on an Ours-L campaign checkpoint with bf16 moments: 22.1 -> 17.7 MiB in 150 s.
+# Measured on an Ours-L campaign checkpoint with bf16 moments: 22.1 -> 17.7 MiB, ~15 s of CPU.
 _XZ_PRESET = 6
 
 
