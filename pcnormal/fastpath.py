@@ -688,8 +688,9 @@ class _LossModule(nn.Module):
     def forward(self, pos, normal_gt):
         with torch.autocast(device_type=pos.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             normal, w = self.fast(pos)
+        cfg = self.fast.net.cfg
         loss, parts = mambahfit_loss(normal.float(), w.float(), pos, normal_gt,
-                                     self.fast.net.cfg.loss_sin, self.fast.net.cfg.loss_weight)
+                                     cfg.loss_sin, cfg.loss_weight, cfg.loss_sin2)
         return loss, parts["sin"], parts["weight"]
 
 

@@ -818,7 +818,7 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
 def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, n_centres,
               steps_per_epoch, group, init=None) -> TrainResult:
     """Build the model and the loader and train: the whole run, or one rank's part of it."""
-    from .models import build_model, mambahfit_loss
+    from .models import build_model
 
     # Seeded before the model is built, so the initial weights are a function of the seed.
     random.seed(config.seed)
@@ -842,19 +842,19 @@ def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, n
                              shard=(0, 1) if group is None else (group.rank, group.world))
     try:
         return _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, device,
-                     precision, n_centres, steps_per_epoch, mambahfit_loss, group)
+                     precision, n_centres, steps_per_epoch, model.loss, group)
     finally:
         if loader is not None:
             loader.close()
 
 
 def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, device, precision,
-          n_centres, steps_per_epoch, mambahfit_loss, group=None) -> TrainResult:
+          n_centres, steps_per_epoch, loss_fn, group=None) -> TrainResult:
     rank0 = group is None or group.rank == 0
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     step_kind, step_fn = make_step(model, opt, config.train_step, device, precision,
-                                   mambahfit_loss, group)
+                                   loss_fn, group)
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
         _set_rng_state(ckpt["rng"])
@@ -1157,6 +1157,10 @@ def resume_config(run_dir, **overrides) -> TrainConfig:
     ckpt = load_checkpoint(run_dir)
     d = dict(ckpt["config"])
     d.update(max_minutes=None, max_steps=None)  # limits of one invocation, not of the run
+    if "model_overrides" in overrides:  # merged: e.g. a new loss_sin2 keeps the other fields
+        overrides = dict(overrides)
+        overrides["model_overrides"] = {**d.get("model_overrides", {}),
+                                        **overrides["model_overrides"]}
     d.update(overrides)
     d["resume"] = str(run_dir)
     d["out"] = str(run_dir)
@@ -1164,6 +1168,8 @@ def resume_config(run_dir, **overrides) -> TrainConfig:
 
 
 _ARG_ALIASES = {"list": "lists", "val": "val_data", "model_variant": "model"}
+# Options that are model-config fields (MambaHFitConfig), set through TrainConfig.model_overrides.
+_MODEL_ARGS = ("loss_sin2",)
 
 
 def train_from_args(args: Dict[str, Any], progress: Optional[ProgressFn] = None) -> TrainResult:
@@ -1172,12 +1178,14 @@ def train_from_args(args: Dict[str, Any], progress: Optional[ProgressFn] = None)
 
     With ``resume``, the run's saved config is the base and only the given options override it.
     """
-    given = {}
+    given, model_args = {}, {}
     for key, value in args.items():
         key = _ARG_ALIASES.get(key.replace("-", "_"), key.replace("-", "_"))
         if value is None or (isinstance(value, (list, tuple)) and not value and key != "milestones"):
             continue
-        given[key] = value
+        (model_args if key in _MODEL_ARGS else given)[key] = value
+    if model_args:
+        given["model_overrides"] = {**given.get("model_overrides", {}), **model_args}
     if isinstance(given.get("milestones"), str):
         given["milestones"] = [int(m) for m in given["milestones"].replace(" ", "").split(",") if m]
     run = given.pop("resume", None)

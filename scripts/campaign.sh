@@ -30,6 +30,7 @@
 #   + PATCH_SCHEDULE=0:128,8:256,16:448,24:700     epoch:N (N = 700 from epoch 24 on)
 #   SEED=2022
 #   AUGMENT=none                 flips: random x/y flips of each patch's PCA frame (--augment)
+#   LOSS_SIN2=0                  weight of the squared-sine loss term (--loss-sin2; 0: the paper's)
 #   VAL_DIR= VAL_LIST= VAL_QUERIES=200             per-epoch validation RMSE (optional)
 #   * PROCESSES=1                data-parallel training processes (pcnormal train --processes),
 #                                one thread each (NUM_THREADS must then be 1)
@@ -98,6 +99,7 @@ export PCN_RUN_DIR="$RUN_DIR" \
     PCN_RECIPE_SET="${EPOCHS+epochs,}${MILESTONES+milestones,}${PATCH_SCHEDULE+patch_schedule,}" \
     PCN_SEED="${SEED:-2022}" \
     PCN_AUGMENT="${AUGMENT:-none}" \
+    PCN_LOSS_SIN2="${LOSS_SIN2:-0}" \
     PCN_VAL_DIR="${VAL_DIR:-}" PCN_VAL_LIST="${VAL_LIST:-}" PCN_VAL_Q="${VAL_QUERIES:-200}" \
     PCN_THREADS="${NUM_THREADS:-1}" \
     PCN_PROCESSES="${PROCESSES:-1}" \
@@ -139,7 +141,7 @@ else:
                 patches_per_shape=int(env["PCN_PPS"]), batch_size=int(env["PCN_BATCH"]),
                 lr=float(env["PCN_LR"]), milestones=env["PCN_MILESTONES"],
                 patch_schedule=env["PCN_SCHEDULE"] or None, seed=int(env["PCN_SEED"]),
-                augment=env["PCN_AUGMENT"],
+                augment=env["PCN_AUGMENT"], loss_sin2=float(env["PCN_LOSS_SIN2"]) or None,
                 log_every=1, init_weights=env["PCN_INIT"] or None)
     if env["PCN_VAL_DIR"]:
         args.update(val_data=env["PCN_VAL_DIR"], val_list=env["PCN_VAL_LIST"],

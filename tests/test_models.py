@@ -143,6 +143,9 @@ def test_loss_matches_hand_computation():
     assert parts["sin"].item() == pytest.approx(l_sin, rel=1e-6)
     assert parts["weight"].item() == pytest.approx(l_wt, rel=1e-6)
     assert loss.item() == pytest.approx(0.1 * l_sin + 1.0 * l_wt, rel=1e-6)
+    # the optional squared-sine term (loss_sin2; 0 in the paper's loss)
+    loss_sq, _ = mambahfit_loss(normal, weights, pos, normal_gt, w_sin2=0.5)
+    assert loss_sq.item() == pytest.approx(0.1 * l_sin + 1.0 * l_wt + 0.5 * l_sin ** 2, rel=1e-6)
     # sign invariance of L_sin, and δ above its floor for a rougher patch
     loss2, parts2 = mambahfit_loss(-normal, weights, pos * 4, normal_gt)
     d2 = [0.0, 0.16]

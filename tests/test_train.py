@@ -468,3 +468,32 @@ def test_init_and_resume_are_exclusive(tmp_path):
     with pytest.raises(InputError, match="give one of them"):
         tr.train_from_args({"resume": str(tmp_path),
                             "init_weights": str(tmp_path / "w.safetensors")})
+
+
+@pytest.mark.parametrize("step", ["fast", "reference"])
+def test_loss_sin2_adds_the_squared_sine_and_is_kept_on_resume(data_dir, tmp_path, step):
+    """--loss-sin2 W adds W·mean sin² to the first step's loss (same weights, same batch), lands
+    in the model config of the checkpoint and the weights, and survives a resume."""
+    first = {}
+    for w in (None, 0.5):
+        seen = []
+        res = tr.train_from_args({
+            "data": (str(data_dir),), "list": ("train.txt",), "out": str(tmp_path / f"r{w}"),
+            "model": "ours-l", "model-overrides": {"n_blocks": 1}, "patch-size": N,
+            "batch-size": 8, "patches-per-shape": 4, "max-steps": 1, "num-threads": 1,
+            "precision": "fp32", "seed": 5, "train-step": step, "loss-sin2": w}, progress=seen.append)
+        assert res.global_step == 1
+        first[w] = next(r for r in seen if r["kind"] == "train")
+    a, b = first[None], first[0.5]
+    assert b["loss_sin"] == pytest.approx(a["loss_sin"], rel=1e-5)
+    assert b["loss_weight"] == pytest.approx(a["loss_weight"], rel=1e-5)
+    extra = (b["loss"] - a["loss"]) / 0.5                   # mean sin² of the batch
+    s = a["loss_sin"]                                       # mean sin
+    assert s * s * (1 - 1e-4) <= extra <= s * (1 + 1e-4)    # Jensen below; sin² <= sin above
+    run = tmp_path / "r0.5"
+    assert tr.load_checkpoint(run)["config"]["model_overrides"] == {"n_blocks": 1, "loss_sin2": 0.5}
+    from pcnormal.models import load_weights
+    assert load_weights(run / "model.safetensors").cfg.loss_sin2 == 0.5
+    assert tr.resume_config(run).model_overrides == {"n_blocks": 1, "loss_sin2": 0.5}
+    assert tr.resume_config(run, model_overrides={"loss_sin2": 0.25}).model_overrides == {
+        "n_blocks": 1, "loss_sin2": 0.25}

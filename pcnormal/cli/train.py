@@ -91,6 +91,10 @@ def _display(quiet: bool):
 @click.option("--augment", type=click.Choice(["none", "flips"]), default=None,
               help="flips: flip each training patch's PCA-frame x and y axes at random, which "
                    "`estimate --views 4` averages over [default: none, the paper's recipe].")
+@click.option("--loss-sin2", type=click.FloatRange(0), default=None,
+              help="Weight of an extra loss term, the mean squared sine of the normal error "
+                   "(the squared error that RMSE averages), beside the paper's 0.1 x mean "
+                   "sine [default: 0, the paper's loss].")
 @click.option("--processes", type=click.IntRange(1), default=None,
               help="Data-parallel training processes on this CPU, each on a share of every batch "
                    "(gradients summed; BatchNorm uses each share's statistics), one thread "

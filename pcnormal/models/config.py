@@ -53,6 +53,9 @@ class MambaHFitConfig:
     # --- loss (sec. 3.3) -------------------------------------------------------------------------
     loss_sin: float = 0.1           # weight of L_sin = mean ||n̂ × n||
     loss_weight: float = 1.0        # weight of L_wt = mean (w_m − ŵ_m)²
+    loss_sin2: float = 0.0          # weight of L_sin² = mean ||n̂ × n||²: ours, not the paper's
+                                    #   (0 in its recipe); the squared error the RMSE metric
+                                    #   averages, which weights large errors more than L_sin does
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:

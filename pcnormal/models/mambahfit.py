@@ -430,7 +430,7 @@ class MambaHFit(nn.Module):
 
     def loss(self, normal, weights, pos, normal_gt):
         return mambahfit_loss(normal, weights, pos, normal_gt, self.cfg.loss_sin,
-                              self.cfg.loss_weight)
+                              self.cfg.loss_weight, self.cfg.loss_sin2)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -438,23 +438,29 @@ class MambaHFit(nn.Module):
 # ------------------------------------------------------------------------------------------------
 def mambahfit_loss(normal: torch.Tensor, weights: torch.Tensor, pos: torch.Tensor,
                    normal_gt: torch.Tensor, w_sin: float = 0.1,
-                   w_weight: float = 1.0) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+                   w_weight: float = 1.0,
+                   w_sin2: float = 0.0) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """L = 0.1·L_sin + 1.0·L_wt (spec 3.3), in the PCA frame, over the first M points.
 
     L_sin = mean_B ||n̂ × n||; d_m = p_m·n, δ = max(0.0025, 0.3·mean_m d_m² + 1e-5),
     ŵ_m = exp(−d_m²/δ); L_wt = mean_{B,M} (w_m − ŵ_m)². Returns (loss, {"sin": …, "weight": …}).
+    With ``w_sin2`` > 0 (not the paper's; config ``loss_sin2``) the loss adds
+    w_sin2·mean_B ||n̂ × n||², the squared sine, which puts more weight on large errors.
     """
     normal = normal.float()                                               # (B, 3)
     weights = weights.float()                                             # (B, M)
     n_gt = normal_gt.float()                                              # (B, 3)
     m = weights.shape[1]
-    l_sin = torch.linalg.cross(normal, n_gt, dim=-1).norm(dim=-1).mean()
+    sin = torch.linalg.cross(normal, n_gt, dim=-1).norm(dim=-1)          # (B,)
+    l_sin = sin.mean()
     d = (pos[:, :m].float() * n_gt[:, None]).sum(-1)                      # (B, M)
     d2 = d * d
     delta = torch.clamp(0.3 * d2.mean(1, keepdim=True) + 1e-5, min=0.0025)  # (B, 1)
     w_target = torch.exp(-d2 / delta)                                     # (B, M)
     l_wt = ((weights - w_target) ** 2).mean()
     loss = w_sin * l_sin + w_weight * l_wt
+    if w_sin2:
+        loss = loss + w_sin2 * (sin * sin).mean()
     return loss, {"sin": l_sin.detach(), "weight": l_wt.detach()}
 
 
