@@ -677,8 +677,11 @@ def make_inference_fn(model: MambaHFit, precision: str = "auto", compile: bool =
 # ------------------------------------------------------------------------------------------------
 # Training step
 # ------------------------------------------------------------------------------------------------
+LOSS_PARTS = ("sin", "sin2", "weight")   # the loss parts _LossModule returns after the loss
+
+
 class _LossModule(nn.Module):
-    """forward(pos, normal_gt) -> (loss, sin, weight): the fast forward plus the loss."""
+    """forward(pos, normal_gt) -> (loss, sin, sin2, weight): the fast forward plus the loss."""
 
     def __init__(self, fast: FastMambaHFit, bf16: bool):
         super().__init__()
@@ -691,7 +694,7 @@ class _LossModule(nn.Module):
         cfg = self.fast.net.cfg
         loss, parts = mambahfit_loss(normal.float(), w.float(), pos, normal_gt,
                                      cfg.loss_sin, cfg.loss_weight, cfg.loss_sin2)
-        return loss, parts["sin"], parts["weight"]
+        return (loss, *(parts[k] for k in LOSS_PARTS))
 
 
 # Parts compiled in training. Inductor made EncodeNet 2.4x and the PSSM 1.5x faster from the
@@ -746,14 +749,14 @@ class TrainStep:
         self.optimizer.zero_grad(set_to_none=True)
         key = tuple(pos.shape)
         t0 = time.perf_counter()
-        loss, l_sin, l_wt = self.loss_module(pos, gt)
-        value, parts = apply_step(loss, (l_sin, l_wt), self.optimizer, self.group, share)
+        loss, *terms = self.loss_module(pos, gt)
+        value, parts = apply_step(loss, terms, self.optimizer, self.group, share)
         if value is None:
             return None, {}
         if self.want_compile and key not in self._seen:
             self._seen.add(key)
             self.compile_seconds += time.perf_counter() - t0
-        return value, {"sin": parts[0], "weight": parts[1]}
+        return value, dict(zip(LOSS_PARTS, parts))
 
 
 def make_train_step(model: MambaHFit, optimizer: torch.optim.Optimizer, precision: str = "auto",
@@ -764,11 +767,11 @@ def make_train_step(model: MambaHFit, optimizer: torch.optim.Optimizer, precisio
     (tensors or float32 arrays); sets ``model.train()``, zeroes the gradients (set_to_none),
     computes forward (bf16 autocast where ``precision`` resolves to bf16) and the loss, and unless
     the loss is non-finite (then ``(None, {})`` and no update) runs backward and
-    ``optimizer.step()``. Returns the loss and ``{"sin": …, "weight": …}`` as floats. With
-    ``step.group`` set to a :class:`pcnormal.parallel.DataParallel`, ``step(pos, normal_gt, share)``
-    takes this rank's shard (``share`` of the batch); the update and the returned losses are then
-    those of the whole batch. With
-    ``compile=True`` the forward+loss is compiled with ``torch.compile`` per (B, N) (AOTAutograd
+    ``optimizer.step()``. Returns the loss and ``{"sin": …, "sin2": …, "weight": …}`` (the
+    parts of :func:`mambahfit_loss`) as floats. With ``step.group`` set to a
+    :class:`pcnormal.parallel.DataParallel`, ``step(pos, normal_gt, share)`` takes this rank's
+    shard (``share`` of the batch); the update and the returned losses are then those of the whole
+    batch. With ``compile=True`` the forward+loss is compiled with ``torch.compile`` per (B, N) (AOTAutograd
     compiles the backward); a failure falls back to eager silently. Parameter names, the state
     dict and BatchNorm running statistics are those of ``model`` (updated in place).
     """

@@ -394,7 +394,7 @@ def test_train_step_reduces_the_loss_and_skips_non_finite_batches():
     for _ in range(8):
         loss, parts = step(pos.numpy(), gt.numpy())
         losses.append(loss)
-        assert set(parts) == {"sin", "weight"} and all(isinstance(v, float) for v in parts.values())
+        assert set(parts) == {"sin", "sin2", "weight"} and all(isinstance(v, float) for v in parts.values())
     assert m.training and losses[-1] < 0.7 * losses[0]
     before = {k: v.clone() for k, v in m.state_dict().items()}
     bad = pos.clone()

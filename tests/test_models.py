@@ -142,6 +142,7 @@ def test_loss_matches_hand_computation():
     l_wt = ((0.9 - target[0]) ** 2 + (0.5 - target[1]) ** 2) / 2
     assert parts["sin"].item() == pytest.approx(l_sin, rel=1e-6)
     assert parts["weight"].item() == pytest.approx(l_wt, rel=1e-6)
+    assert parts["sin2"].item() == pytest.approx(l_sin ** 2, rel=1e-6)   # reported, weight 0
     assert loss.item() == pytest.approx(0.1 * l_sin + 1.0 * l_wt, rel=1e-6)
     # the optional squared-sine term (loss_sin2; 0 in the paper's loss)
     loss_sq, _ = mambahfit_loss(normal, weights, pos, normal_gt, w_sin2=0.5)

@@ -132,7 +132,7 @@ def test_training_lowers_the_loss(data_dir, tmp_path, step):
         assert (run / name).is_file()
     rec = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     train_recs = [r for r in rec if r["kind"] == "train"]
-    assert {"step", "epoch", "loss", "loss_sin", "loss_weight", "lr", "patches_per_s",
+    assert {"step", "epoch", "loss", "loss_sin", "loss_sin2", "loss_weight", "lr", "patches_per_s",
             "patch_size"} <= set(train_recs[0])
     assert rec[0]["kind"] == "start" and rec[-1]["kind"] == "stop"
     from pcnormal.models import load_weights, read_weights_metadata
@@ -490,6 +490,9 @@ def test_loss_sin2_adds_the_squared_sine_and_is_kept_on_resume(data_dir, tmp_pat
     extra = (b["loss"] - a["loss"]) / 0.5                   # mean sin² of the batch
     s = a["loss_sin"]                                       # mean sin
     assert s * s * (1 - 1e-4) <= extra <= s * (1 + 1e-4)    # Jensen below; sin² <= sin above
+    # the logged part is that mean sin², with or without its weight in the loss
+    assert a["loss_sin2"] == pytest.approx(b["loss_sin2"], rel=1e-5)
+    assert b["loss_sin2"] == pytest.approx(extra, rel=1e-3)
     run = tmp_path / "r0.5"
     assert tr.load_checkpoint(run)["config"]["model_overrides"] == {"n_blocks": 1, "loss_sin2": 0.5}
     from pcnormal.models import load_weights

@@ -443,9 +443,11 @@ def mambahfit_loss(normal: torch.Tensor, weights: torch.Tensor, pos: torch.Tenso
     """L = 0.1·L_sin + 1.0·L_wt (spec 3.3), in the PCA frame, over the first M points.
 
     L_sin = mean_B ||n̂ × n||; d_m = p_m·n, δ = max(0.0025, 0.3·mean_m d_m² + 1e-5),
-    ŵ_m = exp(−d_m²/δ); L_wt = mean_{B,M} (w_m − ŵ_m)². Returns (loss, {"sin": …, "weight": …}).
-    With ``w_sin2`` > 0 (not the paper's; config ``loss_sin2``) the loss adds
-    w_sin2·mean_B ||n̂ × n||², the squared sine, which puts more weight on large errors.
+    ŵ_m = exp(−d_m²/δ); L_wt = mean_{B,M} (w_m − ŵ_m)². With ``w_sin2`` > 0 (not the paper's;
+    config ``loss_sin2``) the loss adds w_sin2·L_sin², L_sin² = mean_B ||n̂ × n||², the squared
+    sine, which puts more weight on large errors (as the benchmark's RMSE does).
+    Returns (loss, {"sin": L_sin, "sin2": L_sin², "weight": L_wt}); "sin2" is reported whatever
+    its weight (its root is close to the batch's RMSE in radians for small errors).
     """
     normal = normal.float()                                               # (B, 3)
     weights = weights.float()                                             # (B, M)
@@ -453,6 +455,7 @@ def mambahfit_loss(normal: torch.Tensor, weights: torch.Tensor, pos: torch.Tenso
     m = weights.shape[1]
     sin = torch.linalg.cross(normal, n_gt, dim=-1).norm(dim=-1)          # (B,)
     l_sin = sin.mean()
+    l_sin2 = (sin * sin).mean()
     d = (pos[:, :m].float() * n_gt[:, None]).sum(-1)                      # (B, M)
     d2 = d * d
     delta = torch.clamp(0.3 * d2.mean(1, keepdim=True) + 1e-5, min=0.0025)  # (B, 1)
@@ -460,8 +463,8 @@ def mambahfit_loss(normal: torch.Tensor, weights: torch.Tensor, pos: torch.Tenso
     l_wt = ((weights - w_target) ** 2).mean()
     loss = w_sin * l_sin + w_weight * l_wt
     if w_sin2:
-        loss = loss + w_sin2 * (sin * sin).mean()
-    return loss, {"sin": l_sin.detach(), "weight": l_wt.detach()}
+        loss = loss + w_sin2 * l_sin2
+    return loss, {"sin": l_sin.detach(), "sin2": l_sin2.detach(), "weight": l_wt.detach()}
 
 
 def param_count(model: nn.Module) -> int:
