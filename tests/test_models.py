@@ -305,6 +305,22 @@ def test_tensor_mismatch_is_a_one_line_error(tmp_path, models):
     _assert_one_line_weights_error(bad, "missing")
 
 
+def test_unknown_config_field_says_the_file_is_newer(tmp_path, models):
+    """A file whose config has a field this pcnormal lacks (as a newer pcnormal writes) is refused
+    with a message that names the field and says to upgrade."""
+    import json
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+    path = save_weights(models["ours-l"], tmp_path / "l.safetensors")
+    with safe_open(str(path), "pt") as fh:
+        meta = fh.metadata()
+    meta["config"] = json.dumps({**json.loads(meta["config"]), "loss_future": 1.0})
+    newer = tmp_path / "newer.safetensors"
+    save_file(load_file(str(path)), str(newer), metadata=meta)
+    msg = _assert_one_line_weights_error(newer, "unknown config fields: loss_future")
+    assert "upgrade pcnormal" in msg
+
+
 def test_reference_scan_gives_the_same_network_output(models):
     m = models["ours"].eval()
     ref = build_model("ours", scan="ref").eval()

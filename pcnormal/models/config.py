@@ -18,7 +18,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Dict, Union
 
-__all__ = ["MambaHFitConfig", "PRESETS", "VARIANTS", "preset"]
+__all__ = ["MambaHFitConfig", "PRESETS", "VARIANTS", "UnknownConfigFields", "preset"]
 
 VARIANTS = ("ours", "ours-l")
 FUSIONS = ("ahff", "max")
@@ -84,8 +84,12 @@ class MambaHFitConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"unknown config fields: {', '.join(unknown)}")
+            raise UnknownConfigFields(f"unknown config fields: {', '.join(unknown)}")
         return cls(**d)
+
+
+class UnknownConfigFields(ValueError):
+    """A config names fields this pcnormal does not have (e.g. one written by a newer pcnormal)."""
 
 
 def check_patch_size(n: int, knn: int = 16) -> None:

@@ -23,7 +23,7 @@ import torch
 
 from ..errors import WeightsError
 from ..io import _umask
-from .config import VARIANTS, MambaHFitConfig, preset
+from .config import VARIANTS, MambaHFitConfig, UnknownConfigFields, preset
 from .mambahfit import MambaHFit
 
 __all__ = ["build_model", "save_weights", "load_weights", "read_weights_metadata", "FORMAT"]
@@ -125,6 +125,10 @@ def load_weights(path: PathLike, variant: Optional[str] = None,
             raise WeightsError(f"{path}: weights are for model {file_variant!r}, not {want!r}")
     try:
         cfg = MambaHFitConfig.from_dict(info["config"])
+    except UnknownConfigFields as err:
+        from .. import __version__
+        raise WeightsError(f"{path}: {err}; the file is probably from a newer pcnormal (this is "
+                           f"{__version__}): upgrade pcnormal to read it") from None
     except (TypeError, ValueError) as err:
         raise WeightsError(f"{path}: unusable model config in weights file ({err})") from None
     try:
