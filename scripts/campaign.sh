@@ -152,7 +152,8 @@ def show(rec):
     stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     if kind == "train":
         print(f"{stamp} step {rec['step']} epoch {rec['epoch']} N={rec['patch_size']} "
-              f"loss {rec['loss']:.4f} (sin {rec.get('loss_sin', 0):.4f}, w {rec.get('loss_weight', 0):.4f}) "
+              f"loss {rec['loss']:.4f} (sin {rec.get('loss_sin', 0):.4f}, "
+              f"sin2 {rec.get('loss_sin2', 0):.4f}, w {rec.get('loss_weight', 0):.4f}) "
               f"lr {rec['lr']:.2e} {rec['patches_per_s']:.2f} patches/s", flush=True)
     elif kind in ("epoch", "checkpoint", "start", "resume", "stop", "nonfinite"):
         rec = {k: v for k, v in rec.items() if k not in ("shapes", "val_per_shape")}
