@@ -771,8 +771,8 @@ def make_train_step(model: MambaHFit, optimizer: torch.optim.Optimizer, precisio
     parts of :func:`mambahfit_loss`) as floats. With ``step.group`` set to a
     :class:`pcnormal.parallel.DataParallel`, ``step(pos, normal_gt, share)`` takes this rank's
     shard (``share`` of the batch); the update and the returned losses are then those of the whole
-    batch. With ``compile=True`` the forward+loss is compiled with ``torch.compile`` per (B, N) (AOTAutograd
-    compiles the backward); a failure falls back to eager silently. Parameter names, the state
-    dict and BatchNorm running statistics are those of ``model`` (updated in place).
+    batch. With ``compile=True`` the forward+loss is compiled with ``torch.compile`` per (B, N)
+    (AOTAutograd compiles the backward); a failure falls back to eager silently. Parameter names,
+    the state dict and BatchNorm running statistics are those of ``model`` (updated in place).
     """
     return TrainStep(model, optimizer, precision=precision, compile=compile, **kw)
