@@ -1,4 +1,5 @@
-"""Synthetic MambaH-Fit input patches for the benchmarks (shared by speed.py and train_parts_ab.py)."""
+"""Synthetic MambaH-Fit input patches for the benchmarks
+(shared by speed.py and train_parts_ab.py)."""
 import torch
 
 

@@ -36,7 +36,8 @@ def rmse_deg(pred: np.ndarray, gt: np.ndarray) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("root", type=Path)
     ap.add_argument("--max-queries", type=int, default=1000)
     ap.add_argument("--ks", default="12,20,30,50,70,100")
@@ -56,7 +57,8 @@ def main() -> None:
     for name in shapes:
         pts = np.loadtxt(args.root / f"{name}.xyz", dtype=np.float64)
         gt = np.loadtxt(args.root / f"{name}.normals", dtype=np.float64)
-        pidx = np.loadtxt(args.root / f"{name}.pidx", dtype=np.int64).reshape(-1)[: args.max_queries]
+        pidx = np.loadtxt(args.root / f"{name}.pidx",
+                          dtype=np.int64).reshape(-1)[: args.max_queries]
         index = build_tree(pts)
         for k in ks:
             for m in methods:

@@ -1,4 +1,5 @@
-"""Time and score ``orient(..., mode="mst")`` on closed shapes, clean and noisy, at 100k and 1M points.
+"""Time and score ``orient(..., mode="mst")`` on closed shapes, clean and noisy, at 100k and 1M \
+points.
 
 Shapes (area-uniform samples with exact outward normals, fixed seeds):
   torus  R = 1, r = 0.4 (smooth, bbox diagonal 2.97)
@@ -40,11 +41,13 @@ SHAPES = {"torus": torus, "box": box}
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="100000,1000000")
     ap.add_argument("--shapes", default="torus,box")
     ap.add_argument("--pca-k", default=f"{DEFAULT_PCA_K},18", help="PCA neighbourhood sizes")
-    ap.add_argument("--noise", type=float, default=0.006, help="sigma as a fraction of the bbox diagonal")
+    ap.add_argument("--noise", type=float, default=0.006,
+                    help="sigma as a fraction of the bbox diagonal")
     ap.add_argument("--k", type=int, default=DEFAULT_MST_K, help="mst graph neighbours")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -52,7 +55,8 @@ def main() -> None:
 
     print(f"# orient mst benchmark: {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, numpy {np.__version__}; mst k = {args.k}\n")
-    print("| shape | points | noise | PCA k | input error (°) | mst s | mst CPU s | outward % | flip-free % |")
+    print("| shape | points | noise | PCA k | input error (°) | mst s | mst CPU s | outward % "
+          "| flip-free % |")
     print("|---|---|---|---|---|---|---|---|---|")
     t_all = time.time()
     for name in args.shapes.split(","):
@@ -73,8 +77,8 @@ def main() -> None:
                     sec, cpu = time.perf_counter() - t, time.process_time() - c
                     ok = float(np.mean(np.sum(out * gt, axis=1) > 0))
                     label = f"{100 * noise:.1f}%" if noise else "clean"
-                    print(f"| {name} | {n:,} | {label} | {k} | {err.mean():.1f} | {sec:.2f} | {cpu:.2f} | "
-                          f"{100 * ok:.2f} | {100 * max(ok, 1 - ok):.2f} |", flush=True)
+                    print(f"| {name} | {n:,} | {label} | {k} | {err.mean():.1f} | {sec:.2f} | "
+                          f"{cpu:.2f} | {100 * ok:.2f} | {100 * max(ok, 1 - ok):.2f} |", flush=True)
     print(f"\n# total {time.time() - t_all:.0f} s")
 
 

@@ -1,17 +1,17 @@
 """Throughput of MambaH-Fit on this machine: the plain reference vs the fast path, side by side.
 
-    python benchmarks/speed.py --quick            # ~3 min: Ours-L and Ours, N = 700, the
-                                                  # precisions --precision auto can pick here
-    python benchmarks/speed.py                    # more batch sizes, fp32 and bf16, part-wise compile
-    python benchmarks/speed.py --json out.json    # also write the result dict
+    python benchmarks/speed.py --quick          # ~3 min: Ours-L and Ours, N = 700, the
+                                                # precisions --precision auto can pick here
+    python benchmarks/speed.py                  # more batch sizes, fp32 and bf16, part-wise compile
+    python benchmarks/speed.py --json out.json  # also write the result dict
 
 What is measured (every number in one run, so ratios hold even when the machine is shared):
 
 - inference patches/s: the **reference** (the model as written, eager fp32, sequential scan
   ``scan="ref"``; :func:`pcnormal.fastpath.reference_model`), the eager fast path
   (:class:`pcnormal.fastpath.FastMambaHFit`, BN folded) and the fast path as used by
-  ``pcnormal estimate`` (:func:`pcnormal.fastpath.make_inference_fn`: bf16 autocast where the CPU has
-  AMX, ``torch.compile``, micro-batches), in fp32 and bf16;
+  ``pcnormal estimate`` (:func:`pcnormal.fastpath.make_inference_fn`: bf16 autocast where the CPU
+  has AMX, ``torch.compile``, micro-batches), in fp32 and bf16;
 - training-step patches/s (forward + loss + backward + Adam step): the reference (eager fp32,
   sequential scan) and :func:`pcnormal.fastpath.make_train_step` (compiled, bf16 where available);
 - wall time and process CPU time: CPU-s per patch is the steadier figure on a shared machine;
@@ -421,7 +421,8 @@ def run_speed_benchmark(variants: Sequence[str] = ("ours-l", "ours"), n: int = 7
             tb = min(ref_batch, min(train_batches))
             add_train("reference", "fp32", tb, ref_step, pos_all[:tb], gt_all[:tb],
                       warmup=0 if quick else 1, reps=1 if quick else repeats)
-            train_precs = ("bf16",) if quick else tuple(p for p in precisions if p in ("fp32", "bf16"))
+            train_precs = (("bf16",) if quick
+                           else tuple(p for p in precisions if p in ("fp32", "bf16")))
             if fn_acc.precision not in ("mixed", "fast", "bf16"):
                 train_precs = ("fp32",)
             for prec in train_precs:
@@ -499,7 +500,8 @@ def format_report(r: Dict[str, Any]) -> str:
                              f"{x['patches_per_s']:>11.1f}{1e3 / x['patches_per_cpu_s']:>14.2f}"
                              f"{rw:>14.1f}{rc:>13.1f}{x['peak_extra_mb']:>9.0f}{extra}")
         for key, label in (("breakdown_reference_s", "reference fp32"),
-                           ("breakdown_fast_s", f"fast eager {res.get('breakdown_fast_precision')}")):
+                           ("breakdown_fast_s",
+                            f"fast eager {res.get('breakdown_fast_precision')}")):
             bd = res.get(key)
             if not bd:
                 continue
@@ -527,7 +529,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--cloud", default=DEFAULT_CLOUD, help="real cloud for patches and accuracy")
     ap.add_argument("--weights", action="append", default=[],
-                    help="trained weights, repeatable, one per variant (else calibrated random init)")
+                    help="trained weights, repeatable, one per variant "
+                         "(else calibrated random init)")
     ap.add_argument("--json", default=None, help="also write the result dict here")
     args = ap.parse_args(argv)
     r = run_speed_benchmark(variants=[v for v in args.variants.split(",") if v], n=args.n,

@@ -1,4 +1,5 @@
-"""glibc's default heap against pcnormal.heap.keep_freed_memory: an interleaved A/B per training step.
+"""glibc's default heap against pcnormal.heap.keep_freed_memory: an interleaved A/B per \
+training step.
 
 One compiled training step takes turns under the two heap policies (A B, B A, ...) on the same
 batch, in one process, so that the drift of a shared machine hits both alike. Per step it reports

@@ -1,4 +1,5 @@
-"""Classical normal estimators: PCA plane fit (Hoppe et al. 1992) and n-jet fitting (Cazals & Pouget 2005).
+"""Classical normal estimators: PCA plane fit (Hoppe et al. 1992) and n-jet fitting
+(Cazals & Pouget 2005).
 
 Both return **unit, unoriented** normals, float64, in the world frame, one per query point, and work
 on the k nearest neighbours of each query (the query itself included) in batches with no Python loop
@@ -11,20 +12,20 @@ PCA
 n-jet (spec section 7)
     local frame from the same PCA (x, y = the two largest principal directions, z = the smallest),
     origin at the query point, coordinates divided by the neighbourhood radius (the distance to the
-    k-th neighbour) for conditioning; least-squares fit of J(x, y) = sum_{i+j<=n} a_ij x^i y^j to the
-    heights z (Eq. 1) by batched normal equations (columns equilibrated, a tiny ridge so that rank
-    deficient neighbourhoods stay finite); normal (Eq. 2) n = (-a10, -a01, 1) / sqrt(1 + a10^2 + a01^2)
-    in the local frame, rotated back to world. Order n needs (n+1)(n+2)/2 neighbours (3/6/10/15 for
-    n = 1..4); with fewer (a cloud smaller than that), the highest order the neighbourhood supports
-    is used, and below 3 neighbours the PCA normal.
+    k-th neighbour) for conditioning; least-squares fit of J(x, y) = sum_{i+j<=n} a_ij x^i y^j to
+    the heights z (Eq. 1) by batched normal equations (columns equilibrated, a tiny ridge so that
+    rank deficient neighbourhoods stay finite); normal (Eq. 2)
+    n = (-a10, -a01, 1) / sqrt(1 + a10^2 + a01^2) in the local frame, rotated back to world. Order n
+    needs (n+1)(n+2)/2 neighbours (3/6/10/15 for n = 1..4); with fewer (a cloud smaller than that),
+    the highest order the neighbourhood supports is used, and below 3 neighbours the PCA normal.
 
 Degenerate neighbourhoods give defined unit normals, never NaN: all points identical -> (0, 0, 1);
 all on a line -> a unit vector perpendicular to the line (eigh's choice); all on a plane -> the
 plane's normal. A cloud smaller than k uses all its points (the caller warns).
 
 Default k, chosen on the dev benchmark (``/work/data/devbench``: 14 shapes x 6 categories of 100k
-points; first 1000 .pidx points per shape; unoriented RMSE in degrees; Avg = mean of the six category
-means; ``python benchmarks/classical_k_sweep.py /work/data/devbench``)::
+points; first 1000 .pidx points per shape; unoriented RMSE in degrees; Avg = mean of the six
+category means; ``python benchmarks/classical_k_sweep.py /work/data/devbench``)::
 
     k       12     20     30     50     70    100    125    150    175    200    300
     PCA   24.26  21.42  19.36  16.52  14.96  13.74  13.44  13.35  13.44  13.58  14.35
@@ -171,7 +172,8 @@ def pca_normals(
 
 
 def _monomial_exponents(order: int):
-    """Exponents (i, j), i + j <= order, in the order (0,0), (1,0), (0,1), (2,0), (1,1), (0,2), ..."""
+    """Exponents (i, j), i + j <= order, in the order (0,0), (1,0), (0,1), (2,0), (1,1), (0,2),
+    ..."""
     return [(d - j, j) for d in range(order + 1) for j in range(d + 1)]
 
 

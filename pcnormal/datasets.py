@@ -98,7 +98,8 @@ def resolve_list(data_dir: PathLike, list_file: PathLike) -> Path:
     candidate = Path(list_file)
     if candidate.is_file():
         return candidate
-    raise InputError(f"{list_file}: list file not found (looked in the current folder and in {data_dir})")
+    raise InputError(f"{list_file}: list file not found "
+                     f"(looked in the current folder and in {data_dir})")
 
 
 class _MemoryCache:
@@ -162,7 +163,8 @@ def _parse_numbers(path: Path, columns: int, dtype) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # fromstring only warns when it stops at a bad token
         try:
-            values = np.fromstring(text, dtype=dtype, sep=" ") if text.strip() else np.zeros(0, dtype)
+            values = (np.fromstring(text, dtype=dtype, sep=" ") if text.strip()
+                      else np.zeros(0, dtype))
         except (ValueError, DeprecationWarning):
             values = None
     n_lines = _count_nonblank_lines(text)
@@ -195,7 +197,8 @@ def _explain_bad_table(path: Path, text: str, columns: int) -> None:
     raise InputError(f"{path}: cannot parse as a table of {columns} numbers per line")
 
 
-def _load_array(path: Path, columns: int, dtype, kind: str, cache_dir: Optional[Path]) -> np.ndarray:
+def _load_array(path: Path, columns: int, dtype, kind: str,
+                cache_dir: Optional[Path]) -> np.ndarray:
     key = _file_key(path, kind)
     arr = _CACHE.get(key)
     if arr is not None:
@@ -423,17 +426,17 @@ def corner_normals(vertices: np.ndarray, faces: np.ndarray,
     and edges sharper than the crease angle stay sharp.
     """
     cross = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                     vertices[faces[:, 2]] - vertices[faces[:, 0]])          # (F, 3)
-    area2 = np.linalg.norm(cross, axis=1)                                    # (F,)
-    face_n = cross / np.maximum(area2, 1e-300)[:, None]                      # (F, 3)
+                     vertices[faces[:, 2]] - vertices[faces[:, 0]])        # (F, 3)
+    area2 = np.linalg.norm(cross, axis=1)                                  # (F,)
+    face_n = cross / np.maximum(area2, 1e-300)[:, None]                    # (F, 3)
     n_faces = len(faces)
-    corner_vertex = faces.ravel()                                            # (3F,)
+    corner_vertex = faces.ravel()                                          # (3F,)
     order = np.argsort(corner_vertex, kind="stable")
-    faces_by_vertex = order // 3                                             # incident faces, grouped
-    counts = np.bincount(corner_vertex, minlength=len(vertices))             # valence per vertex
+    faces_by_vertex = order // 3                                           # incident faces, grouped
+    counts = np.bincount(corner_vertex, minlength=len(vertices))           # valence per vertex
     starts = np.concatenate([[0], np.cumsum(counts)])
     # Every (corner, incident face of its vertex) pair, as flat arrays of length sum(valence).
-    per_corner = counts[corner_vertex]                                       # (3F,)
+    per_corner = counts[corner_vertex]                                     # (3F,)
     pair_corner = np.repeat(np.arange(3 * n_faces), per_corner)
     offset_in_group = np.arange(len(pair_corner)) - np.repeat(np.cumsum(per_corner) - per_corner,
                                                               per_corner)
@@ -443,7 +446,7 @@ def corner_normals(vertices: np.ndarray, faces: np.ndarray,
     keep = np.einsum("pd,pd->p", own, other) >= np.cos(np.radians(crease_deg)) - 1e-12
     weight = np.where(keep, area2[pair_face], 0.0)
     acc = np.stack([np.bincount(pair_corner, weights=weight * other[:, d], minlength=3 * n_faces)
-                    for d in range(3)], axis=1)                              # (3F, 3)
+                    for d in range(3)], axis=1)                            # (3F, 3)
     length = np.linalg.norm(acc, axis=1, keepdims=True)
     own_corner = np.repeat(face_n, 3, axis=0)
     acc = np.where(length > 1e-300, acc / np.maximum(length, 1e-300), own_corner)
@@ -453,7 +456,8 @@ def corner_normals(vertices: np.ndarray, faces: np.ndarray,
 class MeshSampler:
     """Area-uniform sampling of a normalised mesh with crease-aware interpolated normals."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, crease_deg: float = CREASE_ANGLE_DEG):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray,
+                 crease_deg: float = CREASE_ANGLE_DEG):
         self.centre, self.diagonal = normalisation(vertices, faces)
         if not self.diagonal > 0:
             raise InputError("mesh has zero extent")
@@ -471,7 +475,7 @@ class MeshSampler:
         """``n`` points (n, 3) float64 and unit normals (n, 3) float64."""
         f = np.minimum(np.searchsorted(self.cdf, rng.random(n), side="right"), len(self.cdf) - 1)
         r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
-        bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)           # (n, 3) uniform in a triangle
+        bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)  # (n, 3) uniform in a triangle
         points = np.einsum("nc,ncd->nd", bary, self.vertices[self.faces[f]])
         normals = np.einsum("nc,ncd->nd", bary, self.corner_n[f])
         length = np.linalg.norm(normals, axis=1, keepdims=True)
@@ -482,7 +486,8 @@ class MeshSampler:
         normals = np.where(length > 1e-6, normals / np.maximum(length, 1e-300), face_n)
         return points, normals
 
-    def sample_density(self, n: int, kind: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def sample_density(self, n: int, kind: str,
+                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """``n`` points whose density varies along a random axis: a linear ``gradient`` (10:1)
         or ``striped`` (ten bands alternating between full and 15% density)."""
         axis = rng.normal(size=3)
@@ -537,7 +542,8 @@ def find_meshes(meshes_dir: PathLike) -> list[Path]:
     stems = collections.Counter(p.stem for p in paths)
     clash = [s for s, c in stems.items() if c > 1]
     if clash:
-        raise InputError(f"{meshes_dir}: several meshes are named {clash[0]!r} (different extensions)")
+        raise InputError(f"{meshes_dir}: several meshes are named {clash[0]!r} "
+                         f"(different extensions)")
     return paths
 
 
@@ -559,7 +565,8 @@ def stretched_name(name: str, copy: int) -> str:
 
 def mesh_clouds(path: PathLike, points: int = 100_000, seed: int = 0,
                 density_variants: bool = False, stretch_copy: int = 0,
-                max_stretch: float = 1.5) -> tuple[list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], dict]:
+                max_stretch: float = 1.5) -> tuple[list[tuple[str, np.ndarray, np.ndarray,
+                                                              np.ndarray]], dict]:
     """The clouds :func:`make_dataset` writes for one mesh, in memory.
 
     Returns ``[(name, points (P,3) float64, normals (P,3) float64, pidx (Q,) int64), ...]`` (clean,
@@ -676,18 +683,20 @@ def make_dataset(meshes_dir: PathLike, out_dir: PathLike, points: int = 100_000,
     For each mesh ``NAME`` it writes ``NAME`` (clean) and ``NAME_noise_white_{1.00e-02,5.00e-02,
     1.00e-01}`` (Gaussian noise with sigma 0.12%, 0.6% and 1.2% of the bounding-box diagonal),
     plus with ``density_variants`` ``NAME_ddist_minmax`` and ``NAME_ddist_minmax_layers``; every
-    cloud has ``points`` points, ``.xyz``, ``.normals`` and a ``.pidx`` of up to 5000 random indices.
-    Shapes are centred on their bounding-box centre and scaled to a unit diagonal; the centre and
-    diagonal of each are recorded in ``make_dataset.json``.  List files: ``trainingset_all.txt``
-    (every cloud written), ``trainingset_no_noise.txt`` and ``trainingset_whitenoise.txt`` (clean
-    plus white noise).  Output is identical for the same seed, whatever else is in the folder,
-    and the clean/noisy clouds do not depend on ``density_variants``.
+    cloud has ``points`` points, ``.xyz``, ``.normals`` and a ``.pidx`` of up to 5000 random
+    indices.  Shapes are centred on their bounding-box centre and scaled to a unit diagonal; the
+    centre and diagonal of each are recorded in ``make_dataset.json``.  List files:
+    ``trainingset_all.txt`` (every cloud written), ``trainingset_no_noise.txt`` and
+    ``trainingset_whitenoise.txt`` (clean plus white noise).  Output is identical for the same seed,
+    whatever else is in the folder, and the clean/noisy clouds do not depend on
+    ``density_variants``.
 
     ``stretched_copies = K`` adds K new shapes per mesh, each the mesh under a random anisotropic
     stretch of up to ``max_stretch`` (see :func:`mesh_clouds`), with the same set of clouds each,
     named ``NAME_stretch{1..K}...``; the manifest records each stretch matrix.
 
-    ``progress(1)`` is called after each mesh and each stretched copy.  Returns the names of the clouds written.
+    ``progress(1)`` is called after each mesh and each stretched copy.  Returns the names of the
+    clouds written.
     """
     if points < 1:
         raise InputError(f"--points must be positive, got {points}")

@@ -22,7 +22,8 @@ VARIANTS = ("ours-l", "ours")
 
 # Shipped weights live in the repository's weights/ folder (next to the package in a source or
 # editable install). PCNORMAL_WEIGHTS_DIR points elsewhere, e.g. for a wheel install.
-WEIGHTS_DIR = Path(os.environ.get("PCNORMAL_WEIGHTS_DIR", Path(__file__).resolve().parents[1] / "weights"))
+WEIGHTS_DIR = Path(os.environ.get("PCNORMAL_WEIGHTS_DIR",
+                                  Path(__file__).resolve().parents[1] / "weights"))
 
 
 def shipped_weights(variant: str) -> Path:
@@ -39,8 +40,8 @@ def resolve_weights(variant: str, weights: Optional[str | Path]) -> Path:
         return path
     path = shipped_weights(variant)
     if not path.is_file():
-        raise WeightsError(f"no trained weights are shipped for MambaH-Fit {variant} yet ({path} is "
-                           f"missing); pass --weights FILE (e.g. from `pcnormal train`)")
+        raise WeightsError(f"no trained weights are shipped for MambaH-Fit {variant} yet "
+                           f"({path} is missing); pass --weights FILE (e.g. from `pcnormal train`)")
     return path
 
 
@@ -89,7 +90,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
     if views != 1 and method != "mambahfit":
         raise PcnormalError(f"views applies to the mambahfit method only, not {method!r}")
     if orient not in ORIENTATIONS:
-        raise PcnormalError(f"unknown orientation {orient!r}; choose one of {', '.join(ORIENTATIONS)}")
+        raise PcnormalError(f"unknown orientation {orient!r}; "
+                            f"choose one of {', '.join(ORIENTATIONS)}")
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise PcnormalError(f"points must be a non-empty (P, 3) array, got shape {points.shape}")

@@ -166,7 +166,8 @@ def format_pgp(result: BenchmarkResult) -> str:
 
 def format_shapes(result: BenchmarkResult) -> str:
     """Per-shape RMSE (markdown)."""
-    rows = ["| shape | category | queries | RMSE (°) | oriented RMSE (°) | s |", "|---|---|---|---|---|---|"]
+    rows = ["| shape | category | queries | RMSE (°) | oriented RMSE (°) | s |",
+            "|---|---|---|---|---|---|"]
     for s in result.shapes:
         rows.append(f"| {s.name} | {s.category} | {s.n_queries} | {s.rmse:.2f} | "
                     f"{s.rmse_oriented:.2f} | {s.seconds:.1f} |")

@@ -304,7 +304,8 @@ class FastMambaHFit(nn.Module):
         code = torch.cat([h0, rel.to(h0.dtype)], -1)                     # (B, M, K, 67)
 
         def code_w(cv):
-            """cv's weight on code = [fc_1(h0), rel], with fc_1 folded: (W_h·W_1 | W_rel), W_h·b_1."""
+            """cv's weight on code = [fc_1(h0), rel], with fc_1 folded: (W_h·W_1 | W_rel),
+            W_h·b_1."""
             wh = cv.weight[:, :hid]
             return torch.cat([wh @ pc.fc_1.weight, cv.weight[:, hid:c_code]], 1), wh @ pc.fc_1.bias
 
@@ -708,7 +709,8 @@ TRAIN_COMPILED_PARTS = ("encode_net", "fusion", "fitting", "pssm", "heads")
 
 
 class TrainStep:
-    """``step(pos, normal_gt) -> (loss, parts)``: one optimiser step (see :func:`make_train_step`)."""
+    """``step(pos, normal_gt) -> (loss, parts)``: one optimiser step (see
+    :func:`make_train_step`)."""
 
     def __init__(self, model: MambaHFit, optimizer: torch.optim.Optimizer,
                  precision: str = "auto", compile: bool = True,

@@ -142,7 +142,8 @@ class PointCloud:
         if normals is not None:
             normals = np.asarray(normals, dtype=np.float64)
             if normals.shape != self.points.shape:
-                raise ValueError(f"normals must have shape {self.points.shape}, got {normals.shape}")
+                raise ValueError(f"normals must have shape {self.points.shape}, "
+                                 f"got {normals.shape}")
         self.normals = normals
         self.properties = properties
         self.fmt = fmt
@@ -1270,7 +1271,8 @@ def _write_las(las, f: BinaryIO, compress: bool, name: str) -> None:
     except Exception as err:  # noqa: BLE001 - laspy's errors, e.g. no LAZ backend
         text = _one_line(err)
         if compress and _no_laz_backend(text):
-            raise InputError(f"{name}: writing LAZ needs a compressor (pip install lazrs)") from None
+            raise InputError(f"{name}: writing LAZ needs a compressor "
+                             f"(pip install lazrs)") from None
         raise InputError(f"{name}: cannot write LAS ({text})") from None
 
 

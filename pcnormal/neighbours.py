@@ -130,8 +130,10 @@ class KNNIndex:
             dist, idx = self.query_local(q, k, workers=workers)
         return dist, self.order[idx]
 
-    def query_local(self, q: np.ndarray, k: int, workers: int = -1) -> Tuple[np.ndarray, np.ndarray]:
-        """Like :meth:`query`, but ``q`` (if integer) and the returned ``idx`` are local positions."""
+    def query_local(self, q: np.ndarray, k: int,
+                    workers: int = -1) -> Tuple[np.ndarray, np.ndarray]:
+        """Like :meth:`query`, but ``q`` (if integer) and the returned ``idx`` are local
+        positions."""
         k = self.effective_k(k)
         q = np.asarray(q)
         at_points = np.issubdtype(q.dtype, np.integer)
@@ -176,7 +178,8 @@ class KNNIndex:
 
 
 def _morton_codes(x: np.ndarray, extent: np.ndarray) -> np.ndarray:
-    """Z-order codes (uint64, 21 bits per axis) of centred points ``x`` in a box of size ``extent``."""
+    """Z-order codes (uint64, 21 bits per axis) of centred points ``x`` in a box of size
+    ``extent``."""
     scale = (2**21 - 1) / np.where(extent > 0, extent, 1.0)
     q = np.clip((x + 0.5 * extent) * scale, 0, 2**21 - 1).astype(np.uint64)  # (P, 3)
     code = np.zeros(len(x), dtype=np.uint64)

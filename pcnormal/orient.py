@@ -5,7 +5,8 @@ Modes of :func:`orient`:
 ``none``
     signs left as the estimator produced them (arbitrary for PCA and jet).
 ``viewpoint``
-    each normal flipped to face ``viewpoint`` (default: the origin, i.e. the scanner for most scans).
+    each normal flipped to face ``viewpoint`` (default: the origin, i.e. the scanner for most
+    scans).
 ``up``
     each normal flipped to have n_z >= 0 (terrain, aerial LiDAR).
 ``mst``
@@ -23,7 +24,8 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    whole subtree. ``smooth="auto"``: 2 passes, more (up to 12) while neighbouring guide normals
    disagree (mean |g_i . g_j| over the edges below 0.95), so clean normals cost 2 passes and very
    noisy ones get a wider effective neighbourhood.
-3. **MST.** Edge weight ``1 - |g_i . g_j|`` (Hoppe's), ``scipy.sparse.csgraph.minimum_spanning_tree``.
+3. **MST.** Edge weight ``1 - |g_i . g_j|`` (Hoppe's),
+   ``scipy.sparse.csgraph.minimum_spanning_tree``.
    The kNN graph already keeps edges short; adding an edge-length term to the weight only hurt
    (on a noisy torus with poor normals, 0.3 x length / mean length dropped 95.8% to 66.5%).
 4. **Propagation.** One breadth-first traversal of the spanning forest (a virtual root joins one
@@ -108,7 +110,8 @@ def orient(
     (P, 3) float64 normals: the input directions with signs chosen by ``mode``.
     """
     if mode not in ORIENT_MODES:
-        raise ValueError(f"unknown orientation mode {mode!r}; choose one of {', '.join(ORIENT_MODES)}")
+        raise ValueError(f"unknown orientation mode {mode!r}; "
+                         f"choose one of {', '.join(ORIENT_MODES)}")
     normals = np.array(normals, dtype=np.float64, copy=True)
     points = np.asarray(points, dtype=np.float64)
     if normals.shape != points.shape or points.ndim != 2 or points.shape[1] != 3:
@@ -119,7 +122,8 @@ def orient(
         normals[normals[:, 2] < 0] *= -1.0
         return normals
     if mode == "viewpoint":
-        vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
+        vp = (np.zeros(3) if viewpoint is None
+              else np.asarray(viewpoint, dtype=np.float64).reshape(3))
         facing = np.einsum("ij,ij->i", normals, vp - points)
         normals[facing < 0] *= -1.0
         return normals
@@ -204,7 +208,8 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, k: int, viewpoint, smooth
     rows = np.repeat(np.arange(P, dtype=cols.dtype), np.diff(indptr))  # (E,)
     del nbr, keep
     # 2. guide normals
-    min_pass, max_pass = (SMOOTH_MIN, SMOOTH_MAX) if smooth == "auto" else (int(smooth), int(smooth))
+    min_pass, max_pass = ((SMOOTH_MIN, SMOOTH_MAX) if smooth == "auto"
+                          else (int(smooth), int(smooth)))
     guide = unit
     dot = _edge_dot(guide, rows, cols)  # (E,) g_i . g_j on every edge
     passes = 0
@@ -283,7 +288,8 @@ _ROWS = 1 << 16  # rows per chunk (bounded temporary memory)
 
 
 def _first_of_pair(nbr: np.ndarray) -> np.ndarray:
-    """(P, k) bool: keep entry (i, j) unless j < i and i is also in j's list (then (j, i) is kept)."""
+    """(P, k) bool: keep entry (i, j) unless j < i and i is also in j's list (then (j, i) is
+    kept)."""
     P = nbr.shape[0]
     keep = np.ones(nbr.shape, dtype=bool)
     for s in range(0, P, _ROWS):

@@ -66,7 +66,8 @@ class DataParallel:
     def agree_loss(self, values: Sequence[torch.Tensor], share: float) -> Optional[List[float]]:
         """``sum over ranks of share_r * value_r`` for each value, or None if any rank's values
         are not all finite."""
-        v = torch.stack([torch.as_tensor(x, dtype=torch.float64).detach().reshape(()) for x in values])
+        v = torch.stack([torch.as_tensor(x, dtype=torch.float64).detach().reshape(())
+                         for x in values])
         finite = bool(torch.isfinite(v).all())
         t = torch.cat([torch.where(torch.isfinite(v), v, torch.zeros_like(v)) * share,
                        torch.tensor([0.0 if finite else 1.0], dtype=torch.float64)])

@@ -9,7 +9,8 @@ For each query point:
    by decreasing variance (the left singular vectors of P̄ᵀ), and the rows are rotated as
    ``p ← p·R``: x = largest variance, y = middle, z = smallest (close to the normal).
 
-A predicted normal n̂ (in the frame) goes back to the world as ``n_world = n̂·Rᵀ`` (:func:`to_world`).
+A predicted normal n̂ (in the frame) goes back to the world as ``n_world = n̂·Rᵀ``
+(:func:`to_world`).
 
 Conventions and rules:
 
@@ -20,7 +21,8 @@ Conventions and rules:
   rotated normal. R may be a reflection (det −1); for unoriented normals that does not matter.
 - Fewer than N points in the cloud (P < N): the P-point neighbour list (all points, nearest first)
   is repeated cyclically until it has N rows, so row j is neighbour j mod P; the scale is the
-  distance to the farthest of the P points. The first rows, which become the tokens, stay nearest-first.
+  distance to the farthest of the P points. The first rows, which become the tokens, stay
+  nearest-first.
 - Degenerate patches: a patch whose points all coincide (radius 0) is left unscaled (all zeros);
   coplanar/collinear patches get a valid orthonormal frame from ``eigh``. The outputs stay finite.
 - Arithmetic is float64 (on the index's centred coordinates) until the patch is centred, scaled and
@@ -87,8 +89,8 @@ def extract_patches(points: np.ndarray, index, query_idx: np.ndarray, patch_size
     patch_size : N, the points per patch.
     normals : optional (P, 3) normals of the cloud; the queries' are rotated into the frames.
 
-    Returns :class:`Patches` with ``pos`` (Q, N, 3) float32, ``rot`` (Q, 3, 3) float32 and ``normal``
-    (Q, 3) float32 in the frame (or None).
+    Returns :class:`Patches` with ``pos`` (Q, N, 3) float32, ``rot`` (Q, 3, 3) float32 and
+    ``normal`` (Q, 3) float32 in the frame (or None).
     """
     if index is None:
         index = build_index(points)

@@ -24,7 +24,8 @@ def stderr_console(quiet: bool = False) -> Console:
 
 
 @contextlib.contextmanager
-def progress_bar(description: str, total: int, quiet: bool = False) -> Iterator[Optional[ProgressFn]]:
+def progress_bar(description: str, total: int,
+                 quiet: bool = False) -> Iterator[Optional[ProgressFn]]:
     """Yield a ``progress(n)`` callable driving a bar of ``total`` steps, or None when quiet."""
     console = stderr_console(quiet)
     if console.quiet:

@@ -83,13 +83,15 @@ class TrainConfig:
     # --- data ------------------------------------------------------------------------------------
     data: List[str] = field(default_factory=list)      # PCPNet-layout folders ...
     lists: List[str] = field(default_factory=list)     # ... and one list file for each
-    meshes: List[str] = field(default_factory=list)    # mesh folders sampled in memory like make-dataset
+    # mesh folders sampled in memory like make-dataset
+    meshes: List[str] = field(default_factory=list)
     mesh_points: int = 100_000                         # points per cloud sampled from a mesh
     mesh_seed: int = 0                                 # make-dataset's --seed for those
     mesh_density_variants: bool = False                # also the two varying-density copies
     mesh_stretched_copies: int = 0                     # K randomly stretched copies of each mesh
     mesh_max_stretch: float = 1.5                      # ... up to this factor along each axis
-    cache_dir: Optional[str] = None                    # optional parse cache (never the data folders)
+    # optional parse cache (never the data folders)
+    cache_dir: Optional[str] = None
     # --- model -----------------------------------------------------------------------------------
     model: str = "ours-l"                              # "ours" | "ours-l"
     model_overrides: Dict[str, Any] = field(default_factory=dict)
@@ -106,25 +108,28 @@ class TrainConfig:
     patch_size: int = 700                              # N (and the model's inference N)
     patch_schedule: Optional[str] = None               # "epoch:N,...", e.g. "0:256,30:448,60:700"
     seed: int = 2022
-    augment: str = "none"                              # "none" (the paper: no augmentation) |
-                                                       #   "flips": each patch's frame x/y axes
-                                                       #   flipped at random (patches.FRAME_FLIPS)
+    # "none" (the paper: no augmentation) | "flips": each patch's frame x/y axes flipped at random
+    # (patches.FRAME_FLIPS)
+    augment: str = "none"
     # --- run control -----------------------------------------------------------------------------
     out: str = "runs/train"
     resume: Optional[str] = None                       # RUN_DIR to continue (set by resume_config)
-    max_minutes: Optional[float] = None                # stop cleanly (with a checkpoint) before this
-    max_steps: Optional[int] = None                    # stop after this many steps in this invocation
+    # stop cleanly (with a checkpoint) before this
+    max_minutes: Optional[float] = None
+    # stop after this many steps in this invocation
+    max_steps: Optional[int] = None
     device: str = "auto"                               # "auto" | "cpu" | "cuda" | "cuda:1" ...
     precision: str = "auto"                            # "auto" | "fp32" | "bf16"
     train_step: str = "auto"                           # "auto" | "reference" | "fast" | "compiled"
-    num_threads: Optional[int] = None                  # torch intra-op threads (None: the free cores;
-                                                       #   exactly 1 when processes > 1)
-    processes: int = 1                                 # data-parallel processes (CPU; see parallel.py)
+    # torch intra-op threads (None: the free cores; exactly 1 when processes > 1)
+    num_threads: Optional[int] = None
+    # data-parallel processes (CPU; see parallel.py)
+    processes: int = 1
     loader_workers: int = 0                            # 0: one background thread; n: n processes
     prefetch: int = 4                                  # batches built ahead of the step
     checkpoint_minutes: float = 10.0                   # wall-clock checkpoint interval
     log_every: int = 10                                # steps per "train" log record
-    # --- validation --------------------------------------------------------------------------------
+    # --- validation ------------------------------------------------------------------------------
     val_data: Optional[str] = None
     val_list: Optional[str] = None
     val_queries: int = 500                             # first K .pidx points of each shape
@@ -149,7 +154,8 @@ class TrainConfig:
         for name, value, lo in (("epochs", self.epochs, 1), ("batch-size", self.batch_size, 1),
                                 ("patches-per-shape", self.patches_per_shape, 1),
                                 ("log-every", self.log_every, 1), ("val-every", self.val_every, 1),
-                                ("prefetch", self.prefetch, 1), ("val-queries", self.val_queries, 1),
+                                ("prefetch", self.prefetch, 1),
+                                ("val-queries", self.val_queries, 1),
                                 ("loader-workers", self.loader_workers, 0),
                                 ("processes", self.processes, 1),
                                 ("stretched-copies", self.mesh_stretched_copies, 0)):
@@ -164,7 +170,8 @@ class TrainConfig:
         if not 0 < self.gamma <= 1:
             raise InputError(f"gamma must be in (0, 1], got {self.gamma}")
         if self.augment not in AUGMENTS:
-            raise InputError(f"--augment must be one of {', '.join(AUGMENTS)}, got {self.augment!r}")
+            raise InputError(f"--augment must be one of {', '.join(AUGMENTS)}, "
+                             f"got {self.augment!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise InputError(f"--precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.train_step not in TRAIN_STEPS:
@@ -241,7 +248,8 @@ def parse_patch_schedule(text: str) -> List[Tuple[int, int]]:
             e, n = item.split(":")
             pairs.append((int(e), int(n)))
         except ValueError:
-            raise InputError(f"--patch-schedule: {item!r} is not EPOCH:N (e.g. 0:256,30:700)") from None
+            raise InputError(f"--patch-schedule: {item!r} is not EPOCH:N "
+                             f"(e.g. 0:256,30:700)") from None
     if not pairs:
         raise InputError("--patch-schedule is empty")
     pairs.sort()
@@ -537,8 +545,9 @@ def _autocast(device: torch.device, precision: str):
 def _rng_state() -> Dict[str, Any]:
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     state = {"python": list(_to_lists(random.getstate())),
-             "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                       "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+             "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)),
+                       "pos": int(pos), "has_gauss": int(has_gauss),
+                       "cached_gaussian": float(cached)},
              "torch": torch.get_rng_state()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         state["cuda"] = torch.cuda.get_rng_state_all()
@@ -592,7 +601,8 @@ def load_checkpoint(path, map_location="cpu") -> Dict[str, Any]:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: not a pcnormal training checkpoint")
     if ckpt.get("version", 0) > CHECKPOINT_VERSION:
-        raise InputError(f"{path}: checkpoint version {ckpt['version']} is newer than this pcnormal")
+        raise InputError(f"{path}: checkpoint version {ckpt['version']} "
+                         f"is newer than this pcnormal")
     return ckpt
 
 
@@ -601,13 +611,15 @@ def _weights_metadata(config: TrainConfig, state: "_State") -> Dict[str, Any]:
     # The epoch of the last step taken: at an epoch boundary that is the previous epoch.
     last_epoch = state.epoch - 1 if state.step_in_epoch == 0 and state.epoch > 0 else state.epoch
     return {"training": {
-        "variant": config.model, "epochs_completed": state.epoch, "step_in_epoch": state.step_in_epoch,
+        "variant": config.model, "epochs_completed": state.epoch,
+        "step_in_epoch": state.step_in_epoch,
         "steps": state.global_step, "patches_seen": state.patches_seen, "seed": config.seed,
         "patch_size": config.patch_size, "patch_schedule": config.schedule(),
         "trained_patch_size": patch_size_at(config, last_epoch),
         "lr": config.lr, "milestones": config.milestones, "gamma": config.gamma,
         "lr_floor": config.lr_floor, "batch_size": config.batch_size,
-        "patches_per_shape": config.patches_per_shape, "train_seconds": round(state.train_seconds, 1),
+        "patches_per_shape": config.patches_per_shape,
+        "train_seconds": round(state.train_seconds, 1),
         "compute_seconds": {k: round(v, 1) for k, v in state.compute_seconds.items()},
         "data": [list(p) for p in zip(config.data, config.lists)], "meshes": config.meshes,
         "mesh_sampling": {"points": config.mesh_points, "seed": config.mesh_seed,
@@ -746,7 +758,8 @@ def train(config: TrainConfig, progress: Optional[ProgressFn] = None) -> TrainRe
         torch.set_num_threads(threads_before)
 
 
-def initial_weights(config: TrainConfig) -> Optional[Tuple[Dict[str, torch.Tensor], Dict[str, Any]]]:
+def initial_weights(config: TrainConfig) -> Optional[Tuple[Dict[str, torch.Tensor],
+                                                           Dict[str, Any]]]:
     """The state dict (fp32) and provenance record of ``config.init_weights``, or None.
 
     The file must hold the run's variant; its tensors must fit the model the run builds (so
@@ -782,7 +795,8 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
     val = None
     if config.val_data is not None:
         val = ValidationSet(load_dataset(config.val_data, config.val_list,
-                                         cache_dir=config.cache_dir), config.val_queries, config.seed)
+                                         cache_dir=config.cache_dir), config.val_queries,
+                            config.seed)
     release_free_memory()
     # Every step allocates and frees the same large buffers: keep them from now on
     # (pcnormal.heap). Set once the data is loaded and before the ranks fork, so they inherit it.
@@ -871,8 +885,8 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
     else:
         log.write({"kind": "start", "step": 0, "epoch": 0, "n_shapes": len(ts.names),
                    "n_points": ts.total, "centres_per_epoch": n_centres,
-                   "steps_per_epoch": steps_per_epoch, "device": str(device), "precision": precision,
-                   "train_step": step_kind,
+                   "steps_per_epoch": steps_per_epoch, "device": str(device),
+                   "precision": precision, "train_step": step_kind,
                    "threads": torch.get_num_threads(), "processes": config.processes,
                    "model": config.model, "init_from": state.init_from,
                    "n_params": sum(p.numel() for p in model.parameters()),
@@ -902,9 +916,9 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
         atomic_torch_save({
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "model": model.state_dict(), "optimizer": opt.state_dict(),
-            "scheduler": {"kind": "multistep", "epoch": state.epoch, "lr": lr_at(config, state.epoch),
-                          "milestones": list(config.milestones), "gamma": config.gamma,
-                          "floor": config.lr_floor},
+            "scheduler": {"kind": "multistep", "epoch": state.epoch,
+                          "lr": lr_at(config, state.epoch), "milestones": list(config.milestones),
+                          "gamma": config.gamma, "floor": config.lr_floor},
             "state": dataclasses.asdict(state), "rng": _rng_state(), "config": config.to_dict(),
         }, run_dir / CHECKPOINT)
         export_weights(model, run_dir / WEIGHTS, _weights_metadata(config, state))
@@ -943,7 +957,8 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                     state.epoch_loss_sum, state.epoch_loss_count = 0.0, 0
                     _set_lr(opt, lr_at(config, state.epoch))
                 t0 = time.monotonic()
-                loss, parts = step_fn(pos_np, nrm_np, len(pos_np) / len(task.gids))  # share: 1 alone
+                loss, parts = step_fn(pos_np, nrm_np,
+                                      len(pos_np) / len(task.gids))  # share: 1 alone
                 dt = time.monotonic() - t0 + wait_s
                 step_time_ema = dt if step_time_ema is None else 0.8 * step_time_ema + 0.2 * dt
                 steps_this_run += 1
@@ -988,9 +1003,11 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
     save("stop")
     result = TrainResult(run_dir=str(run_dir), stop_reason=stop_reason, epoch=state.epoch,
                          step_in_epoch=state.step_in_epoch, global_step=state.global_step,
-                         patches_seen=state.patches_seen, last_loss=last_loss, last_val_rmse=last_val)
-    log.write({"kind": "stop", "reason": stop_reason, "step": state.global_step, "epoch": state.epoch,
-               "step_in_epoch": state.step_in_epoch, "patches_seen": state.patches_seen,
+                         patches_seen=state.patches_seen, last_loss=last_loss,
+                         last_val_rmse=last_val)
+    log.write({"kind": "stop", "reason": stop_reason, "step": state.global_step,
+               "epoch": state.epoch, "step_in_epoch": state.step_in_epoch,
+               "patches_seen": state.patches_seen,
                "seconds": round(time.monotonic() - t_start, 1)})
     return result
 
@@ -1181,7 +1198,8 @@ def train_from_args(args: Dict[str, Any], progress: Optional[ProgressFn] = None)
     given, model_args = {}, {}
     for key, value in args.items():
         key = _ARG_ALIASES.get(key.replace("-", "_"), key.replace("-", "_"))
-        if value is None or (isinstance(value, (list, tuple)) and not value and key != "milestones"):
+        if value is None or (isinstance(value, (list, tuple)) and not value
+                             and key != "milestones"):
             continue
         (model_args if key in _MODEL_ARGS else given)[key] = value
     if model_args:

@@ -166,7 +166,8 @@ _XZ_PRESET = 6
 
 
 def _compact_optimizer(opt_state: Dict[str, Any]) -> Dict[str, Any]:
-    """Adam's moments in bf16; ``Optimizer.load_state_dict`` casts them back to the params' dtype."""
+    """Adam's moments in bf16; ``Optimizer.load_state_dict`` casts them back to the params'
+    dtype."""
     out = {"param_groups": opt_state["param_groups"], "state": {}}
     for k, st in opt_state["state"].items():
         out["state"][k] = {n: (v.to(torch.bfloat16) if torch.is_tensor(v) and v.is_floating_point()

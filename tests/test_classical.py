@@ -1,4 +1,5 @@
-"""Neighbourhoods and the classical estimators (PCA, n-jet) on analytic shapes and degenerate input."""
+"""Neighbourhoods and the classical estimators (PCA, n-jet) on analytic shapes and degenerate
+input."""
 
 import numpy as np
 import pytest
@@ -160,7 +161,8 @@ def test_query_subset_equals_full_rows(method):
     sub = ESTIMATORS[method](p, k=25, query_idx=q)
     np.testing.assert_allclose(sub, full[q], atol=1e-12)
     index = build_tree(p)  # prebuilt index gives the same
-    np.testing.assert_allclose(ESTIMATORS[method](p, k=25, query_idx=q, index=index), sub, atol=1e-12)
+    np.testing.assert_allclose(ESTIMATORS[method](p, k=25, query_idx=q, index=index), sub,
+                               atol=1e-12)
 
 
 @pytest.mark.parametrize("method", ["pca", "jet2"])

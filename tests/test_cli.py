@@ -266,7 +266,8 @@ def test_benchmark_views_label_the_mambahfit_row(tmp_path, heap_calls):
 
     data = _pcpnet_folder(tmp_path)
     torch.manual_seed(0)
-    wfile = save_weights(build_model("ours-l", patch_size=64, n_blocks=1), tmp_path / "t.safetensors")
+    wfile = save_weights(build_model("ours-l", patch_size=64, n_blocks=1),
+                         tmp_path / "t.safetensors")
     res = run("benchmark", data, "--method", "pca", "--method", "mambahfit", "--weights", wfile,
               "--views", "2", "--max-queries", "8", "--precision", "fp32", "--quiet",
               "--json", tmp_path / "r.json")
@@ -336,7 +337,8 @@ def test_several_inputs_refuse_a_file_name_for_the_folder(tmp_path):
 
 
 def test_cli_choices_match_the_library():
-    """The CLI spells some library constants out (so `--help` needs no torch import); they must agree."""
+    """The CLI spells some library constants out (so `--help` needs no torch import); they must
+    agree."""
     import click
 
     from pcnormal.inference import MAX_VIEWS

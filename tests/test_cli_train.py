@@ -1,5 +1,6 @@
 """`pcnormal make-dataset` and `pcnormal train` through click's CliRunner: the user's path from
-meshes to a trained weights file that `pcnormal estimate` loads, resume, data parallelism, errors."""
+meshes to a trained weights file that `pcnormal estimate` loads, resume, data parallelism,
+errors."""
 from __future__ import annotations
 
 import json
@@ -61,7 +62,7 @@ def test_make_dataset_train_resume_estimate(dataset, tmp_path):
     log = _log(out)
     resume = [r for r in log if r["kind"] == "resume"]
     assert len(resume) == 1 and resume[0]["changed"]["epochs"] == [1, 2]
-    assert [r["step"] for r in log if r["kind"] == "train"] == [2, 4]     # one record per epoch here
+    assert [r["step"] for r in log if r["kind"] == "train"] == [2, 4]  # one record per epoch here
 
     # Fine-tuning: a new run that starts from the first run's weights file.
     ft = tmp_path / "ft"
@@ -119,7 +120,8 @@ def test_stretched_copies_from_make_dataset_and_train(dataset, tmp_path):
     assert names == ["ball", "ball_stretch1", "cube", "cube_stretch1"]
     # The unstretched clouds are those of the fixture's run (same seed, same meshes).
     assert (tmp_path / "set" / "cube.xyz").read_bytes() == (dataset / "cube.xyz").read_bytes()
-    assert (tmp_path / "set" / "cube_stretch1.xyz").read_bytes() != (dataset / "cube.xyz").read_bytes()
+    assert ((tmp_path / "set" / "cube_stretch1.xyz").read_bytes()
+            != (dataset / "cube.xyz").read_bytes())
 
     out = tmp_path / "run"
     res = run("train", "--meshes", meshes, "--stretched-copies", 1, "--max-stretch", 1.8,
@@ -127,7 +129,8 @@ def test_stretched_copies_from_make_dataset_and_train(dataset, tmp_path):
     assert res.exit_code == 0, res.output
     assert _log(out)[0]["n_shapes"] == 2 * 2 * 6            # meshes x (itself + copy) x clouds
     from pcnormal.models import read_weights_metadata
-    sampling = read_weights_metadata(out / "model.safetensors")["metadata"]["training"]["mesh_sampling"]
+    sampling = read_weights_metadata(
+        out / "model.safetensors")["metadata"]["training"]["mesh_sampling"]
     assert sampling["stretched_copies"] == 1 and sampling["max_stretch"] == 1.8
     assert sampling["density_variants"] is True
 

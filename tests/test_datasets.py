@@ -339,7 +339,7 @@ def test_stretched_copy_is_a_new_shape_with_exact_normals(mesh_dir, tmp_path):
     radial /= np.linalg.norm(radial, axis=1, keepdims=True)
     assert worst(radial) > 5.0                                # so the check above can fail
     mem = {x.name: x for x in ds.sample_mesh_shapes(mesh_dir, points=4000, seed=2,
-                                                     stretched_copies=2, max_stretch=2.0)}
+                                                    stretched_copies=2, max_stretch=2.0)}
     assert sorted(mem) == sorted(names)
     np.testing.assert_allclose(mem["cube_stretch2"].points,
                                ds.load_shape(out, "cube_stretch2").points, atol=6e-7)

@@ -32,7 +32,7 @@ def test_avg_is_mean_of_category_means():
     def shape(name, value):
         return ShapeResult(name, category_of(name), 10, value, value, {}, 0.0)
     res = BenchmarkResult("m", {}, [shape("a", 2.0), shape("b", 4.0),
-                                     shape("a_noise_white_1.00e-01", 9.0)])
+                                    shape("a_noise_white_1.00e-01", 9.0)])
     means = res.category_means()
     assert means == {"None": 3.0, "High": 9.0, "Avg": 6.0}
     assert "| m | 3.00 | — | — | 9.00 | — | — | 6.00 |" in format_table([res])

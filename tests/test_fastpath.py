@@ -174,8 +174,8 @@ def test_bn_train_kernel_matches_batch_norm(dtype, relu, shape):
     g1 = torch.autograd.grad(y1, (x, bn1.weight, bn1.bias), g.to(dtype))
     for a, r in zip(g1, g0):
         scale = float(r.abs().max())
-        torch.testing.assert_close(a.float(), r.float(), rtol=0, atol=(2e-2 if dtype ==
-                                                                      torch.bfloat16 else 1e-4) * scale)
+        torch.testing.assert_close(a.float(), r.float(), rtol=0,
+                                   atol=(2e-2 if dtype == torch.bfloat16 else 1e-4) * scale)
     torch.testing.assert_close(bn1.running_mean, bn0.running_mean, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(bn1.running_var, bn0.running_var, rtol=1e-4, atol=1e-5)
     assert int(bn1.num_batches_tracked) == int(bn0.num_batches_tracked) == 1
@@ -394,7 +394,8 @@ def test_train_step_reduces_the_loss_and_skips_non_finite_batches():
     for _ in range(8):
         loss, parts = step(pos.numpy(), gt.numpy())
         losses.append(loss)
-        assert set(parts) == {"sin", "sin2", "weight"} and all(isinstance(v, float) for v in parts.values())
+        assert (set(parts) == {"sin", "sin2", "weight"}
+                and all(isinstance(v, float) for v in parts.values()))
     assert m.training and losses[-1] < 0.7 * losses[0]
     before = {k: v.clone() for k, v in m.state_dict().items()}
     bad = pos.clone()

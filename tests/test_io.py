@@ -456,9 +456,9 @@ def test_lzf_decompress_hand_built_stream():
         [0x02]) + b"abc" + bytes([          # literal run "abc"
             0x80, 0x02,                     # back ref: length (4+2)=6, distance 3 (overlapping)
             0x01]) + b"XY" + bytes([        # literal run "XY"
-            0xE0, 0x0B, 0x00,               # back ref: length 7+11+2=20, distance 1 ("Y" * 20)
-            0x20, 0x1C,                     # back ref: length 3, distance 29 -> "cab"
-        ])
+                0xE0, 0x0B, 0x00,           # back ref: length 7+11+2=20, distance 1 ("Y" * 20)
+                0x20, 0x1C,                 # back ref: length 3, distance 29 -> "cab"
+            ])
     expected = b"abc" + b"abcabc" + b"XY" + b"Y" * 20 + b"cab"
     assert bytes(pio.lzf_decompress(stream, len(expected))) == expected
 

@@ -114,7 +114,8 @@ def _mamba_simple_reference(mixer: MambaMixer, hidden):
     h = torch.zeros(hidden.shape[0], x.shape[1], mixer.d_state)
     ys = []
     for t in range(length):
-        h = torch.exp(dt[:, :, t, None] * A) * h + (dt[:, :, t] * x[:, :, t])[..., None] * B[:, t, None]
+        h = (torch.exp(dt[:, :, t, None] * A) * h
+             + (dt[:, :, t] * x[:, :, t])[..., None] * B[:, t, None])
         ys.append((h * C[:, t, None]).sum(-1) + mixer.D * x[:, :, t])
     y = torch.stack(ys, dim=-1) * F.silu(z)                               # (B, D, L)
     return mixer.out_proj(y.transpose(1, 2))

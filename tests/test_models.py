@@ -72,7 +72,7 @@ def test_hsurfnet_part_counts(models):
     assert param_count(e.encode_net) == 11_964
     assert param_count(e.conv_1) == 8_064
     assert [param_count(s) for s in (e.shift_1, e.shift_2, e.shift_3)] == [100_032, 429_440,
-                                                                          1_185_024]
+                                                                           1_185_024]
     assert param_count(e.conv_2) + param_count(e.conv_3) == 164_992
     assert param_count(m.position_code) == 4_416
     assert param_count(m.fitting) == 217_728
@@ -166,7 +166,8 @@ def test_training_step_gradients_reach_every_parameter(variant):
     normal, w = m(pos)
     loss, _ = m.loss(normal, w, pos, n_gt)
     loss.backward()
-    missing = [n for n, p in m.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    missing = [n for n, p in m.named_parameters()
+               if p.grad is None or not torch.isfinite(p.grad).all()]
     assert missing == []
     zero = [n for n, p in m.named_parameters() if p.grad.abs().sum() == 0]
     assert zero == []

@@ -73,7 +73,8 @@ def test_path_products_match_reference():
         parent[i] = i if rng.random() < 0.01 else rng.integers(0, i)
     rel = np.where(rng.random(n) < 0.5, -1.0, 1.0)
     rel[parent == np.arange(n)] = 1.0
-    np.testing.assert_array_equal(_path_products(parent, rel), _path_products_reference(parent, rel))
+    np.testing.assert_array_equal(_path_products(parent, rel),
+                                  _path_products_reference(parent, rel))
 
 
 def test_mst_sphere_outward():
@@ -92,7 +93,8 @@ def test_mst_torus_outward():
 
 def test_mst_noisy_torus_outward():
     p, gt = torus(20_000, seed=3)
-    p = p + np.random.default_rng(4).normal(scale=0.006 * 2.98, size=p.shape)  # 0.6% of the diagonal
+    p = p + np.random.default_rng(4).normal(scale=0.006 * 2.98,
+                                            size=p.shape)  # 0.6% of the diagonal
     out = orient(p, scramble(pca_normals(p, k=100)), "mst")
     assert outward(out, gt) >= 0.99
 

@@ -28,7 +28,7 @@ def test_speed_benchmark_quick_run(speed, tmp_path):
     for prec, a in res["accuracy_by_precision"].items():
         assert 0 <= a["mean_deg"] <= a["max_deg"], prec
     assert set(res["breakdown_reference_s"]) >= {"knn", "encoder", "fusion", "decoder", "pssm",
-                                                  "head"}
+                                                 "head"}
     text = speed.format_report(r)
     assert "== ours-l" in text and "x ref (wall)" in text and "breakdown reference fp32" in text
 

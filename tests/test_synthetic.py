@@ -1,4 +1,5 @@
-"""pcnormal.synthetic: the analytic clouds lie on their surfaces, with exact outward unit normals."""
+"""pcnormal.synthetic: the analytic clouds lie on their surfaces, with exact outward unit
+normals."""
 
 import numpy as np
 import pytest

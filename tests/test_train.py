@@ -79,7 +79,8 @@ def test_recipe_defaults():
 def test_patch_schedule():
     c = tr.TrainConfig(patch_schedule="0:256, 30:448,60:700")
     assert c.schedule() == [(0, 256), (30, 448), (60, 700)]
-    assert [tr.patch_size_at(c, e) for e in (0, 29, 30, 59, 60, 500)] == [256, 256, 448, 448, 700, 700]
+    assert [tr.patch_size_at(c, e) for e in (0, 29, 30, 59, 60, 500)] == [256, 256, 448, 448,
+                                                                          700, 700]
     for bad, msg in (("5:256", "must start at epoch 0"), ("0:250", "multiple of 4"),
                      ("0-256", "EPOCH:N"), ("0:256,0:448", "twice")):
         with pytest.raises(InputError, match=msg):
@@ -108,7 +109,8 @@ def test_process_loader_matches_thread_loader(data_dir):
             out.append([(t.epoch, t.step, pos) for t, pos, _, _, _ in loader])
         finally:
             loader.close()
-    assert [(e, s) for e, s, _ in out[0]] == [(0, 1), (0, 2), (0, 3), (1, 0), (1, 1), (1, 2), (1, 3)]
+    assert [(e, s) for e, s, _ in out[0]] == [(0, 1), (0, 2), (0, 3), (1, 0), (1, 1), (1, 2),
+                                              (1, 3)]
     for (_, _, a), (_, _, b) in zip(*out):
         np.testing.assert_array_equal(a, b)
 
@@ -291,7 +293,7 @@ def _parts(folder):
 
 
 def test_transfer_compresses_then_drops_momentum_when_short_of_room(data_dir, tmp_path,
-                                                                     monkeypatch):
+                                                                    monkeypatch):
     monkeypatch.setattr(transfer, "_XZ_PRESET", 0)          # the same forms, faster
     run = tmp_path / "run"
     tr.train(config(data_dir, run, max_steps=2))
@@ -386,7 +388,8 @@ def test_train_on_a_mesh_folder_and_cli_style_args(tmp_path):
     PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(f, "face")]).write(
         str(meshes / "cube.ply"))
     res = tr.train_from_args({
-        "meshes": (str(meshes),), "mesh-points": 300, "data": (), "list": (), "out": str(tmp_path / "r"),
+        "meshes": (str(meshes),), "mesh-points": 300, "data": (), "list": (),
+        "out": str(tmp_path / "r"),
         "model": "ours-l", "model-overrides": {"n_blocks": 1}, "patch-size": N, "batch-size": 8,
         "milestones": "1,2", "max-steps": 2, "num-threads": 1, "precision": "fp32", "epochs": None,
         "train-step": "fast"})
@@ -481,7 +484,8 @@ def test_loss_sin2_adds_the_squared_sine_and_is_kept_on_resume(data_dir, tmp_pat
             "data": (str(data_dir),), "list": ("train.txt",), "out": str(tmp_path / f"r{w}"),
             "model": "ours-l", "model-overrides": {"n_blocks": 1}, "patch-size": N,
             "batch-size": 8, "patches-per-shape": 4, "max-steps": 1, "num-threads": 1,
-            "precision": "fp32", "seed": 5, "train-step": step, "loss-sin2": w}, progress=seen.append)
+            "precision": "fp32", "seed": 5, "train-step": step, "loss-sin2": w},
+            progress=seen.append)
         assert res.global_step == 1
         first[w] = next(r for r in seen if r["kind"] == "train")
     a, b = first[None], first[0.5]

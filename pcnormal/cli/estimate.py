@@ -31,8 +31,8 @@ CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
               help="Estimator [default: mambahfit with the shipped Ours-L weights; pca while "
                    "none are shipped].")
 @click.option("-k", "k", type=click.IntRange(1), default=None,
-              help=f"Neighbours for pca/jet [default: {DEFAULT_PCA_K}, chosen on the dev benchmark; "
-                   f"about 20 suits clean, sharp-featured data].")
+              help=f"Neighbours for pca/jet [default: {DEFAULT_PCA_K}, chosen on the dev "
+                   f"benchmark; about 20 suits clean, sharp-featured data].")
 @click.option("--order", type=click.IntRange(1, 4), default=None, help="Jet order [default: 2].")
 @click.option("--query-indices", type=click.Path(dir_okay=False), default=None,
               help="File of 0-based point indices, one per line (PCPNet .pidx): estimate and "
@@ -142,8 +142,8 @@ def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indi
         if dev.type == "cpu":
             rate = CPU_PATCHES_PER_S[resolve_precision("auto", dev)]
             hours = n_query * views / rate / 3600
-            options.warn(f"{input_path}: MambaH-Fit (the default) on {n_query:,} points takes about "
-                         f"{hours:.0f} h on this CPU at ~{rate} patches/s; --method pca "
+            options.warn(f"{input_path}: MambaH-Fit (the default) on {n_query:,} points takes "
+                         f"about {hours:.0f} h on this CPU at ~{rate} patches/s; --method pca "
                          f"takes minutes, --query-indices estimates a subset", quiet)
 
     t0 = time.perf_counter()

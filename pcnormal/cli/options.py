@@ -11,9 +11,9 @@ from ..heap import keep_freed_memory
 
 quiet = click.option("--quiet", "-q", is_flag=True, help="No progress bars or summaries on stderr.")
 threads = click.option("--threads", type=click.IntRange(1), default=None,
-                       help="CPU threads for neighbour search and the network [default: the network "
-                            "uses the cores other jobs leave free, by the load average; 1 on a busy "
-                            "machine].")
+                       help="CPU threads for neighbour search and the network [default: the "
+                            "network uses the cores other jobs leave free, by the load average; "
+                            "1 on a busy machine].")
 device = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
                       show_default=True, help="Where the network runs.")
 precision = click.option(
@@ -25,9 +25,11 @@ precision = click.option(
          "more). auto, on CPUs with fast bf16 (AMX/AVX512-BF16): fast if a check on the first 32 "
          "patches keeps it within 0.08 deg of fp32, else mixed; bf16 on recent GPUs; else fp32.")
 model = click.option("--model", type=click.Choice(["ours-l", "ours"]), default=None,
-                     help="MambaH-Fit variant [default: ours-l, or the variant stored in --weights].")
+                     help="MambaH-Fit variant [default: ours-l, or the variant stored in "
+                          "--weights].")
 weights = click.option("--weights", type=click.Path(dir_okay=False), default=None,
-                       help="MambaH-Fit weights file (.safetensors) [default: the shipped weights].")
+                       help="MambaH-Fit weights file (.safetensors) [default: the shipped "
+                            "weights].")
 batch_size = click.option("--batch-size", type=click.IntRange(1), default=None,
                           help="Patches per network batch [default: chosen for the device].")
 

@@ -33,7 +33,8 @@ class MambaHFitConfig:
     patch_size: int = 700           # N: points per patch (nearest neighbours of the query)
     knn: int = 16                   # K: neighbours per point in EncodeNet, code C and fitting R
     # --- encoder (HSurf-Net EncodeNet + global-shift layers) -----------------------------------
-    fusion: str = "ahff"            # "ahff" (Ours, sec. 3.1) | "max" (HSurf-Net; Ours-L, "w/o Attn")
+    # "ahff" (Ours, sec. 3.1) | "max" (HSurf-Net; Ours-L, "w/o Attn")
+    fusion: str = "ahff"
     lambda_init: float = 0.1        # λ: initial value of AHFF's learnable scale G_s = λ·Ψ(g)
     # --- PSSM (sec. 3.2) -------------------------------------------------------------------------
     d_model: int = 128              # C of the tokens T (B, M, C), Mamba's D
@@ -53,9 +54,9 @@ class MambaHFitConfig:
     # --- loss (sec. 3.3) -------------------------------------------------------------------------
     loss_sin: float = 0.1           # weight of L_sin = mean ||n̂ × n||
     loss_weight: float = 1.0        # weight of L_wt = mean (w_m − ŵ_m)²
-    loss_sin2: float = 0.0          # weight of L_sin² = mean ||n̂ × n||²: ours, not the paper's
-                                    #   (0 in its recipe); the squared error the RMSE metric
-                                    #   averages, which weights large errors more than L_sin does
+    # weight of L_sin² = mean ||n̂ × n||²: ours, not the paper's (0 in its recipe); the squared
+    # error the RMSE metric averages, which weights large errors more than L_sin does
+    loss_sin2: float = 0.0
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:

@@ -9,12 +9,13 @@ code would die of an illegal instruction). torch guards a build with a ``lock`` 
 and waits, without a time limit, while it exists; a build that was killed (Ctrl-C during the first
 ``pcnormal estimate``, a CI job cancelled) leaves it behind, so :func:`load` first removes a lock
 that no running process holds open (:func:`clear_stale_lock`). When the build is not
-possible, :func:`available` is False and callers fall back to the pure-torch implementations; nothing
-is printed.
+possible, :func:`available` is False and callers fall back to the pure-torch implementations;
+nothing is printed.
 
 Registered ops (opaque to ``torch.compile``, with fake-tensor shapes and autograd):
 
-- ``pcnormal::scan(u, dt, A, B, C) -> y``: y_t = h_t·C_t with h_t = exp(dt_t A) h_{t-1} + dt_t u_t B_t,
+- ``pcnormal::scan(u, dt, A, B, C) -> y``:
+  y_t = h_t·C_t with h_t = exp(dt_t A) h_{t-1} + dt_t u_t B_t,
   all fp32, channels-last (u, dt: (B, L, D); A: (D, N); B, C: (B, L, N)). No D·u skip, no softplus:
   those are plain torch ops around it (see :func:`pcnormal.models.mamba.selective_scan_cpp`).
 - ``pcnormal::knn(pos, k) -> idx``: (B, N, k) int64, self first then nearest-first (no gradient).
@@ -83,7 +84,8 @@ def extension_name(features: Optional[str] = None) -> str:
 
 
 def load():
-    """The compiled extension module, or None when it cannot be built (reason: :func:`build_error`)."""
+    """The compiled extension module, or None when it cannot be built (reason:
+    :func:`build_error`)."""
     global _ext, _tried, _error
     if _tried:
         return _ext

@@ -7,9 +7,9 @@ How the pieces nest (spec sections 3.2 and 4):
 - ``MambaMixer`` = mamba_ssm's ``Mamba`` (``mamba_simple.py``): in_proj → depthwise causal conv →
   SiLU → x_proj → Δ, B, C → selective scan → gate with SiLU(z) → out_proj.
 
-Parameter names and shapes are exactly mamba_ssm's (``in_proj``, ``conv1d``, ``x_proj``, ``dt_proj``,
-``A_log``, ``D``, ``out_proj``), so a mixer's state dict loads into ``mamba_ssm.Mamba`` (and mambapy's
-``MambaBlock``) in strict mode and back.
+Parameter names and shapes are exactly mamba_ssm's (``in_proj``, ``conv1d``, ``x_proj``,
+``dt_proj``, ``A_log``, ``D``, ``out_proj``), so a mixer's state dict loads into ``mamba_ssm.Mamba``
+(and mambapy's ``MambaBlock``) in strict mode and back.
 
 The tensors are channels-last: (B, L, D) rather than mamba_ssm's (B, D, L). Three scans compute
 ``h_t = exp(Δ_t A) ⊙ h_{t−1} + Δ_t B_t x_t``, ``y_t = h_t · C_t + D ⊙ x_t``:
@@ -273,7 +273,8 @@ def selective_scan(u, delta, A, B, C, D=None, delta_bias=None, delta_softplus=Tr
 # Mixer and block
 # ------------------------------------------------------------------------------------------------
 class MambaMixer(nn.Module):
-    """mamba_ssm's ``Mamba`` mixer (same parameters, same init), channels-last: (B, L, C) → (B, L, C).
+    """mamba_ssm's ``Mamba`` mixer (same parameters, same init), channels-last:
+    (B, L, C) → (B, L, C).
 
     Spec section 4: d_model = 128, d_state = 16, d_conv = 4, expand = 2 (d_inner = 256),
     dt_rank = 8, bias = False, conv_bias = True.

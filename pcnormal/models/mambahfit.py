@@ -20,7 +20,8 @@ Layout: every feature map is channels-last, (…, C) rows, so each "Conv1D(a→b
 ``Linear`` over the last dim + ``BatchNorm1d`` over C + ReLU (identical parameter counts and maths).
 Where the spec concatenates a per-point or per-patch feature with per-edge features before a
 linear layer, the linear layer is applied to each part and the results are summed with broadcasting
-(:func:`linear_parts`): the same weights and the same result, without materialising the concatenation.
+(:func:`linear_parts`): the same weights and the same result, without materialising the
+concatenation.
 """
 
 from __future__ import annotations
@@ -85,7 +86,8 @@ class LinearBN(nn.Module):
         return self.post(linear_parts(self.linear, parts))
 
 
-def gather_rows(x_flat: torch.Tensor, idx_flat: torch.Tensor, shape: Tuple[int, ...]) -> torch.Tensor:
+def gather_rows(x_flat: torch.Tensor, idx_flat: torch.Tensor,
+                shape: Tuple[int, ...]) -> torch.Tensor:
     """Rows ``x_flat[idx_flat]`` of a (B·N, C) table, viewed as ``shape + (C,)``."""
     return x_flat.index_select(0, idx_flat).view(*shape, x_flat.shape[-1])
 
@@ -118,8 +120,8 @@ def flat_index(idx: torch.Tensor, n: int) -> torch.Tensor:
 class EdgeConvBlock(nn.Module):
     """One dense EdgeConv block of EncodeNet (HSurf-Net), over the K neighbours (self excluded).
 
-    trans: Linear(c_in→24)+BN+ReLU → f (B, N, 24). Edge features e_ij: [p_j − p_i, f_j − f_i] (27) in
-    the first block, [f_i, f_j, f_j − f_i] (72) in the others. Dense stack, growth 12:
+    trans: Linear(c_in→24)+BN+ReLU → f (B, N, 24). Edge features e_ij: [p_j − p_i, f_j − f_i] (27)
+    in the first block, [f_i, f_j, f_j − f_i] (72) in the others. Dense stack, growth 12:
     y1 = ReLU(BN(W1 e)), y2 = ReLU(BN(W2 [y1, f_i])), y3 = W3 [y2, y1, f_i]; out = max over K of
     [y3, y2, y1, f_i] (60 channels). W1 e is a difference/sum of per-point products, so the first
     layer costs per point, not per edge; only 12-channel maps are built per edge.
@@ -189,7 +191,8 @@ class EncodeNet(nn.Module):
 # 1. Encoder: global-shift layers (HSurf-Net max fusion, or AHFF)
 # ------------------------------------------------------------------------------------------------
 class AHFF(nn.Module):
-    """Attention pooling of AHFF (sec. 3.1): g = v·aᵀ with a = mean_E softmax_N(q); then Ψ's first layer.
+    """Attention pooling of AHFF (sec. 3.1): g = v·aᵀ with a = mean_E softmax_N(q);
+    then Ψ's first layer.
 
     q, v: plain Linear(E→E) (bias, no BN/activation); psi: Linear(E→E)+BN+ReLU. HSurf-Net's fc
     (FC(E→C/2)) is Ψ's second layer and lives in :class:`GlobalShiftLayer`.
@@ -210,7 +213,8 @@ class AHFF(nn.Module):
 
 
 class GlobalShiftLayer(nn.Module):
-    """One global-shift layer: N_s points with C channels → N_{s+1} = ⌈keep·N_s⌉ points, C_out channels.
+    """One global-shift layer: N_s points with C channels → N_{s+1} = ⌈keep·N_s⌉ points,
+    C_out channels.
 
     F′ = Conv1D(C→E)(F_s), E = 2C; global feature g = FC(E→C/2)(pool(F′)) with pool = max over N_s
     (HSurf-Net, Ours-L) or AHFF's attention pooling + Ψ's first layer, scaled by λ (Ours);
@@ -226,7 +230,8 @@ class GlobalShiftLayer(nn.Module):
         self.conv_in = LinearBN(c_in, e)
         self.attn = AHFF(e) if fusion == "ahff" else None
         self.fc = LinearBN(e, c_in // 2)
-        # λ: one learnable scalar per layer (AHFF only); a bare Parameter, so thop does not count it.
+        # λ: one learnable scalar per layer (AHFF only);
+        # a bare Parameter, so thop does not count it.
         self.lam = nn.Parameter(torch.tensor(float(lambda_init))) if fusion == "ahff" else None
         self.conv_out = LinearBN(c_in // 2 + prev_dim + c_in, c_out)
         self.out_dim = c_in // 2
@@ -276,7 +281,8 @@ class Encoder(nn.Module):
 # 2. Position code C and fitting stack R
 # ------------------------------------------------------------------------------------------------
 class PositionCode(nn.Module):
-    """Code C: rel = p_j − p_i over each token's K nearest points (self included) → [mlp_pos(rel), rel]."""
+    """Code C: rel = p_j − p_i over each token's K nearest points (self included)
+    → [mlp_pos(rel), rel]."""
 
     def __init__(self, hidden: int = 64):
         super().__init__()
@@ -293,7 +299,8 @@ class PositionCode(nn.Module):
 
 
 class ResnetBlock(nn.Module):
-    """out = x + [BN, ReLU, Linear, BN, ReLU, Linear](x) + shortcut([C : G]) (latent re-injected)."""
+    """out = x + [BN, ReLU, Linear, BN, ReLU, Linear](x) + shortcut([C : G])
+    (latent re-injected)."""
 
     def __init__(self, h: int, c_code: int, c_latent: int):
         super().__init__()
@@ -332,7 +339,8 @@ class FittingStack(nn.Module):
 # 3. PSSM
 # ------------------------------------------------------------------------------------------------
 class PSSM(nn.Module):
-    """Point state-space model: n_blocks pre-LN residual Mamba blocks + final LayerNorm (B, M, C)."""
+    """Point state-space model: n_blocks pre-LN residual Mamba blocks + final LayerNorm
+    (B, M, C)."""
 
     def __init__(self, cfg: MambaHFitConfig):
         super().__init__()

@@ -9,7 +9,8 @@ A pcnormal weights file is a safetensors file whose header metadata holds
 - ``metadata``: optional free-form JSON (training steps, data, seed, …).
 
 Tensors may be stored in fp16 to halve the file (``save_weights(..., dtype=torch.float16)``);
-:func:`load_weights` always returns an fp32 model. Nothing is unpickled: safetensors cannot run code.
+:func:`load_weights` always returns an fp32 model. Nothing is unpickled: safetensors cannot run
+code.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ PathLike = Union[str, os.PathLike]
 
 
 def build_model(variant: str = "ours-l", **overrides: Any) -> MambaHFit:
-    """A freshly initialised MambaH-Fit: ``"ours"`` (AHFF, 7 blocks) or ``"ours-l"`` (max, 6 blocks).
+    """A freshly initialised MambaH-Fit: ``"ours"`` (AHFF, 7 blocks) or ``"ours-l"`` (max, 6
+    blocks).
 
     Keyword overrides replace config fields, e.g. ``build_model("ours-l", patch_size=256)``.
     """
@@ -46,7 +48,8 @@ def save_weights(model: MambaHFit, path: PathLike, metadata: Optional[Dict[str, 
     """Write ``model``'s state dict and config to a safetensors file (atomically); returns the path.
 
     ``patch_size`` records the N that inference with this file should use (default: the model's
-    own ``cfg.patch_size``); a run trained on a progressive schedule stores the N it last trained at.
+    own ``cfg.patch_size``); a run trained on a progressive schedule stores the N it last trained
+    at.
 
     ``dtype=torch.float16`` stores the floating-point tensors in half precision (integer buffers
     such as BatchNorm's ``num_batches_tracked`` stay as they are).
@@ -66,7 +69,7 @@ def save_weights(model: MambaHFit, path: PathLike, metadata: Optional[Dict[str, 
         "format_version": FORMAT_VERSION,
         "variant": cfg.variant,
         "config": json.dumps({**cfg.to_dict(), **({} if patch_size is None else
-                                                   {"patch_size": int(patch_size)})},
+                                                  {"patch_size": int(patch_size)})},
                              sort_keys=True),
         "metadata": json.dumps(metadata if metadata is not None else {}, sort_keys=True,
                                default=str),
