@@ -14,8 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_flake8_clean():
     pytest.importorskip("flake8")
-    paths = [p for p in ("pcnormal", "tests", "benchmarks", "examples", "scripts")
-             if (ROOT / p).exists()]
+    paths = ("pcnormal", "tests", "benchmarks", "examples", "scripts")   # not a venv inside
     run = subprocess.run([sys.executable, "-m", "flake8", *paths], cwd=ROOT,
                          capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
