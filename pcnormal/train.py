@@ -16,9 +16,11 @@ How a run is laid out (``RUN_DIR``)::
     model.safetensors  the weights alone, via :func:`pcnormal.models.save_weights`
     curve.png          loss / lr / validation curves (only when matplotlib is installed)
 
-Exact resume: the centres of epoch ``e`` are a pure function of ``(seed, e)``, patch building is
+Exact resume: the centres of epoch ``e`` are a pure function of ``(seed, e)``, the clouds sampled
+from meshes of ``(mesh_seed, e // mesh_redraw)`` (:func:`mesh_seed_at`), patch building is
 deterministic, and the checkpoint holds everything else, so ``--resume`` continues with the very
-step the uninterrupted run would have taken next.
+step the uninterrupted run would have taken next. A run that draws new clouds (``mesh_redraw``)
+loads them at the draw's first epoch and, with ``processes > 1``, forks its ranks anew for them.
 
 Library code prints nothing: pass ``progress``, a callable that receives every log record (a dict
 with a ``"kind"`` key) plus a ``{"kind": "step", ...}`` record after every step, to drive a display.
@@ -28,6 +30,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import dataclasses
+import gc
 import json
 import math
 import multiprocessing
@@ -52,7 +55,8 @@ from .runlog import LOG, ProgressFn, RunLog, atomic_write_text, plot_curve, read
 from .threads import cpu_flags, network_threads
 
 __all__ = ["TrainConfig", "TrainResult", "train", "train_from_args", "resume_config",
-           "parse_patch_schedule", "lr_at", "patch_size_at", "TrainingSet", "load_checkpoint",
+           "parse_patch_schedule", "lr_at", "mesh_seed_at", "draw_end", "patch_size_at",
+           "TrainingSet", "load_checkpoint",
            "CHECKPOINT", "WEIGHTS", "LOG", "CONFIG", "export_run_weights", "export_weights",
            "read_log", "plot_curve"]
 
@@ -90,6 +94,9 @@ class TrainConfig:
     mesh_density_variants: bool = False                # also the two varying-density copies
     mesh_stretched_copies: int = 0                     # K randomly stretched copies of each mesh
     mesh_max_stretch: float = 1.5                      # ... up to this factor along each axis
+    # draw the mesh clouds anew every this many epochs (0: one draw for the whole run); see
+    # mesh_seed_at
+    mesh_redraw: int = 0
     # optional parse cache (never the data folders)
     cache_dir: Optional[str] = None
     # --- model -----------------------------------------------------------------------------------
@@ -158,7 +165,8 @@ class TrainConfig:
                                 ("val-queries", self.val_queries, 1),
                                 ("loader-workers", self.loader_workers, 0),
                                 ("processes", self.processes, 1),
-                                ("stretched-copies", self.mesh_stretched_copies, 0)):
+                                ("stretched-copies", self.mesh_stretched_copies, 0),
+                                ("mesh-redraw", self.mesh_redraw, 0)):
             if int(value) != value or value < lo:
                 raise InputError(f"--{name} must be an integer >= {lo}, got {value}")
         if not (self.mesh_max_stretch >= 1 and math.isfinite(self.mesh_max_stretch)):
@@ -271,6 +279,32 @@ def patch_size_at(config: TrainConfig, epoch: int) -> int:
     return int(n)
 
 
+def mesh_seed_at(config: TrainConfig, epoch: int) -> int:
+    """make-dataset's ``--seed`` for the mesh clouds trained on in ``epoch``.
+
+    Draw ``d = epoch // mesh_redraw`` (always 0 when ``mesh_redraw`` is 0): draw 0 uses
+    ``mesh_seed`` itself, so a run that redraws starts on the very clouds of one that does not;
+    a later draw uses a 31-bit seed derived from ``(mesh_seed, d)``. A pure function of the config
+    and the epoch, so a resumed run trains on the clouds the uninterrupted one would have.
+    """
+    draw = epoch // config.mesh_redraw if config.mesh_redraw else 0
+    if draw == 0:
+        return config.mesh_seed
+    entropy = np.random.SeedSequence([config.mesh_seed, _REDRAW_TAG, draw])
+    return int(entropy.generate_state(1)[0] & 0x7FFFFFFF)
+
+
+_REDRAW_TAG = 0x72647277   # "rdrw": keeps the derived seeds apart from other uses of mesh_seed
+
+
+def draw_end(config: TrainConfig, epoch: int) -> int:
+    """The first epoch after ``epoch`` that trains on a new draw of the mesh clouds, or the
+    run's end (``config.epochs``) if none comes before it."""
+    if not (config.mesh_redraw and config.meshes):
+        return config.epochs
+    return min(config.epochs, (epoch // config.mesh_redraw + 1) * config.mesh_redraw)
+
+
 def lr_at(config: TrainConfig, epoch: int) -> float:
     """Learning rate of ``epoch`` (0-based): lr·γ^(milestones passed), floored at ``lr_floor``.
 
@@ -315,8 +349,9 @@ def check_memory(n_points: int, what: str, available: Optional[int] = None) -> N
                          f"--stretched-copies, no --density-variants, or fewer meshes)")
 
 
-def load_training_shapes(config: TrainConfig) -> List[Shape]:
-    """Every training cloud named by the config: PCPNet folders, then mesh folders."""
+def load_training_shapes(config: TrainConfig, epoch: int = 0) -> List[Shape]:
+    """Every training cloud named by the config for ``epoch``: PCPNet folders, then mesh folders
+    (sampled with :func:`mesh_seed_at`)."""
     from .datasets import clouds_per_mesh, find_meshes
 
     shapes: List[Shape] = []
@@ -329,7 +364,8 @@ def load_training_shapes(config: TrainConfig) -> List[Shape]:
         check_memory(n_meshes * clouds * config.mesh_points + sum(len(s) for s in shapes) // 2,
                      f"{n_meshes} meshes x {clouds} clouds")
     for mesh_dir in config.meshes:
-        shapes += sample_mesh_shapes(mesh_dir, points=config.mesh_points, seed=config.mesh_seed,
+        shapes += sample_mesh_shapes(mesh_dir, points=config.mesh_points,
+                                     seed=mesh_seed_at(config, epoch),
                                      density_variants=config.mesh_density_variants,
                                      workers=config.loader_workers,
                                      stretched_copies=config.mesh_stretched_copies,
@@ -623,6 +659,8 @@ def _weights_metadata(config: TrainConfig, state: "_State") -> Dict[str, Any]:
         "compute_seconds": {k: round(v, 1) for k, v in state.compute_seconds.items()},
         "data": [list(p) for p in zip(config.data, config.lists)], "meshes": config.meshes,
         "mesh_sampling": {"points": config.mesh_points, "seed": config.mesh_seed,
+                          "redraw_every": config.mesh_redraw,
+                          "last_seed": mesh_seed_at(config, last_epoch),
                           "density_variants": config.mesh_density_variants,
                           "stretched_copies": config.mesh_stretched_copies,
                           "max_stretch": config.mesh_max_stretch},
@@ -713,9 +751,11 @@ def _check_run_dir(config: TrainConfig) -> Path:
 
 def _tasks(ts: TrainingSet, config: TrainConfig, steps_per_epoch: int, epoch: int,
            step: int) -> Iterator[_Task]:
-    """Every remaining (epoch, step) batch of the run, starting at the resume position."""
+    """Every remaining (epoch, step) batch of this draw of the clouds (the run's, when they are
+    drawn once), starting at the resume position."""
     b = config.batch_size
-    while epoch < config.epochs:
+    end = draw_end(config, epoch)
+    while epoch < end:
         centres = ts.epoch_centres(epoch, config.seed, config.patches_per_shape)
         n = patch_size_at(config, epoch)
         for k in range(step, steps_per_epoch):
@@ -789,18 +829,42 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
          progress, init=None) -> TrainResult:
     device = resolve_device(config.device)
     precision = resolve_precision(config.precision, device)
-
-    max_n = max(n for _, n in config.schedule())
-    ts = TrainingSet(load_training_shapes(config), min_points=max_n)
     val = None
     if config.val_data is not None:
         val = ValidationSet(load_dataset(config.val_data, config.val_list,
                                          cache_dir=config.cache_dir), config.val_queries,
                             config.seed)
+    steps_done = None   # by the earlier draws of this invocation (max_steps counts them all)
+    while True:
+        first_step = 0 if ckpt is None else int(ckpt["state"]["global_step"])
+        result = _run_draw(config, run_dir, log, ckpt, t_start, device, precision, val, init,
+                           steps_done)
+        if result.stop_reason != "redraw":
+            return result
+        steps_done = (steps_done or 0) + result.global_step - first_step
+        # The epoch that just ended was the last on these clouds (config.mesh_redraw): its
+        # checkpoint is on disk, and the next draw continues from it exactly as --resume would.
+        ckpt, init = load_checkpoint(run_dir), None
+        # The last draw's clouds and kd-trees go back to the OS before the next draw is sampled
+        # (its memory check reads what the OS has available).
+        gc.collect()
+        release_free_memory()
+
+
+def _run_draw(config, run_dir, log, ckpt, t_start, device, precision, val, init,
+              steps_done=None) -> TrainResult:
+    """Train on one draw of the training clouds: until the run stops, or to the end of the last
+    epoch before the next draw (stop reason "redraw"). ``steps_done``: the steps of this
+    invocation's earlier draws (None: this is its first)."""
+    epoch = 0 if ckpt is None else int(ckpt["state"]["epoch"])
+    t_load = time.monotonic()
+    max_n = max(n for _, n in config.schedule())
+    ts = TrainingSet(load_training_shapes(config, epoch), min_points=max_n)
     release_free_memory()
     # Every step allocates and frees the same large buffers: keep them from now on
     # (pcnormal.heap). Set once the data is loaded and before the ranks fork, so they inherit it.
     keep_freed_memory()
+    load_s = time.monotonic() - t_load
     n_centres = ts.centres_per_epoch(config.patches_per_shape)
     steps_per_epoch = max(1, n_centres // config.batch_size)
     if config.processes > 1 and min(n_centres, config.batch_size) < config.processes:
@@ -813,7 +877,7 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
         rank0 = group is None or group.rank == 0
         return _run_rank(config, run_dir, log if rank0 else _NullLog(), ckpt, t_start, ts,
                          val if rank0 else None, device, precision, n_centres,
-                         steps_per_epoch, group, init)
+                         steps_per_epoch, group, init, (load_s, steps_done))
 
     if config.processes == 1:
         return rank_main(None)
@@ -830,7 +894,7 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
 
 
 def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, n_centres,
-              steps_per_epoch, group, init=None) -> TrainResult:
+              steps_per_epoch, group, init=None, draw=(0.0, None)) -> TrainResult:
     """Build the model and the loader and train: the whole run, or one rank's part of it."""
     from .models import build_model
 
@@ -856,15 +920,21 @@ def _run_rank(config, run_dir, log, ckpt, t_start, ts, val, device, precision, n
                              shard=(0, 1) if group is None else (group.rank, group.world))
     try:
         return _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, device,
-                     precision, n_centres, steps_per_epoch, model.loss, group)
+                     precision, n_centres, steps_per_epoch, model.loss, group, draw)
     finally:
         if loader is not None:
             loader.close()
 
 
 def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, device, precision,
-          n_centres, steps_per_epoch, loss_fn, group=None) -> TrainResult:
+          n_centres, steps_per_epoch, loss_fn, group=None, draw=(0.0, None)) -> TrainResult:
+    """The steps of one draw of the clouds; ``draw``: (seconds its data took to load, the steps
+    of this invocation's earlier draws, None if there were none)."""
     rank0 = group is None or group.rank == 0
+    load_s, steps_done = draw
+    continued = steps_done is not None
+    next_draw = draw_end(config, state.epoch)
+    seeds = {"mesh_seed": mesh_seed_at(config, state.epoch)} if config.meshes else {}
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     step_kind, step_fn = make_step(model, opt, config.train_step, device, precision,
@@ -878,8 +948,9 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
         changed = {k: [saved[k], v] for k, v in config.to_dict().items()
                    if saved[k] != v and k not in ("resume", "out")}
         log.truncate_after(state.global_step)
-        log.write({"kind": "resume", "step": state.global_step, "epoch": state.epoch,
-                   "step_in_epoch": state.step_in_epoch, "changed": changed,
+        log.write({"kind": "redraw" if continued else "resume", "step": state.global_step,
+                   "epoch": state.epoch, "step_in_epoch": state.step_in_epoch,
+                   "changed": changed, **seeds,
                    "train_step": step_kind, "threads": torch.get_num_threads(),
                    "processes": config.processes})
     else:
@@ -888,7 +959,7 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                    "steps_per_epoch": steps_per_epoch, "device": str(device),
                    "precision": precision, "train_step": step_kind,
                    "threads": torch.get_num_threads(), "processes": config.processes,
-                   "model": config.model, "init_from": state.init_from,
+                   "model": config.model, "init_from": state.init_from, **seeds,
                    "n_params": sum(p.numel() for p in model.parameters()),
                    "shapes": ts.names})
     if rank0:
@@ -898,7 +969,7 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
     budget_s = None if config.max_minutes is None else 60.0 * config.max_minutes
     last_ckpt = time.monotonic()
     step_time_ema = None
-    steps_this_run = 0
+    steps_this_run = steps_done or 0
     last_loss = last_val = None
     interval = _Interval()
     stop_reason = "done"
@@ -939,8 +1010,10 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                     code = 1
                 elif config.max_steps is not None and steps_this_run >= config.max_steps:
                     code = 2
+                # (at the end of a draw, the next step comes after loading the next draw)
                 elif budget_s is not None and step_time_ema is not None and \
-                        time.monotonic() - t_start + 1.2 * step_time_ema > budget_s:
+                        time.monotonic() - t_start + 1.2 * step_time_ema \
+                        + (load_s if state.epoch >= next_draw else 0.0) > budget_s:
                     code = 3
                 if group is not None:   # every rank stops at the same step
                     code = group.agree_stop(code)
@@ -948,7 +1021,8 @@ def _loop(config, run_dir, log, ckpt, t_start, model, state, loader, ts, val, de
                     stop_reason = _STOP_REASONS[code]
                     break
                 item = next(loader, None)
-                if item is None:
+                if item is None:   # the run's end, or this draw's
+                    stop_reason = "done" if state.epoch >= config.epochs else "redraw"
                     break
                 task, pos_np, nrm_np, build_s, wait_s = item
                 last_task = task

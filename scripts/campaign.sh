@@ -24,6 +24,8 @@
 #   STRETCHED_COPIES=0 MAX_STRETCH=1.5   K randomly stretched copies of every mesh (more shapes)
 #   MESH_SEED=0                  make-dataset's --seed for MESHES: another seed draws new
 #                                samples, noise and stretches of the same meshes
+#   MESH_REDRAW=0                K: draw the MESHES clouds anew every K epochs (0: once per run;
+#                                each new draw costs a data build, ~4-5 min for the campaign's set)
 #   DATA=<repo>/../shared/data/pcpnet-train        PCPNet-layout folder(s), ':'-separated ...
 #   LISTS=trainingset_partial.txt                  ... and their list files, ':'-separated
 #   + EPOCHS=40 PATCHES_PER_SHAPE=100 BATCH_SIZE=32 LR=5e-4 + MILESTONES=24,32,36
@@ -87,7 +89,7 @@ export PCN_RUN_DIR="$RUN_DIR" \
     PCN_MESHES="${MESHES-$SHARED/data/meshes/train}" \
     PCN_DENSITY="${DENSITY:-0}" \
     PCN_STRETCH_K="${STRETCHED_COPIES:-0}" PCN_STRETCH_MAX="${MAX_STRETCH:-1.5}" \
-    PCN_MESH_SEED="${MESH_SEED:-0}" \
+    PCN_MESH_SEED="${MESH_SEED:-0}" PCN_MESH_REDRAW="${MESH_REDRAW:-0}" \
     PCN_DATA="${DATA-$SHARED/data/pcpnet-train}" \
     PCN_LISTS="${LISTS-trainingset_partial.txt}" \
     PCN_EPOCHS="${EPOCHS:-40}" \
@@ -136,7 +138,8 @@ else:
                 mesh_density_variants=env["PCN_DENSITY"] == "1",
                 mesh_stretched_copies=int(env["PCN_STRETCH_K"]),
                 mesh_max_stretch=float(env["PCN_STRETCH_MAX"]),
-                mesh_seed=int(env["PCN_MESH_SEED"]), data=split(env["PCN_DATA"]),
+                mesh_seed=int(env["PCN_MESH_SEED"]), mesh_redraw=int(env["PCN_MESH_REDRAW"]),
+                data=split(env["PCN_DATA"]),
                 lists=split(env["PCN_LISTS"]), epochs=int(env["PCN_EPOCHS"]),
                 patches_per_shape=int(env["PCN_PPS"]), batch_size=int(env["PCN_BATCH"]),
                 lr=float(env["PCN_LR"]), milestones=env["PCN_MILESTONES"],
@@ -155,7 +158,7 @@ def show(rec):
               f"loss {rec['loss']:.4f} (sin {rec.get('loss_sin', 0):.4f}, "
               f"sin2 {rec.get('loss_sin2', 0):.4f}, w {rec.get('loss_weight', 0):.4f}) "
               f"lr {rec['lr']:.2e} {rec['patches_per_s']:.2f} patches/s", flush=True)
-    elif kind in ("epoch", "checkpoint", "start", "resume", "stop", "nonfinite"):
+    elif kind in ("epoch", "checkpoint", "start", "resume", "redraw", "stop", "nonfinite"):
         rec = {k: v for k, v in rec.items() if k not in ("shapes", "val_per_shape")}
         print(f"{stamp} {kind}: {json.dumps(rec)}", flush=True)
 

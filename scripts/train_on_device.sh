@@ -160,7 +160,7 @@ cfg = resume_config(run, data=data, lists=lists, meshes=meshes,
                     log_every=int(os.environ.get("BURST_LOG_EVERY", "20")),
                     val_data=None, val_list=None)
 def show(rec):
-    if rec.get("kind") in ("train", "epoch", "resume", "stop", "checkpoint", "start"):
+    if rec.get("kind") in ("train", "epoch", "resume", "redraw", "stop", "checkpoint", "start"):
         rec = {k: v for k, v in rec.items() if k not in ("shapes", "val_per_shape", "changed")}
         print(json.dumps(rec), flush=True)
 res = train(cfg, progress=show)

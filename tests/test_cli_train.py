@@ -138,8 +138,9 @@ def test_stretched_copies_from_make_dataset_and_train(dataset, tmp_path):
     assert res.exit_code == 2 and "0.5" in res.stderr
 
 
-def test_mesh_seed_draws_new_clouds_of_the_same_meshes(dataset, tmp_path, monkeypatch):
-    """--mesh-seed is make-dataset's --seed: the run trains on those clouds, and says so."""
+def test_mesh_seed_and_redraw_draw_new_clouds_of_the_same_meshes(dataset, tmp_path, monkeypatch):
+    """--mesh-seed is make-dataset's --seed: the run trains on those clouds, and says so;
+    --mesh-redraw K draws new ones every K epochs."""
     import pcnormal.train as tr
     from pcnormal.models import read_weights_metadata
 
@@ -163,6 +164,15 @@ def test_mesh_seed_draws_new_clouds_of_the_same_meshes(dataset, tmp_path, monkey
     assert all(not np.allclose(drawn[0][n], drawn[7][n]) for n in drawn[0])
     again = {s.name: s.points for s in real(meshes, points=100_000, seed=7)}
     assert all(np.array_equal(again[n], drawn[7][n]) for n in again)
+    # --mesh-redraw 1: epoch 1 trains on a new draw, with a seed of its own, and the log says so.
+    res = run("train", "--meshes", meshes, "--out", tmp_path / "redraw", "--epochs", 2,
+              "--mesh-seed", 7, "--mesh-redraw", 1, *SMALL)
+    assert res.exit_code == 0, res.output
+    draws = [r for r in _log(tmp_path / "redraw") if r["kind"] in ("start", "redraw")]
+    assert [(r["kind"], r["epoch"]) for r in draws] == [("start", 0), ("redraw", 1)]
+    new = draws[1]["mesh_seed"]
+    assert draws[0]["mesh_seed"] == 7 and new not in (0, 7) and new in drawn
+    assert all(not np.allclose(drawn[7][n], drawn[new][n]) for n in drawn[7])
 
 
 def test_training_set_too_big_for_memory_is_refused_before_sampling(dataset, tmp_path, monkeypatch):

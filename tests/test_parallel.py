@@ -18,7 +18,7 @@ from pcnormal.errors import InputError
 from pcnormal.parallel import apply_step, fork_group
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_train import config, params, synthetic_set  # noqa: E402
+from test_train import config, cube_meshes, params, redraw_config, synthetic_set  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not torch.distributed.is_available()
                                 or not torch.distributed.is_gloo_available(),
@@ -139,6 +139,22 @@ def test_two_process_run_writes_one_log_and_resumes_exactly(data_dir, tmp_path):
     assert part.global_step == 2
     state = tr.load_checkpoint(tmp_path / "full")["state"]   # two processes: twice the wall time
     assert state["compute_seconds"]["cpu"] == pytest.approx(2 * state["train_seconds"], rel=1e-9)
+
+
+def test_two_process_run_forks_its_ranks_anew_for_each_draw_of_the_meshes(tmp_path):
+    meshes = cube_meshes(tmp_path / "meshes")
+    full = tr.train(redraw_config(meshes, tmp_path / "full", processes=2, max_steps=3))
+    assert (full.stop_reason, full.global_step, full.epoch) == ("max_steps", 3, 1)
+    part = tr.train(redraw_config(meshes, tmp_path / "part", processes=2, max_steps=2))
+    assert (part.stop_reason, part.epoch, part.step_in_epoch) == ("max_steps", 1, 0)
+    tr.train(tr.resume_config(tmp_path / "part", max_steps=1))
+    a, b = params(tmp_path / "full"), params(tmp_path / "part")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    log = [json.loads(x) for x in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
+    assert [r["kind"] for r in log if r["kind"] in ("start", "redraw", "stop")] == [
+        "start", "stop", "redraw", "stop"]
+    assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2, 3]
 
 
 @pytest.mark.parametrize("change, message", [

@@ -374,11 +374,11 @@ def test_curve_png_with_epoch_means_and_validation(tmp_path, with_val):
     assert not list(tmp_path.glob(".*tmp*"))
 
 
-def test_train_on_a_mesh_folder_and_cli_style_args(tmp_path):
+def cube_meshes(folder):
+    """A mesh folder holding one unit cube (quads), ``folder/cube.ply``."""
     from plyfile import PlyData, PlyElement
 
-    meshes = tmp_path / "meshes"
-    meshes.mkdir()
+    folder.mkdir(parents=True, exist_ok=True)
     v = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)],
                  dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
     f = np.empty(6, dtype=[("vertex_indices", "O")])
@@ -386,7 +386,12 @@ def test_train_on_a_mesh_folder_and_cli_style_args(tmp_path):
                            ([0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4],
                             [1, 5, 7, 3])]
     PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(f, "face")]).write(
-        str(meshes / "cube.ply"))
+        str(folder / "cube.ply"))
+    return folder
+
+
+def test_train_on_a_mesh_folder_and_cli_style_args(tmp_path):
+    meshes = cube_meshes(tmp_path / "meshes")
     res = tr.train_from_args({
         "meshes": (str(meshes),), "mesh-points": 300, "data": (), "list": (),
         "out": str(tmp_path / "r"),
@@ -398,6 +403,69 @@ def test_train_on_a_mesh_folder_and_cli_style_args(tmp_path):
     assert cfg["milestones"] == [1, 2] and cfg["epochs"] == 900
     log = [json.loads(x) for x in (tmp_path / "r" / "log.jsonl").read_text().splitlines()]
     assert log[0]["n_shapes"] == 4   # clean + three noise levels
+
+
+def test_mesh_seed_at_and_draw_end():
+    c = tr.TrainConfig(meshes=["m"], mesh_seed=7, mesh_redraw=3, epochs=10)
+    assert [tr.mesh_seed_at(c, e) for e in range(3)] == [7, 7, 7]   # draw 0: the seed itself
+    seeds = [tr.mesh_seed_at(c, e) for e in (3, 6, 9)]
+    assert len(set(seeds + [7])) == 4 and all(0 <= x < 2 ** 31 for x in seeds)
+    assert tr.mesh_seed_at(c, 4) == seeds[0]
+    assert seeds == [tr.mesh_seed_at(tr.TrainConfig(meshes=["m"], mesh_seed=7, mesh_redraw=3),
+                                     e) for e in (3, 6, 9)]   # a pure function of (seed, draw)
+    assert tr.mesh_seed_at(tr.TrainConfig(meshes=["m"], mesh_seed=8, mesh_redraw=3), 3) \
+        not in seeds
+    assert [tr.draw_end(c, e) for e in (0, 2, 3, 8, 9)] == [3, 3, 6, 9, 10]
+    once = tr.TrainConfig(meshes=["m"], mesh_seed=7, epochs=10)
+    assert tr.mesh_seed_at(once, 9) == 7 and tr.draw_end(once, 4) == 10
+    with pytest.raises(InputError, match="mesh-redraw"):
+        tr.TrainConfig(data=["d"], lists=["l"], mesh_redraw=-1).validate()
+
+
+def redraw_config(meshes, out, **kw):
+    """Cube clouds of 300 points, 4 centres per cloud, 2 steps per epoch, a new draw each epoch."""
+    base = dict(data=[], lists=[], meshes=[str(meshes)], mesh_points=300, mesh_seed=3,
+                mesh_redraw=1, patches_per_shape=4, epochs=3, milestones=[])
+    base.update(kw)
+    return config(None, out, **base)
+
+
+def test_mesh_redraw_trains_on_new_clouds_and_resumes_exactly(tmp_path):
+    meshes = cube_meshes(tmp_path / "meshes")
+    c = redraw_config(meshes, tmp_path / "x")
+    first, second = tr.load_training_shapes(c, 0), tr.load_training_shapes(c, 1)
+    assert [s.name for s in first] == [s.name for s in second]
+    assert not np.array_equal(first[0].points, second[0].points)
+    one_draw = redraw_config(meshes, "y", mesh_redraw=0)   # epoch 2 on draw 0's clouds
+    np.testing.assert_array_equal(first[0].points, tr.load_training_shapes(one_draw, 2)[0].points)
+
+    full = tr.train(redraw_config(meshes, tmp_path / "full", max_steps=5))
+    assert (full.stop_reason, full.global_step, full.epoch) == ("max_steps", 5, 2)
+    log = [json.loads(x) for x in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
+    draws = [r for r in log if r["kind"] in ("start", "redraw")]
+    assert [(r["kind"], r["epoch"], r["step"]) for r in draws] == [
+        ("start", 0, 0), ("redraw", 1, 2), ("redraw", 2, 4)]
+    assert [r["mesh_seed"] for r in draws] == [tr.mesh_seed_at(c, e) for e in range(3)]
+    assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2, 3, 4, 5]
+    meta = tr.load_checkpoint(tmp_path / "full")["config"]
+    assert meta["mesh_redraw"] == 1
+
+    # Stopped in the second draw and resumed: the very steps of the uninterrupted run.
+    part = tr.train(redraw_config(meshes, tmp_path / "part", max_steps=3))
+    assert (part.epoch, part.step_in_epoch) == (1, 1)
+    more = tr.train(tr.resume_config(tmp_path / "part", max_steps=2))
+    assert more.global_step == 5
+    a, b = params(tmp_path / "full"), params(tmp_path / "part")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    # One draw for the whole run trains on other clouds from epoch 1 on.
+    tr.train(redraw_config(meshes, tmp_path / "once", max_steps=5, mesh_redraw=0))
+    once = params(tmp_path / "once")
+    assert any(not torch.equal(a[k], once[k]) for k in a if a[k].is_floating_point())
+    from pcnormal.models import load_weights
+    sampling = load_weights(tmp_path / "full" / "model.safetensors") \
+        .weights_metadata["training"]["mesh_sampling"]
+    assert sampling["redraw_every"] == 1 and sampling["last_seed"] == tr.mesh_seed_at(c, 2)
 
 
 def test_invocation_limits_are_not_inherited_on_resume(data_dir, tmp_path):

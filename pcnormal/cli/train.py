@@ -32,7 +32,10 @@ def _display(quiet: bool):
                 val = rec.get("val_rmse")
                 bar.console.print(f"epoch {rec['epoch']}: mean loss {rec['loss_mean']:.4f}"
                                   + (f", validation RMSE {val:.2f}°" if val is not None else ""))
-            elif kind in ("checkpoint", "stop"):
+            elif kind == "redraw":
+                bar.console.print(f"epoch {rec['epoch']}: new draw of the mesh clouds "
+                                  f"(seed {rec.get('mesh_seed')})")
+            elif kind in ("checkpoint", "stop") and rec.get("reason") != "redraw":
                 bar.console.print(f"{kind}: step {rec.get('step')} "
                                   f"({rec.get('reason', '')})".rstrip(" ()"))
         yield show
@@ -54,6 +57,10 @@ def _display(quiet: bool):
 @click.option("--mesh-seed", "mesh_seed", type=int, default=None,
               help="With --meshes: make-dataset's --seed, so a run can draw new samples, noise "
                    "and stretches of the same meshes [default: 0].")
+@click.option("--mesh-redraw", "mesh_redraw", type=click.IntRange(0), default=None,
+              help="With --meshes: draw the clouds anew every K epochs (new samples, noise and "
+                   "stretches; the seeds are in the log), so K-epoch stretches of a long run "
+                   "see different clouds of the same meshes [default: 0, one draw].")
 @click.option("--model", type=click.Choice(["ours-l", "ours"]), default=None,
               help="Variant [default: ours-l].")
 @click.option("--out", type=click.Path(file_okay=False), default=None,
