@@ -18,7 +18,8 @@ from pcnormal.errors import InputError
 from pcnormal.parallel import apply_step, fork_group
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_train import config, cube_meshes, params, redraw_config, synthetic_set  # noqa: E402
+from test_train import (assert_same_params, config, cube_meshes, redraw_config,  # noqa: E402
+                        synthetic_set)
 
 pytestmark = pytest.mark.skipif(not torch.distributed.is_available()
                                 or not torch.distributed.is_gloo_available(),
@@ -127,9 +128,7 @@ def test_two_process_run_writes_one_log_and_resumes_exactly(data_dir, tmp_path):
     part = tr.train(config(data_dir, tmp_path / "part", max_steps=2, **kw))
     more = tr.train(tr.resume_config(tmp_path / "part", max_steps=1))
     assert more.global_step == 3
-    a, b = params(tmp_path / "full"), params(tmp_path / "part")
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    assert_same_params(tmp_path / "full", tmp_path / "part")
     log = [json.loads(x) for x in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
     kinds = [r["kind"] for r in log]
     assert kinds.count("start") == 1 and kinds.count("stop") == 1
@@ -148,9 +147,7 @@ def test_two_process_run_forks_its_ranks_anew_for_each_draw_of_the_meshes(tmp_pa
     part = tr.train(redraw_config(meshes, tmp_path / "part", processes=2, max_steps=2))
     assert (part.stop_reason, part.epoch, part.step_in_epoch) == ("max_steps", 1, 0)
     tr.train(tr.resume_config(tmp_path / "part", max_steps=1))
-    a, b = params(tmp_path / "full"), params(tmp_path / "part")
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    assert_same_params(tmp_path / "full", tmp_path / "part")
     log = [json.loads(x) for x in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
     assert [r["kind"] for r in log if r["kind"] in ("start", "redraw", "stop")] == [
         "start", "stop", "redraw", "stop"]

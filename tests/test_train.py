@@ -66,6 +66,16 @@ def params(run_dir):
     return tr.load_checkpoint(run_dir)["model"]
 
 
+def assert_same_params(run_a, run_b):
+    """The two runs' latest checkpoints hold the same weights (to float rounding); returns
+    run_a's."""
+    a, b = params(run_a), params(run_b)
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    return a
+
+
 def test_recipe_defaults():
     c = tr.TrainConfig()
     assert (c.batch_size, c.lr, c.weight_decay, c.epochs, c.patch_size, c.seed) == \
@@ -169,9 +179,7 @@ def test_resume_continues_exactly_with_flip_augmentation(data_dir, tmp_path):
     tr.train(config(data_dir, tmp_path / "full", max_steps=3, **kw))
     tr.train(config(data_dir, tmp_path / "part", max_steps=2, **kw))
     tr.train(tr.resume_config(tmp_path / "part", max_steps=1))
-    a, b = params(tmp_path / "full"), params(tmp_path / "part")
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    a = assert_same_params(tmp_path / "full", tmp_path / "part")
     # and the flips change what is trained on
     tr.train(config(data_dir, tmp_path / "plain", max_steps=3, patches_per_shape=4))
     c = params(tmp_path / "plain")
@@ -188,10 +196,7 @@ def test_resume_continues_exactly(data_dir, tmp_path, step):
     assert (part.epoch, part.step_in_epoch) == (1, 0)
     more = tr.train(tr.resume_config(tmp_path / "part", max_steps=1))
     assert more.global_step == 3 and (more.epoch, more.step_in_epoch) == (1, 1)
-    a, b = params(tmp_path / "full"), params(tmp_path / "part")
-    assert a.keys() == b.keys()
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    assert_same_params(tmp_path / "full", tmp_path / "part")
     oa = tr.load_checkpoint(tmp_path / "full")["optimizer"]["state"]
     ob = tr.load_checkpoint(tmp_path / "part")["optimizer"]["state"]
     for k in oa:
@@ -455,9 +460,7 @@ def test_mesh_redraw_trains_on_new_clouds_and_resumes_exactly(tmp_path):
     assert (part.epoch, part.step_in_epoch) == (1, 1)
     more = tr.train(tr.resume_config(tmp_path / "part", max_steps=2))
     assert more.global_step == 5
-    a, b = params(tmp_path / "full"), params(tmp_path / "part")
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
+    a = assert_same_params(tmp_path / "full", tmp_path / "part")
     # One draw for the whole run trains on other clouds from epoch 1 on.
     tr.train(redraw_config(meshes, tmp_path / "once", max_steps=5, mesh_redraw=0))
     once = params(tmp_path / "once")
