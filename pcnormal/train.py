@@ -834,14 +834,14 @@ def _run(config: TrainConfig, run_dir: Path, log: "RunLog", ckpt, t_start: float
         val = ValidationSet(load_dataset(config.val_data, config.val_list,
                                          cache_dir=config.cache_dir), config.val_queries,
                             config.seed)
+    first_step = 0 if ckpt is None else int(ckpt["state"]["global_step"])
     steps_done = None   # by the earlier draws of this invocation (max_steps counts them all)
     while True:
-        first_step = 0 if ckpt is None else int(ckpt["state"]["global_step"])
         result = _run_draw(config, run_dir, log, ckpt, t_start, device, precision, val, init,
                            steps_done)
         if result.stop_reason != "redraw":
             return result
-        steps_done = (steps_done or 0) + result.global_step - first_step
+        steps_done = result.global_step - first_step
         # The epoch that just ended was the last on these clouds (config.mesh_redraw): its
         # checkpoint is on disk, and the next draw continues from it exactly as --resume would.
         ckpt, init = load_checkpoint(run_dir), None
