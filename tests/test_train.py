@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -469,6 +470,39 @@ def test_mesh_redraw_trains_on_new_clouds_and_resumes_exactly(tmp_path):
     sampling = load_weights(tmp_path / "full" / "model.safetensors") \
         .weights_metadata["training"]["mesh_sampling"]
     assert sampling["redraw_every"] == 1 and sampling["last_seed"] == tr.mesh_seed_at(c, 2)
+
+
+def test_max_minutes_counts_the_next_draws_data_build(tmp_path, monkeypatch):
+    """At the end of a draw the next step comes only after the next draw's data build: a budget
+    that cannot hold that build stops the run there, before building it."""
+    meshes = cube_meshes(tmp_path / "meshes")
+    offset = [0.0]   # the trainer's clock runs 600 s ahead on each data build
+    monotonic, load = time.monotonic, tr.load_training_shapes
+
+    class Clock:
+        def __getattr__(self, name):
+            return getattr(time, name)
+
+        @staticmethod
+        def monotonic():
+            return monotonic() + offset[0]
+
+    def slow_load(config, epoch):
+        offset[0] += 600.0
+        return load(config, epoch)
+
+    monkeypatch.setattr(tr, "time", Clock())
+    monkeypatch.setattr(tr, "load_training_shapes", slow_load)
+    # 15 minutes: the first build and draw 0's two steps fit, a second build does not.
+    short = tr.train(redraw_config(meshes, tmp_path / "short", epochs=2, max_minutes=15))
+    assert (short.stop_reason, short.global_step, short.epoch) == ("max_minutes", 2, 1)
+    assert offset[0] == 600.0
+    log = [json.loads(x) for x in (tmp_path / "short" / "log.jsonl").read_text().splitlines()]
+    assert not [r for r in log if r["kind"] == "redraw"]
+    # 25 minutes hold both builds: the run goes on into draw 1 and finishes.
+    offset[0] = 0.0
+    full = tr.train(redraw_config(meshes, tmp_path / "full", epochs=2, max_minutes=25))
+    assert (full.stop_reason, full.global_step, offset[0]) == ("done", 4, 1200.0)
 
 
 def test_invocation_limits_are_not_inherited_on_resume(data_dir, tmp_path):
