@@ -60,6 +60,14 @@ def category_of(name: str) -> str:
     return "None"
 
 
+def base_name(name: str) -> str:
+    """The shape a PCPNet-layout cloud was made from: its name without the category suffix."""
+    for suffix, _ in _SUFFIXES:
+        if name.endswith(suffix):
+            return name[:-len(suffix)]
+    return name
+
+
 @dataclass
 class ShapeResult:
     name: str
@@ -106,6 +114,99 @@ class BenchmarkResult:
                            "shapes": [asdict(s) for s in self.shapes]}, indent=2)
 
 
+def load_results(path: str | Path) -> list[BenchmarkResult]:
+    """The results a ``pcnormal benchmark --json`` file holds, one per method."""
+    from .errors import InputError
+
+    try:
+        payload = json.loads(Path(path).read_text())
+        results = [BenchmarkResult(r["method"], dict(r.get("options") or {}),
+                                   [ShapeResult(**s) for s in r["shapes"]]) for r in payload]
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InputError(f"{path}: not a `pcnormal benchmark --json` file "
+                         f"({type(err).__name__}: {err})") from None
+    if not results:
+        raise InputError(f"{path}: holds no benchmark results")
+    return results
+
+
+@dataclass
+class PairedDifference:
+    """``other − base`` of the category means (and Avg) over the clouds both results measured,
+    with a percentile-bootstrap interval over shapes (:func:`paired_difference`)."""
+    base: dict[str, float]      # category means of the base result on the paired clouds
+    other: dict[str, float]
+    diff: dict[str, float]
+    low: dict[str, float]
+    high: dict[str, float]
+    level: float
+    n_shapes: int
+    n_clouds: int
+    queries_differ: bool        # some paired cloud was evaluated at other query counts
+
+
+def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: int = 10000,
+                      level: float = 0.95, seed: int = 0) -> PairedDifference:
+    """How much ``other`` differs from ``base`` per category, and how far that is resolved.
+
+    Clouds are paired by name; only those in both results count, so ``diff`` is exactly the
+    difference of the two tables restricted to them. The interval resamples *shapes* (a cloud's
+    :func:`base_name`) with replacement, each with all its clouds: the clean, noisy and density
+    variants of one shape share its geometry, and their errors move together, so resampling
+    clouds alone would understate the spread. It answers "how much would the difference move on
+    another set of shapes like these", not the spread from the choice of query points within
+    each cloud (more ``--max-queries`` shrink that one). Deterministic for a given ``seed``.
+    """
+    from .errors import InputError
+
+    a = {s.name: s for s in base.shapes}
+    b = {s.name: s for s in other.shapes}
+    names = [n for n in a if n in b]
+    if not names:
+        raise InputError(f"the results {base.method!r} and {other.method!r} have no cloud "
+                         f"in common")
+    shapes = sorted({base_name(n) for n in names})
+    cats = [c for c in CATEGORIES if any(a[n].category == c for n in names)]
+    row = {s: i for i, s in enumerate(shapes)}
+    col = {c: j for j, c in enumerate(cats)}
+    d = np.full((len(shapes), len(cats)), np.nan)
+    for n in names:
+        d[row[base_name(n)], col[a[n].category]] = b[n].rmse - a[n].rmse
+    per_cat = np.nanmean(d, axis=0)
+    diff = dict(zip(cats, per_cat.tolist()))
+    diff["Avg"] = float(per_cat.mean())
+
+    rng = np.random.default_rng(seed)
+    draws = []
+    for start in range(0, resamples, 1000):   # bounded memory on large benchmarks
+        idx = rng.integers(0, len(shapes), size=(min(1000, resamples - start), len(shapes)))
+        sample = d[idx]                                       # (R, shapes, categories)
+        count = np.sum(~np.isnan(sample), axis=1)
+        means = np.where(count > 0, np.nansum(sample, axis=1) / np.maximum(count, 1), np.nan)
+        draws.append(means)
+    draws = np.concatenate(draws)                             # (resamples, categories)
+    # A resample without any shape of a category leaves it out of that resample's Avg.
+    with np.errstate(invalid="ignore"):
+        avg = np.nansum(draws, axis=1) / np.sum(~np.isnan(draws), axis=1)
+    tails = [50.0 * (1.0 - level), 50.0 * (1.0 + level)]
+    lo, hi = np.nanpercentile(np.column_stack([draws, avg]), tails, axis=0)
+    keys = [*cats, "Avg"]
+
+    common = set(names)
+
+    def table(result):
+        return BenchmarkResult(result.method, result.options,
+                               [s for s in result.shapes if s.name in common]).category_means()
+
+    return PairedDifference(
+        base=table(base), other=table(other), diff=diff,
+        low=dict(zip(keys, lo.tolist())), high=dict(zip(keys, hi.tolist())), level=level,
+        n_shapes=len(shapes), n_clouds=len(names),
+        queries_differ=any(a[n].n_queries != b[n].n_queries for n in names))
+
+
 def run_benchmark(data_dir: str | Path, names: Sequence[str],
                   estimator: Callable[[np.ndarray, np.ndarray], np.ndarray],
                   method: str = "", options: Optional[dict] = None,
@@ -148,6 +249,23 @@ def format_table(results: Sequence[BenchmarkResult]) -> str:
         means = r.category_means()
         cells = [f"{means[c]:.2f}" if c in means else "—" for c in (*CATEGORIES, "Avg")]
         rows.append(f"| {r.method} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def format_comparison(base_label: str, other_label: str, d: PairedDifference) -> str:
+    """Markdown: both tables on the paired clouds, their difference and its interval."""
+    keys = [c for c in (*CATEGORIES, "Avg") if c in d.diff]
+    head = "| | " + " | ".join(keys) + " |"
+    rows = [head, "|---" * (len(keys) + 1) + "|"]
+    rows.append(f"| {base_label} | " + " | ".join(f"{d.base[c]:.2f}" for c in keys) + " |")
+    rows.append(f"| {other_label} | " + " | ".join(f"{d.other[c]:.2f}" for c in keys) + " |")
+
+    def signed(x):
+        return f"{round(x, 2) + 0.0:+.2f}"   # no "-0.00"
+
+    rows.append("| difference | " + " | ".join(signed(d.diff[c]) for c in keys) + " |")
+    rows.append(f"| {100 * d.level:g} % interval | "
+                + " | ".join(f"{signed(d.low[c])} to {signed(d.high[c])}" for c in keys) + " |")
     return "\n".join(rows)
 
 

@@ -279,6 +279,31 @@ def test_benchmark_views_label_the_mambahfit_row(tmp_path, heap_calls):
     assert payload[1]["options"]["views"] == 2 and "views" not in payload[0]["options"]
 
 
+def test_compare_two_results_of_a_benchmark(tmp_path):
+    data = _pcpnet_folder(tmp_path)
+    res = run("benchmark", data, "--method", "pca", "--method", "jet", "-k", "12",
+              "--max-queries", "40", "--json", tmp_path / "r.json", "--quiet")
+    assert res.exit_code == 0, res.output
+    import json
+    pca, jet = json.loads((tmp_path / "r.json").read_text())
+    res = run("compare", tmp_path / "r.json", tmp_path / "r.json", "--method", "pca",
+              "--method", "jet", "--resamples", "200")
+    assert res.exit_code == 0, res.output
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in res.output.splitlines()}
+    assert rows["r.json: pca"].startswith(f"| r.json: pca | {pca['table']['None']:.2f} |")
+    diff = jet["table"]["Avg"] - pca["table"]["Avg"]
+    assert rows["difference"].endswith(f" | {round(diff, 2) + 0.0:+.2f} |")
+    assert "95 % interval" in rows and "clouds of" in res.output
+    # A file of two results needs --method; an unknown one is named.
+    res = run("compare", tmp_path / "r.json", tmp_path / "r.json")
+    assert res.exit_code == 1 and "r.json: holds several results (pca, jet)" in res.output
+    res = run("compare", tmp_path / "r.json", tmp_path / "r.json", "--method", "nope")
+    assert res.exit_code == 1 and "no result 'nope' (it holds pca, jet)" in res.output
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    res = run("compare", tmp_path / "r.json", tmp_path / "bad.json", "--method", "pca")
+    assert res.exit_code == 1 and "bad.json: not a `pcnormal benchmark --json` file" in res.output
+
+
 def test_benchmark_missing_list(tmp_path):
     res = run("benchmark", tmp_path, "--list", "nope.txt")
     assert res.exit_code == 1 and "nope.txt" in res.output

@@ -1,8 +1,14 @@
 """Accuracy measures: hand-checked angles, RMSE, PGP and the category table."""
 import numpy as np
+import pytest
 
-from pcnormal.evaluate import (BenchmarkResult, ShapeResult, angle_errors, category_of,
-                               format_table, pgp, rmse)
+from pcnormal.errors import InputError
+from pcnormal.evaluate import (BenchmarkResult, ShapeResult, angle_errors, base_name, category_of,
+                               format_comparison, format_table, load_results, paired_difference,
+                               pgp, rmse)
+
+SUFFIXES = ("", "_noise_white_1.00e-02", "_noise_white_5.00e-02", "_noise_white_1.00e-01",
+            "_ddist_minmax_layers", "_ddist_minmax")
 
 
 def test_angle_errors_unoriented_and_oriented():
@@ -36,3 +42,73 @@ def test_avg_is_mean_of_category_means():
     means = res.category_means()
     assert means == {"None": 3.0, "High": 9.0, "Avg": 6.0}
     assert "| m | 3.00 | — | — | 9.00 | — | — | 6.00 |" in format_table([res])
+
+
+def test_base_name_strips_the_category_suffix():
+    assert [base_name("bunny" + s) for s in SUFFIXES] == ["bunny"] * 6
+    assert base_name("ddist_minmax_thing") == "ddist_minmax_thing"
+
+
+def result(method, rmse_of, shapes=("a", "b", "c", "d"), queries=10):
+    """A result over every category of ``shapes``; ``rmse_of(shape, category index)``."""
+    return BenchmarkResult(method, {}, [
+        ShapeResult(sh + suf, category_of(sh + suf), queries, rmse_of(sh, j), 0.0, {}, 0.0)
+        for sh in shapes for j, suf in enumerate(SUFFIXES)])
+
+
+def test_paired_difference_of_a_constant_shift_is_exact():
+    rng = np.random.default_rng(1)
+    base_err = {(sh, j): rng.uniform(2, 20) for sh in "abcd" for j in range(6)}
+    base = result("m", lambda sh, j: base_err[sh, j])
+    other = result("m2", lambda sh, j: base_err[sh, j] + 0.5)
+    d = paired_difference(base, other, resamples=500)
+    assert d.n_shapes == 4 and d.n_clouds == 24 and not d.queries_differ
+    for key in ("None", "High", "Grad", "Avg"):
+        assert d.diff[key] == pytest.approx(0.5)
+        assert d.low[key] == pytest.approx(0.5) and d.high[key] == pytest.approx(0.5)
+    assert d.other["Avg"] - d.base["Avg"] == pytest.approx(0.5)
+
+
+def test_paired_difference_interval_spans_the_spread_over_shapes():
+    # Shape a gets 1° worse on every cloud, b, c, d level: the difference is 0.25°, and a
+    # resample without shape a shows none while one of a alone shows 1°.
+    shift = {"a": 1.0, "b": 0.0, "c": 0.0, "d": 0.0}
+    base = result("m", lambda sh, j: 5.0 + j)
+    other = result("m2", lambda sh, j: 5.0 + j + shift[sh])
+    d = paired_difference(base, other, resamples=4000, seed=3)
+    assert d.diff["Avg"] == pytest.approx(0.25) and d.diff["Low"] == pytest.approx(0.25)
+    assert d.low["Avg"] == pytest.approx(0.0) and 0.5 <= d.high["Avg"] <= 1.0
+    wider = paired_difference(base, other, resamples=4000, seed=3, level=0.99)
+    assert wider.high["Avg"] >= d.high["Avg"]
+    again = paired_difference(base, other, resamples=4000, seed=3)
+    assert again.high == d.high and again.low == d.low
+    table = format_comparison("A", "B", d)
+    assert "| difference | +0.25 | +0.25 |" in table and "| 95 % interval | +0.00 to" in table
+
+
+def test_paired_difference_uses_only_the_clouds_in_both():
+    base = result("m", lambda sh, j: 3.0, shapes=("a", "b", "c"))
+    other = result("m2", lambda sh, j: 4.0 if sh == "c" else 2.0, shapes=("b", "c", "e"),
+                   queries=20)
+    d = paired_difference(base, other, resamples=200)
+    assert d.n_shapes == 2 and d.n_clouds == 12 and d.queries_differ
+    assert d.diff["Avg"] == pytest.approx(0.0)      # b: -1, c: +1
+    assert d.base["None"] == pytest.approx(3.0) and d.other["None"] == pytest.approx(3.0)
+    with pytest.raises(InputError, match="no cloud in common"):
+        paired_difference(base, result("m3", lambda sh, j: 1.0, shapes=("x",)))
+
+
+def test_load_results_round_trips_and_names_a_bad_file(tmp_path):
+    res = result("pca", lambda sh, j: 2.0 + j)
+    path = tmp_path / "r.json"
+    path.write_text("[" + res.to_json() + "]")
+    (back,) = load_results(path)
+    assert back.method == "pca" and back.category_means() == res.category_means()
+    for text, problem in (("{not json", "not a `pcnormal benchmark --json` file"),
+                          ('{"a": 1}', "not a `pcnormal benchmark --json` file"),
+                          ("[]", "holds no benchmark results")):
+        path.write_text(text)
+        with pytest.raises(InputError, match=problem):
+            load_results(path)
+    with pytest.raises(InputError, match="nope.json: file not found"):
+        load_results(tmp_path / "nope.json")

@@ -5,6 +5,7 @@ import click
 
 from .. import __version__
 from .benchmark import benchmark_cmd
+from .compare import compare_cmd
 from .estimate import estimate_cmd
 from .make_dataset import make_dataset_cmd
 from .train import train_cmd
@@ -18,6 +19,7 @@ def cli():
 
 cli.add_command(estimate_cmd)
 cli.add_command(benchmark_cmd)
+cli.add_command(compare_cmd)
 cli.add_command(train_cmd)
 cli.add_command(make_dataset_cmd)
 
