@@ -174,9 +174,6 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
     d = np.full((len(shapes), len(cats)), np.nan)
     for n in names:
         d[row[base_name(n)], col[a[n].category]] = b[n].rmse - a[n].rmse
-    per_cat = np.nanmean(d, axis=0)
-    diff = dict(zip(cats, per_cat.tolist()))
-    diff["Avg"] = float(per_cat.mean())
 
     rng = np.random.default_rng(seed)
     draws = []
@@ -200,8 +197,11 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
         return BenchmarkResult(result.method, result.options,
                                [s for s in result.shapes if s.name in common]).category_means()
 
+    # The difference of the two tables on the paired clouds is the mean paired difference.
+    base_table, other_table = table(base), table(other)
     return PairedDifference(
-        base=table(base), other=table(other), diff=diff,
+        base=base_table, other=other_table,
+        diff={k: other_table[k] - base_table[k] for k in keys},
         low=dict(zip(keys, lo.tolist())), high=dict(zip(keys, hi.tolist())), level=level,
         n_shapes=len(shapes), n_clouds=len(names),
         queries_differ=any(a[n].n_queries != b[n].n_queries for n in names))
