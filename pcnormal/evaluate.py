@@ -77,6 +77,7 @@ class ShapeResult:
     rmse_oriented: float
     pgp: dict
     seconds: float
+    errors: Optional[list] = None   # per-query unoriented errors (degrees), in query order
 
 
 @dataclass
@@ -109,9 +110,11 @@ class BenchmarkResult:
         return out
 
     def to_json(self) -> str:
+        shapes = [{k: v for k, v in asdict(s).items() if k != "errors" or v is not None}
+                  for s in self.shapes]
         return json.dumps({"method": self.method, "options": self.options,
                            "table": self.category_means(), "pgp": self.category_pgp(),
-                           "shapes": [asdict(s) for s in self.shapes]}, indent=2)
+                           "shapes": shapes}, indent=2)
 
 
 def load_results(path: str | Path) -> list[BenchmarkResult]:
@@ -145,6 +148,7 @@ class PairedDifference:
     n_shapes: int
     n_clouds: int
     queries_differ: bool        # some paired cloud was evaluated at other query counts
+    over_queries: bool = False  # the interval also resampled the query points of each cloud
 
 
 def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: int = 10000,
@@ -156,8 +160,11 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
     :func:`base_name`) with replacement, each with all its clouds: the clean, noisy and density
     variants of one shape share its geometry, and their errors move together, so resampling
     clouds alone would understate the spread. It answers "how much would the difference move on
-    another set of shapes like these", not the spread from the choice of query points within
-    each cloud (more ``--max-queries`` shrink that one). Deterministic for a given ``seed``.
+    another set of shapes like these". When both results hold every paired cloud's per-query
+    errors (``benchmark --json --errors``) for the same number of queries, each resampled shape
+    also resamples the query points of its clouds, the same points for both results, so the
+    interval includes the spread from the choice of queries as well (``over_queries``).
+    Deterministic for a given ``seed``.
     """
     from .errors import InputError
 
@@ -174,12 +181,26 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
     d = np.full((len(shapes), len(cats)), np.nan)
     for n in names:
         d[row[base_name(n)], col[a[n].category]] = b[n].rmse - a[n].rmse
+    over_queries = all(a[n].errors is not None and b[n].errors is not None
+                       and len(a[n].errors) == len(b[n].errors) > 0 for n in names)
+    errors = [[] for _ in shapes]       # per shape: (category column, base errors, other errors)
+    if over_queries:
+        for n in names:
+            errors[row[base_name(n)]].append((col[a[n].category], np.asarray(a[n].errors),
+                                              np.asarray(b[n].errors)))
 
     rng = np.random.default_rng(seed)
     draws = []
     for start in range(0, resamples, 1000):   # bounded memory on large benchmarks
         idx = rng.integers(0, len(shapes), size=(min(1000, resamples - start), len(shapes)))
-        sample = d[idx]                                       # (R, shapes, categories)
+        if over_queries:
+            sample = np.full((*idx.shape, len(cats)), np.nan)
+            for s, clouds in enumerate(errors):
+                rows, slots = np.nonzero(idx == s)            # every time shape s was drawn
+                for j, ea, eb in clouds:
+                    sample[rows, slots, j] = _query_resampled_difference(ea, eb, len(rows), rng)
+        else:
+            sample = d[idx]                                   # (R, shapes, categories)
         count = np.sum(~np.isnan(sample), axis=1)
         means = np.where(count > 0, np.nansum(sample, axis=1) / np.maximum(count, 1), np.nan)
         draws.append(means)
@@ -204,18 +225,30 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
         diff={k: other_table[k] - base_table[k] for k in keys},
         low=dict(zip(keys, lo.tolist())), high=dict(zip(keys, hi.tolist())), level=level,
         n_shapes=len(shapes), n_clouds=len(names),
-        queries_differ=any(a[n].n_queries != b[n].n_queries for n in names))
+        queries_differ=any(a[n].n_queries != b[n].n_queries for n in names),
+        over_queries=over_queries)
+
+
+def _query_resampled_difference(base_err: np.ndarray, other_err: np.ndarray, n: int,
+                                rng: np.random.Generator) -> np.ndarray:
+    """``n`` bootstrap replicates of RMSE(other) − RMSE(base) of one cloud, each on one draw of
+    its query points with replacement, the same points for both."""
+    pick = rng.integers(0, len(base_err), size=(n, len(base_err)))
+    return (np.sqrt(np.mean(np.square(other_err)[pick], axis=1))
+            - np.sqrt(np.mean(np.square(base_err)[pick], axis=1)))
 
 
 def run_benchmark(data_dir: str | Path, names: Sequence[str],
                   estimator: Callable[[np.ndarray, np.ndarray], np.ndarray],
                   method: str = "", options: Optional[dict] = None,
                   max_queries: Optional[int] = None,
-                  on_shape: Optional[Callable[[ShapeResult], None]] = None) -> BenchmarkResult:
+                  on_shape: Optional[Callable[[ShapeResult], None]] = None,
+                  keep_errors: bool = False) -> BenchmarkResult:
     """Evaluate ``estimator(points, query_idx) -> (Q,3) normals`` on PCPNet-layout shapes.
 
     Each shape is evaluated at its ``.pidx`` points (the first ``max_queries`` of them if given).
-    ``on_shape`` is called after each shape, e.g. to advance a progress bar.
+    ``on_shape`` is called after each shape, e.g. to advance a progress bar. ``keep_errors``
+    keeps each query's unoriented error (degrees, to 1e-4) in :attr:`ShapeResult.errors`.
     """
     from .datasets import load_shape
     from .errors import InputError
@@ -233,7 +266,8 @@ def run_benchmark(data_dir: str | Path, names: Sequence[str],
         err_or = angle_errors(pred, shape.normals[query], oriented=True)
         res = ShapeResult(name=name, category=category_of(name), n_queries=int(len(query)),
                           rmse=rmse(err), rmse_oriented=rmse(err_or), pgp=pgp(err),
-                          seconds=seconds)
+                          seconds=seconds,
+                          errors=np.round(err, 4).tolist() if keep_errors else None)
         result.shapes.append(res)
         if on_shape is not None:
             on_shape(res)

@@ -304,6 +304,25 @@ def test_compare_two_results_of_a_benchmark(tmp_path):
     assert res.exit_code == 1 and "bad.json: not a `pcnormal benchmark --json` file" in res.output
 
 
+def test_benchmark_errors_let_compare_resample_queries(tmp_path):
+    data = _pcpnet_folder(tmp_path)
+    res = run("benchmark", data, "--method", "pca", "--method", "jet", "-k", "12",
+              "--max-queries", "40", "--json", tmp_path / "e.json", "--errors", "--quiet")
+    assert res.exit_code == 0, res.output
+    import json
+    pca, jet = json.loads((tmp_path / "e.json").read_text())
+    for shape in pca["shapes"]:
+        errors = np.asarray(shape["errors"])
+        assert len(errors) == shape["n_queries"] == 40
+        assert np.sqrt(np.mean(errors ** 2)) == pytest.approx(shape["rmse"], abs=1e-3)
+    res = run("compare", tmp_path / "e.json", tmp_path / "e.json", "--method", "pca",
+              "--method", "jet", "--resamples", "200")
+    assert res.exit_code == 0, res.output
+    assert "bootstrap over shapes and the query points of each cloud" in res.output
+    res = run("benchmark", data, "--method", "pca", "--max-queries", "4", "--errors")
+    assert res.exit_code == 2 and "give --json too" in res.output
+
+
 def test_benchmark_missing_list(tmp_path):
     res = run("benchmark", tmp_path, "--list", "nope.txt")
     assert res.exit_code == 1 and "nope.txt" in res.output

@@ -98,12 +98,57 @@ def test_paired_difference_uses_only_the_clouds_in_both():
         paired_difference(base, result("m3", lambda sh, j: 1.0, shapes=("x",)))
 
 
+def with_errors(res, errors_of):
+    """``res`` with per-query errors ``errors_of(shape, category index)`` and RMSEs to match."""
+    for s in res.shapes:
+        shape = base_name(s.name)
+        e = np.asarray(errors_of(shape, SUFFIXES.index(s.name[len(shape):])))
+        s.errors, s.n_queries, s.rmse = e.tolist(), len(e), rmse(e)
+    return res
+
+
+def test_paired_difference_over_queries_resamples_the_same_points_for_both():
+    rng = np.random.default_rng(5)
+    err = {(sh, j): rng.uniform(1, 10, size=20) for sh in "abcd" for j in range(6)}
+    base = with_errors(result("m", lambda sh, j: 0.0), lambda sh, j: err[sh, j])
+    same = with_errors(result("m2", lambda sh, j: 0.0), lambda sh, j: err[sh, j])
+    d = paired_difference(base, same, resamples=500)
+    assert d.over_queries and d.diff["Avg"] == 0.0
+    assert d.low["Avg"] == 0.0 and d.high["Avg"] == 0.0      # paired: the same points each time
+
+
+def test_paired_difference_over_queries_adds_the_spread_of_the_queries():
+    # Every cloud of every shape has the same errors and one query 30° worse in the other result:
+    # over shapes alone every resample shows the same difference; over queries too, a resample
+    # that leaves that query out of a cloud shows none there.
+    e = np.linspace(1.0, 10.0, 20)
+    worse = e.copy()
+    worse[0] += 30.0
+    base = with_errors(result("m", lambda sh, j: 0.0), lambda sh, j: e)
+    other = with_errors(result("m2", lambda sh, j: 0.0), lambda sh, j: worse)
+    delta = rmse(worse) - rmse(e)
+    d = paired_difference(base, other, resamples=2000, seed=1)
+    assert d.over_queries and d.diff["Avg"] == pytest.approx(delta)
+    assert d.low["Avg"] < 0.8 * delta and d.high["Avg"] > 1.2 * delta
+    for s in other.shapes[:1]:
+        s.errors = None                           # one cloud without errors: shapes only
+    shapes_only = paired_difference(base, other, resamples=2000, seed=1)
+    assert not shapes_only.over_queries
+    assert shapes_only.low["Avg"] == pytest.approx(delta)
+    assert shapes_only.high["Avg"] == pytest.approx(delta)
+
+
 def test_load_results_round_trips_and_names_a_bad_file(tmp_path):
     res = result("pca", lambda sh, j: 2.0 + j)
     path = tmp_path / "r.json"
     path.write_text("[" + res.to_json() + "]")
     (back,) = load_results(path)
     assert back.method == "pca" and back.category_means() == res.category_means()
+    assert '"errors"' not in path.read_text() and back.shapes[0].errors is None
+    with_errors(res, lambda sh, j: [1.0, 2.0 + j])
+    path.write_text("[" + res.to_json() + "]")
+    (back,) = load_results(path)
+    assert back.shapes[1].errors == [1.0, 3.0] and back.category_means() == res.category_means()
     for text, problem in (("{not json", "not a `pcnormal benchmark --json` file"),
                           ('{"a": 1}', "not a `pcnormal benchmark --json` file"),
                           ("[]", "holds no benchmark results")):

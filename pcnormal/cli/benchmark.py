@@ -24,18 +24,23 @@ from . import options
               help="Use only the first K .pidx points of each shape [default: all, 5000].")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
               help="Also write the full results (per shape, per category, PGP) as JSON.")
+@click.option("--errors", "keep_errors", is_flag=True,
+              help="With --json, also store every query's error, so that `pcnormal compare` "
+                   "can resample the query points too.")
 @click.option("--per-shape", is_flag=True, help="Also print per-shape RMSE.")
 @options.network
 @options.threads
 @options.quiet
 @options.user_errors
-def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, per_shape, model,
-                  weights, device, batch_size, precision, views, threads, quiet):
+def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_errors, per_shape,
+                  model, weights, device, batch_size, precision, views, threads, quiet):
     """Unoriented RMSE (degrees) per shape and per category (None, Low, Med, High, Stripe, Grad,
     Avg) and PGP at 5–30°, on a PCPNet-layout DIR (NAME.xyz, NAME.normals, NAME.pidx, lists)."""
     list_path = Path(list_file) if Path(list_file).is_file() else Path(data_dir) / list_file
     if not list_path.is_file():
         raise InputError(f"{list_path}: list file not found")
+    if keep_errors and not json_path:
+        raise click.UsageError("--errors stores the errors in the --json file; give --json too")
     names = read_list(list_path)
     results = []
     for method in methods or ("pca", "jet"):
@@ -53,7 +58,7 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, per_s
         with progress_bar(f"{method} benchmark", total=len(names), quiet=quiet) as bar:
             label = f"{method} ({views} views)" if method == "mambahfit" and views > 1 else method
             res = run_benchmark(data_dir, names, estimator, method=label, options=opts,
-                                max_queries=max_queries,
+                                max_queries=max_queries, keep_errors=keep_errors,
                                 on_shape=(lambda _s: bar(1)) if bar else None)
         results.append(res)
     click.echo(format_table(results))

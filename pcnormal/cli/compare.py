@@ -32,7 +32,8 @@ def _pick(path: str, results, method):
                    "'mambahfit (4 views)'): once for both files, or twice, BASE's then OTHER's "
                    "[default: each file's only result].")
 @click.option("--resamples", type=click.IntRange(100), default=10000, show_default=True,
-              help="Bootstrap resamples of the shapes.")
+              help="Bootstrap resamples of the shapes (and, with per-query errors in both files, "
+                   "of each cloud's query points).")
 @click.option("--level", type=click.FloatRange(0.5, 0.999), default=0.95, show_default=True,
               help="Coverage of the interval.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Bootstrap seed.")
@@ -40,7 +41,8 @@ def _pick(path: str, results, method):
 def compare_cmd(base, other, methods, resamples, level, seed):
     """OTHER − BASE, the per-category RMSE difference of two `pcnormal benchmark --json` files
     (or two results of one file), on the clouds both measured, with a bootstrap interval over
-    shapes: a difference whose interval spans 0 is not resolved by these shapes."""
+    shapes (and over query points when both files hold per-query errors, `benchmark --errors`):
+    a difference whose interval spans 0 is not resolved by these shapes."""
     if len(methods) > 2:
         raise click.UsageError("--method is given once (both files) or twice (BASE, OTHER)")
     picks = (list(methods) * 2)[:2] if methods else [None, None]
@@ -50,8 +52,10 @@ def compare_cmd(base, other, methods, resamples, level, seed):
     click.echo(format_comparison(f"{Path(base).name}: {a.method}",
                                  f"{Path(other).name}: {b.method}", d))
     click.echo("")
+    over = ("shapes and the query points of each cloud" if d.over_queries else
+            "shapes (with `benchmark --json --errors` files, also over query points)")
     click.echo(f"{d.n_clouds} clouds of {d.n_shapes} shapes in both; interval: percentile "
-               f"bootstrap over shapes, {resamples} resamples")
+               f"bootstrap over {over}, {resamples} resamples")
     if d.queries_differ:
         click.echo("pcnormal: note: some clouds were evaluated at different query counts in the "
                    "two files, so their errors are not paired on the same points", err=True)
