@@ -183,11 +183,12 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
         d[row[base_name(n)], col[a[n].category]] = b[n].rmse - a[n].rmse
     over_queries = all(a[n].errors is not None and b[n].errors is not None
                        and len(a[n].errors) == len(b[n].errors) > 0 for n in names)
-    errors = [[] for _ in shapes]       # per shape: (category column, base errors, other errors)
+    squares = [[] for _ in shapes]   # per shape: (category column, base and other errors²)
     if over_queries:
         for n in names:
-            errors[row[base_name(n)]].append((col[a[n].category], np.asarray(a[n].errors),
-                                              np.asarray(b[n].errors)))
+            squares[row[base_name(n)]].append((col[a[n].category],
+                                               np.square(np.asarray(a[n].errors)),
+                                               np.square(np.asarray(b[n].errors))))
 
     rng = np.random.default_rng(seed)
     draws = []
@@ -195,10 +196,10 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
         idx = rng.integers(0, len(shapes), size=(min(1000, resamples - start), len(shapes)))
         if over_queries:
             sample = np.full((*idx.shape, len(cats)), np.nan)
-            for s, clouds in enumerate(errors):
+            for s, clouds in enumerate(squares):
                 rows, slots = np.nonzero(idx == s)            # every time shape s was drawn
-                for j, ea, eb in clouds:
-                    sample[rows, slots, j] = _query_resampled_difference(ea, eb, len(rows), rng)
+                for j, sa, sb in clouds:
+                    sample[rows, slots, j] = _query_resampled_difference(sa, sb, len(rows), rng)
         else:
             sample = d[idx]                                   # (R, shapes, categories)
         count = np.sum(~np.isnan(sample), axis=1)
@@ -229,13 +230,13 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
         over_queries=over_queries)
 
 
-def _query_resampled_difference(base_err: np.ndarray, other_err: np.ndarray, n: int,
+def _query_resampled_difference(base_sq: np.ndarray, other_sq: np.ndarray, n: int,
                                 rng: np.random.Generator) -> np.ndarray:
-    """``n`` bootstrap replicates of RMSE(other) − RMSE(base) of one cloud, each on one draw of
-    its query points with replacement, the same points for both."""
-    pick = rng.integers(0, len(base_err), size=(n, len(base_err)))
-    return (np.sqrt(np.mean(np.square(other_err)[pick], axis=1))
-            - np.sqrt(np.mean(np.square(base_err)[pick], axis=1)))
+    """``n`` bootstrap replicates of RMSE(other) − RMSE(base) of one cloud from its squared
+    per-query errors, each on one draw of its query points with replacement, the same points
+    for both."""
+    pick = rng.integers(0, len(base_sq), size=(n, len(base_sq)))
+    return np.sqrt(np.mean(other_sq[pick], axis=1)) - np.sqrt(np.mean(base_sq[pick], axis=1))
 
 
 def run_benchmark(data_dir: str | Path, names: Sequence[str],

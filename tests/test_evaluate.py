@@ -130,8 +130,7 @@ def test_paired_difference_over_queries_adds_the_spread_of_the_queries():
     d = paired_difference(base, other, resamples=2000, seed=1)
     assert d.over_queries and d.diff["Avg"] == pytest.approx(delta)
     assert d.low["Avg"] < 0.8 * delta and d.high["Avg"] > 1.2 * delta
-    for s in other.shapes[:1]:
-        s.errors = None                           # one cloud without errors: shapes only
+    other.shapes[0].errors = None                 # one cloud without errors: shapes only
     shapes_only = paired_difference(base, other, resamples=2000, seed=1)
     assert not shapes_only.over_queries
     assert shapes_only.low["Avg"] == pytest.approx(delta)
