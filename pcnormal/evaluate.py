@@ -149,6 +149,10 @@ class PairedDifference:
     n_clouds: int
     queries_differ: bool        # some paired cloud was evaluated at other query counts
     over_queries: bool = False  # the interval also resampled the query points of each cloud
+    # Paired clouds measured at different query counts, both with per-query errors, compared on
+    # their common first queries (:func:`first_queries`), and the fewest queries any kept.
+    n_truncated: int = 0
+    truncated_to: Optional[int] = None
 
 
 def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: int = 10000,
@@ -163,7 +167,9 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
     another set of shapes like these". When both results hold every paired cloud's per-query
     errors (``benchmark --json --errors``) for the same number of queries, each resampled shape
     also resamples the query points of its clouds, the same points for both results, so the
-    interval includes the spread from the choice of queries as well (``over_queries``).
+    interval includes the spread from the choice of queries as well (``over_queries``). A paired
+    cloud measured at different query counts in the two results, both with per-query errors, is
+    compared on the first queries both measured (:func:`first_queries`; ``n_truncated``).
     Deterministic for a given ``seed``.
     """
     from .errors import InputError
@@ -174,6 +180,13 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
     if not names:
         raise InputError(f"the results {base.method!r} and {other.method!r} have no cloud "
                          f"in common")
+    truncated = []
+    for n in names:
+        if (a[n].n_queries != b[n].n_queries and a[n].errors is not None
+                and b[n].errors is not None):
+            k = min(a[n].n_queries, b[n].n_queries)
+            a[n], b[n] = first_queries(a[n], k), first_queries(b[n], k)
+            truncated.append(k)
     shapes = sorted({base_name(n) for n in names})
     cats = [c for c in CATEGORIES if any(a[n].category == c for n in names)]
     row = {s: i for i, s in enumerate(shapes)}
@@ -213,21 +226,35 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
     lo, hi = np.nanpercentile(np.column_stack([draws, avg]), tails, axis=0)
     keys = [*cats, "Avg"]
 
-    common = set(names)
-
-    def table(result):
+    def table(result, by_name):
         return BenchmarkResult(result.method, result.options,
-                               [s for s in result.shapes if s.name in common]).category_means()
+                               [by_name[n] for n in names]).category_means()
 
     # The difference of the two tables on the paired clouds is the mean paired difference.
-    base_table, other_table = table(base), table(other)
+    base_table, other_table = table(base, a), table(other, b)
     return PairedDifference(
         base=base_table, other=other_table,
         diff={k: other_table[k] - base_table[k] for k in keys},
         low=dict(zip(keys, lo.tolist())), high=dict(zip(keys, hi.tolist())), level=level,
         n_shapes=len(shapes), n_clouds=len(names),
         queries_differ=any(a[n].n_queries != b[n].n_queries for n in names),
-        over_queries=over_queries)
+        over_queries=over_queries, n_truncated=len(truncated),
+        truncated_to=min(truncated) if truncated else None)
+
+
+def first_queries(shape: ShapeResult, k: int) -> ShapeResult:
+    """``shape`` as if it had been evaluated at only its first ``k`` queries, from its per-query
+    errors: ``benchmark --max-queries k`` takes the first ``k`` ``.pidx`` points, so this pairs a
+    long run with a short one on the same points. The oriented RMSE and the time, which the
+    errors do not give, become NaN."""
+    if shape.errors is None:
+        raise ValueError(f"{shape.name}: no per-query errors to take the first {k} of")
+    if not 1 <= k <= shape.n_queries:
+        raise ValueError(f"{shape.name}: cannot take the first {k} of {shape.n_queries} queries")
+    err = np.asarray(shape.errors[:k], dtype=np.float64)
+    return ShapeResult(name=shape.name, category=shape.category, n_queries=k, rmse=rmse(err),
+                       rmse_oriented=float("nan"), pgp=pgp(err), seconds=float("nan"),
+                       errors=err.tolist())
 
 
 def _query_resampled_difference(base_sq: np.ndarray, other_sq: np.ndarray, n: int,

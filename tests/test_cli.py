@@ -319,6 +319,18 @@ def test_benchmark_errors_let_compare_resample_queries(tmp_path):
               "--method", "jet", "--resamples", "200")
     assert res.exit_code == 0, res.output
     assert "bootstrap over shapes and the query points of each cloud" in res.output
+    # A shorter run pairs with the longer one on its first queries: the same points, so PCA
+    # against itself differs by exactly nothing (without the pairing, by 40 against 15 queries).
+    res = run("benchmark", data, "--method", "pca", "-k", "12", "--max-queries", "15",
+              "--json", tmp_path / "short.json", "--errors", "--quiet")
+    assert res.exit_code == 0, res.output
+    res = run("compare", tmp_path / "e.json", tmp_path / "short.json", "--method", "pca",
+              "--resamples", "200")
+    assert res.exit_code == 0, res.output
+    assert "are compared on the first queries both measured (at least 15;" in res.output
+    assert "different query counts in the two files" not in res.output
+    diff = next(line for line in res.output.splitlines() if line.startswith("| difference"))
+    assert set(diff.strip("| ").split(" | ")[1:]) == {"+0.00"}
     res = run("benchmark", data, "--method", "pca", "--max-queries", "4", "--errors")
     assert res.exit_code == 2 and "give --json too" in res.output
 

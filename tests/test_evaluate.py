@@ -4,8 +4,8 @@ import pytest
 
 from pcnormal.errors import InputError
 from pcnormal.evaluate import (BenchmarkResult, ShapeResult, angle_errors, base_name, category_of,
-                               format_comparison, format_table, load_results, paired_difference,
-                               pgp, rmse)
+                               first_queries, format_comparison, format_table, load_results,
+                               paired_difference, pgp, rmse)
 
 SUFFIXES = ("", "_noise_white_1.00e-02", "_noise_white_5.00e-02", "_noise_white_1.00e-01",
             "_ddist_minmax_layers", "_ddist_minmax")
@@ -135,6 +135,37 @@ def test_paired_difference_over_queries_adds_the_spread_of_the_queries():
     assert not shapes_only.over_queries
     assert shapes_only.low["Avg"] == pytest.approx(delta)
     assert shapes_only.high["Avg"] == pytest.approx(delta)
+
+
+def test_paired_difference_takes_the_first_queries_both_measured():
+    # The base measured 20 queries per cloud, the other the first 8 of the same points with
+    # every error 1° larger: compared on those 8, each cloud's difference is exact.
+    rng = np.random.default_rng(7)
+    err = {(sh, j): rng.uniform(1, 10, size=20) for sh in "abcd" for j in range(6)}
+    base = with_errors(result("m", lambda sh, j: 0.0), lambda sh, j: err[sh, j])
+    short = with_errors(result("m2", lambda sh, j: 0.0), lambda sh, j: err[sh, j][:8] + 1.0)
+    d = paired_difference(base, short, resamples=300)
+    assert d.n_truncated == 24 and d.truncated_to == 8 and not d.queries_differ
+    assert d.over_queries
+    expect = np.mean([np.mean([rmse(err[sh, j][:8] + 1.0) - rmse(err[sh, j][:8])
+                               for sh in "abcd"]) for j in range(6)])
+    assert d.diff["Avg"] == pytest.approx(expect)
+    assert d.base["None"] == pytest.approx(np.mean([rmse(err[sh, 0][:8]) for sh in "abcd"]))
+    assert base.shapes[0].n_queries == 20            # the inputs are left as they were
+    short.shapes[0].errors = None                    # without errors a cloud cannot be cut
+    d = paired_difference(base, short, resamples=300)
+    assert d.n_truncated == 23 and d.queries_differ and not d.over_queries
+
+
+def test_first_queries_recomputes_rmse_and_pgp():
+    s = ShapeResult("a", "None", 4, rmse(np.array([1.0, 3.0, 20.0, 40.0])), 1.0, {}, 2.0,
+                    errors=[1.0, 3.0, 20.0, 40.0])
+    first = first_queries(s, 2)
+    assert first.n_queries == 2 and first.errors == [1.0, 3.0]
+    assert first.rmse == pytest.approx(np.sqrt(5.0)) and first.pgp["5"] == 1.0
+    assert np.isnan(first.rmse_oriented) and np.isnan(first.seconds)
+    with pytest.raises(ValueError, match="first 5 of 4"):
+        first_queries(s, 5)
 
 
 def test_load_results_round_trips_and_names_a_bad_file(tmp_path):

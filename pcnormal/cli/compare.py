@@ -42,7 +42,8 @@ def compare_cmd(base, other, methods, resamples, level, seed):
     """OTHER − BASE, the per-category RMSE difference of two `pcnormal benchmark --json` files
     (or two results of one file), on the clouds both measured, with a bootstrap interval over
     shapes (and over query points when both files hold per-query errors, `benchmark --errors`):
-    a difference whose interval spans 0 is not resolved by these shapes."""
+    a difference whose interval spans 0 is not resolved by these shapes. Files with per-query
+    errors measured at different `--max-queries` are compared on the first queries both hold."""
     if len(methods) > 2:
         raise click.UsageError("--method is given once (both files) or twice (BASE, OTHER)")
     picks = (list(methods) * 2)[:2] if methods else [None, None]
@@ -56,6 +57,11 @@ def compare_cmd(base, other, methods, resamples, level, seed):
             "shapes (with `benchmark --json --errors` files, also over query points)")
     click.echo(f"{d.n_clouds} clouds of {d.n_shapes} shapes in both; interval: percentile "
                f"bootstrap over {over}, {resamples} resamples")
+    if d.n_truncated:
+        click.echo(f"pcnormal: note: {d.n_truncated} clouds measured at different query counts "
+                   f"are compared on the first queries both measured (at least "
+                   f"{d.truncated_to}; `benchmark --max-queries K` takes the first K .pidx "
+                   f"points)", err=True)
     if d.queries_differ:
         click.echo("pcnormal: note: some clouds were evaluated at different query counts in the "
                    "two files, so their errors are not paired on the same points", err=True)
