@@ -251,10 +251,11 @@ def first_queries(shape: ShapeResult, k: int) -> ShapeResult:
         raise ValueError(f"{shape.name}: no per-query errors to take the first {k} of")
     if not 1 <= k <= shape.n_queries:
         raise ValueError(f"{shape.name}: cannot take the first {k} of {shape.n_queries} queries")
-    err = np.asarray(shape.errors[:k], dtype=np.float64)
+    kept = list(shape.errors[:k])
+    err = np.asarray(kept, dtype=np.float64)
     return ShapeResult(name=shape.name, category=shape.category, n_queries=k, rmse=rmse(err),
                        rmse_oriented=float("nan"), pgp=pgp(err), seconds=float("nan"),
-                       errors=err.tolist())
+                       errors=kept)
 
 
 def _query_resampled_difference(base_sq: np.ndarray, other_sq: np.ndarray, n: int,
