@@ -17,6 +17,7 @@ from .progress import ProgressFn
 from .threads import network_threads
 
 METHODS = ("pca", "jet", "mambahfit")
+QUALITIES = ("fast", "balanced", "exact")
 ORIENTATIONS = ("none", "viewpoint", "up", "mst")
 VARIANTS = ("ours-l", "ours")
 
@@ -56,7 +57,9 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
              model: Optional[str] = None, weights: Optional[str | Path] = None,
              device: str = "auto", batch_size: Optional[int] = None, precision: str = "auto",
              threads: Optional[int] = None, index=None,
-             progress: Optional[ProgressFn] = None, views: int = 1) -> np.ndarray:
+             progress: Optional[ProgressFn] = None, views: int = 1,
+             quality: str = "balanced", whole_cloud: bool = False, phase=None,
+             report=None) -> np.ndarray:
     """Estimate unit normals for a point cloud.
 
     Args:
@@ -77,6 +80,18 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         progress: optional ``progress(n_done)`` callable, advanced per batch of queries.
         views: mambahfit only: average over this many flips of each patch's frame (1-4; see
             :func:`pcnormal.inference.mambahfit_normals`), at that many times the cost.
+        quality: mambahfit on a whole cloud (no ``query_indices``) only: "balanced" (default)
+            and "fast" run the network at a share of the points and carry its accuracy to the
+            rest (:mod:`pcnormal.wholecloud`); "exact" runs it at every point. With
+            ``query_indices`` the network runs at exactly those points, unless ``whole_cloud``.
+        whole_cloud: with ``query_indices`` and quality "fast"/"balanced": return what the
+            whole-cloud run gives at those points, computing only what they depend on (the
+            answer equals the full run's there); for benchmarks of the default.
+        phase: optional ``phase(name, total) -> progress`` callable: the whole-cloud pipeline
+            announces each phase (calibrate, network, refine, transfer) with its size; when
+            given, it is used instead of ``progress`` for that pipeline.
+        report: optional :class:`pcnormal.wholecloud.WholeCloudReport`, filled in by the
+            whole-cloud pipeline (network share, phases).
 
     Returns:
         (Q, 3) float64 unit normals in world coordinates, one per query point.
@@ -89,6 +104,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         raise PcnormalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if views != 1 and method != "mambahfit":
         raise PcnormalError(f"views applies to the mambahfit method only, not {method!r}")
+    if quality not in QUALITIES:
+        raise PcnormalError(f"unknown quality {quality!r}; choose one of {', '.join(QUALITIES)}")
     if orient not in ORIENTATIONS:
         raise PcnormalError(f"unknown orientation {orient!r}; "
                             f"choose one of {', '.join(ORIENTATIONS)}")
@@ -114,6 +131,9 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
             kw["order"] = order
         normals = classical.jet_normals(points, query_idx=query, index=index, workers=workers,
                                         progress=progress, **kw)
+    elif (query is None or whole_cloud) and quality != "exact":
+        normals = _whole_cloud(points, index, query, quality, model, weights, device,
+                               batch_size, precision, threads, progress, views, phase, report)
     else:
         normals = _mambahfit(points, query, index, model, weights, device, batch_size,
                              precision, threads, progress, views)
@@ -163,3 +183,22 @@ def _mambahfit(points, query, index, variant, weights, device, batch_size, preci
                                  precision=precision, progress=progress, views=views, **kw)
     finally:
         torch.set_num_threads(before)                     # no lasting side effect on the caller
+
+
+def _whole_cloud(points, index, targets, quality, model, weights, device, batch_size, precision,
+                 threads, progress, views, phase, report):
+    """MambaH-Fit by the whole-cloud pipeline: the network at the points that need it."""
+    from .wholecloud import settings_for, whole_cloud_normals
+
+    settings = settings_for(quality)
+
+    def network(idx, bar=None):
+        return _mambahfit(points, idx, index, model, weights, device, batch_size, precision,
+                          threads, bar, views)
+
+    if phase is None:                       # one plain progress callable: advance on transfer
+        def phase(name, total):
+            return progress if name == "transfer" else None
+    workers = -1 if threads is None else int(threads)
+    return whole_cloud_normals(points, network, settings, index=index, targets=targets,
+                               workers=workers, phase=phase, report=report)

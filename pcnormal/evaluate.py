@@ -78,6 +78,8 @@ class ShapeResult:
     pgp: dict
     seconds: float
     errors: Optional[list] = None   # per-query unoriented errors (degrees), in query order
+    # whole-cloud runs (benchmark --quality fast|balanced): the network's share of the cloud
+    network_share: Optional[float] = None
 
 
 @dataclass
@@ -97,6 +99,18 @@ class BenchmarkResult:
             out["Avg"] = float(np.mean(list(out.values())))
         return out
 
+    def category_shares(self) -> dict[str, float]:
+        """Mean network share (whole-cloud runs) per category and "Avg"; empty otherwise."""
+        out: dict[str, float] = {}
+        for cat in CATEGORIES:
+            vals = [s.network_share for s in self.shapes
+                    if s.category == cat and s.network_share is not None]
+            if vals:
+                out[cat] = float(np.mean(vals))
+        if out:
+            out["Avg"] = float(np.mean(list(out.values())))
+        return out
+
     def category_pgp(self) -> dict[str, dict[str, float]]:
         """Mean per-shape PGP in each category, and "Avg" (mean of the category means)."""
         out: dict[str, dict[str, float]] = {}
@@ -110,7 +124,8 @@ class BenchmarkResult:
         return out
 
     def to_json(self) -> str:
-        shapes = [{k: v for k, v in asdict(s).items() if k != "errors" or v is not None}
+        shapes = [{k: v for k, v in asdict(s).items()
+                   if k not in ("errors", "network_share") or v is not None}
                   for s in self.shapes]
         return json.dumps({"method": self.method, "options": self.options,
                            "table": self.category_means(), "pgp": self.category_pgp(),
@@ -330,6 +345,16 @@ def format_comparison(base_label: str, other_label: str, d: PairedDifference) ->
     rows.append(f"| {100 * d.level:g} % interval | "
                 + " | ".join(f"{signed(d.low[c])} to {signed(d.high[c])}" for c in keys) + " |")
     return "\n".join(rows)
+
+
+def format_shares(result: BenchmarkResult) -> str:
+    """A markdown row of the network's share of each cloud (%), per category."""
+    shares = result.category_shares()
+    cols = [c for c in list(CATEGORIES) + ["Avg"] if c in shares]
+    head = f"| {result.method} network share | " + " | ".join(cols) + " |"
+    rule = "|---|" + "---|" * len(cols)
+    row = "| % of the points | " + " | ".join(f"{100 * shares[c]:.1f}" for c in cols) + " |"
+    return "\n".join([head, rule, row])
 
 
 def format_pgp(result: BenchmarkResult) -> str:

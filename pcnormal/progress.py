@@ -36,3 +36,42 @@ def progress_bar(description: str, total: int,
     with Progress(*columns, console=console, transient=False) as bar:
         task = bar.add_task(description, total=total)
         yield lambda n: bar.advance(task, n)
+
+
+PhaseFn = Callable[[str, int], Optional[ProgressFn]]
+
+
+@contextlib.contextmanager
+def phase_progress(quiet: bool = False) -> Iterator[PhaseFn]:
+    """Yield ``phase(name, total) -> progress`` for work that runs in named phases.
+
+    On a terminal each phase gets its own bar (with its ETA); elsewhere one line per phase goes
+    to stderr as it starts, with the time the previous one took; nothing with ``quiet``.
+    """
+    import time
+
+    if quiet:
+        yield lambda name, total: None
+        return
+    console = stderr_console(quiet)
+    if console.quiet:                        # stderr is not a terminal: one line per phase
+        state = {"t": time.perf_counter(), "name": None}
+
+        def line(name, total):
+            now = time.perf_counter()
+            took = "" if state["name"] is None else \
+                f" ({state['name']} took {now - state['t']:.1f} s)"
+            print(f"pcnormal: {name}: {total:,}{took}", file=sys.stderr, flush=True)
+            state.update(t=now, name=name)
+            return None
+
+        yield line
+        return
+    columns = (TextColumn("[bold]{task.description:>10}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=False) as bar:
+        def start(name, total):
+            task = bar.add_task(name, total=total)
+            return lambda n: bar.advance(task, n)
+
+        yield start

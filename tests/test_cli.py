@@ -165,14 +165,36 @@ def test_large_default_job_on_cpu_warns_about_time(tmp_path, monkeypatch):
     from pcnormal.cli import estimate as est_cli
 
     monkeypatch.setattr(est_cli, "LARGE_CPU_JOB", 40)
-    path = write_xyz(tmp_path / "small.xyz", sphere(60)[0])
+    path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
     res = run("estimate", path, "-o", tmp_path / "a.xyz", "--device", "cpu")
-    assert res.exit_code == 0 and "MambaH-Fit (the default) on 60 points takes about" in res.output
+    assert res.exit_code == 0
+    assert "network patches for 300 points (--quality balanced) take about" in res.output
     from pcnormal.inference import resolve_precision
     rate = est_cli.CPU_PATCHES_PER_S[resolve_precision("auto", torch.device("cpu"))]
     assert f"at ~{rate} patches/s" in res.output              # the rate of this CPU's arithmetic
+    assert "--quality fast takes a fraction" in res.output
+    res = run("estimate", path, "-o", tmp_path / "e.xyz", "--device", "cpu", "--quality", "exact")
+    assert res.exit_code == 0 and "300 network patches take about" in res.output
     res = run("estimate", path, "-o", tmp_path / "b.xyz", "--method", "pca")
     assert res.exit_code == 0 and "takes about" not in res.output    # asked for: no advice
+
+
+@pytest.mark.skipif(not (REPO / "weights" / "mambahfit-ours-l.safetensors").exists(),
+                    reason="shipped weights missing")
+def test_default_whole_cloud_run_reports_phases_and_network_share_off_a_terminal(tmp_path):
+    path = write_xyz(tmp_path / "ball.xyz", sphere(2000, seed=9)[0])
+    res = run("estimate", path, "-o", tmp_path / "out.xyz")
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()              # CliRunner's stderr is not a terminal
+    for name in ("calibrate", "features", "network", "transfer"):
+        assert any(line.startswith(f"pcnormal: {name}: ") for line in lines), res.output
+    assert "mambahfit balanced: network at" in lines[-1] and lines[-1].startswith("wrote 2000")
+    assert io.read(tmp_path / "out.xyz").normals.shape == (2000, 3)
+    res = run("estimate", path, "-o", tmp_path / "q.xyz", "--quiet")
+    assert res.exit_code == 0 and res.output == ""
+    res = run("estimate", path, "-o", tmp_path / "bad.xyz", "--quality", "best")
+    assert res.exit_code == 2 and "--quality" in res.output
+    assert not (tmp_path / "bad.xyz").exists()
 
 
 @pytest.mark.skipif(not (REPO / "weights" / "mambahfit-ours.safetensors").exists(),
@@ -277,6 +299,36 @@ def test_benchmark_views_label_the_mambahfit_row(tmp_path, heap_calls):
     import json
     payload = json.loads((tmp_path / "r.json").read_text())
     assert payload[1]["options"]["views"] == 2 and "views" not in payload[0]["options"]
+
+
+def test_benchmark_quality_scores_the_whole_cloud_pipeline(tmp_path):
+    import json
+
+    import torch
+
+    from pcnormal.models import build_model, save_weights
+
+    data = _pcpnet_folder(tmp_path)
+    torch.manual_seed(0)
+    wfile = save_weights(build_model("ours-l", patch_size=64, n_blocks=1),
+                         tmp_path / "t.safetensors")
+    res = run("benchmark", data, "--method", "mambahfit", "--weights", wfile, "--quality",
+              "balanced", "--max-queries", "8", "--precision", "fp32", "--quiet",
+              "--json", tmp_path / "r.json")
+    assert res.exit_code == 0, res.output
+    assert "| mambahfit balanced | " in res.output
+    assert "| mambahfit balanced network share | None | Low | Avg |" in res.output
+    payload = json.loads((tmp_path / "r.json").read_text())
+    shares = [s["network_share"] for s in payload[0]["shapes"]]
+    assert all(0 < x < 1 for x in shares) and payload[0]["options"]["quality"] == "balanced"
+    # the same run at the query points equals a whole-cloud run read at those points
+    from pcnormal.datasets import load_shape
+    from pcnormal.estimate import estimate
+    shape = load_shape(data, "ball")
+    whole = estimate(shape.points, method="mambahfit", weights=wfile, precision="fp32")
+    part = estimate(shape.points, method="mambahfit", weights=wfile, precision="fp32",
+                    query_indices=shape.pidx[:8], whole_cloud=True)
+    assert np.allclose(part, whole[shape.pidx[:8]], atol=1e-6)
 
 
 def test_compare_two_results_of_a_benchmark(tmp_path):

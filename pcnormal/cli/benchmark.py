@@ -7,9 +7,10 @@ import click
 
 from ..datasets import read_list
 from ..errors import InputError
-from ..estimate import METHODS, estimate
-from ..evaluate import format_pgp, format_shapes, format_table, run_benchmark
+from ..estimate import METHODS, QUALITIES, estimate
+from ..evaluate import format_pgp, format_shapes, format_shares, format_table, run_benchmark
 from ..progress import progress_bar
+from ..wholecloud import WholeCloudReport
 from . import options
 
 
@@ -28,12 +29,17 @@ from . import options
               help="With --json, also store every query's error, so that `pcnormal compare` "
                    "can resample the query points too.")
 @click.option("--per-shape", is_flag=True, help="Also print per-shape RMSE.")
+@click.option("--quality", type=click.Choice(QUALITIES), default="exact", show_default=True,
+              help="mambahfit: exact runs the network at each query point; fast and balanced "
+                   "score what `pcnormal estimate --quality Q` gives at the query points of the "
+                   "whole cloud (computing only what those points depend on, which equals the "
+                   "full run there) and report the network's share of each cloud.")
 @options.network
 @options.threads
 @options.quiet
 @options.user_errors
 def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_errors, per_shape,
-                  model, weights, device, batch_size, precision, views, threads, quiet):
+                  quality, model, weights, device, batch_size, precision, views, threads, quiet):
     """Unoriented RMSE (degrees) per shape and per category (None, Low, Med, High, Stripe, Grad,
     Avg) and PGP at 5–30°, on a PCPNet-layout DIR (NAME.xyz, NAME.normals, NAME.pidx, lists)."""
     list_path = Path(list_file) if Path(list_file).is_file() else Path(data_dir) / list_file
@@ -45,24 +51,40 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_
     results = []
     for method in methods or ("pca", "jet"):
         opts = {"k": k, "max_queries": max_queries}
+        whole = method == "mambahfit" and quality != "exact"
         if method == "mambahfit":
-            opts.update(model=model, weights=weights, precision=precision, views=views)
+            opts.update(model=model, weights=weights, precision=precision, views=views,
+                        quality=quality)
         options.network_heap(method)
+        shares = []
 
-        def estimator(points, query, method=method):
-            return estimate(points, method=method, k=k, query_indices=query,
-                            model=model, weights=weights,
-                            device=device, batch_size=batch_size, precision=precision,
-                            threads=threads, views=views if method == "mambahfit" else 1)
+        def estimator(points, query, method=method, whole=whole):
+            report = WholeCloudReport()
+            out = estimate(points, method=method, k=k, query_indices=query,
+                           model=model, weights=weights,
+                           device=device, batch_size=batch_size, precision=precision,
+                           threads=threads, views=views if method == "mambahfit" else 1,
+                           quality=quality, whole_cloud=whole, report=report)
+            if whole:
+                shares.append(report.network_share)
+            return out
 
         with progress_bar(f"{method} benchmark", total=len(names), quiet=quiet) as bar:
             label = f"{method} ({views} views)" if method == "mambahfit" and views > 1 else method
+            if whole:
+                label += f" {quality}"
             res = run_benchmark(data_dir, names, estimator, method=label, options=opts,
                                 max_queries=max_queries, keep_errors=keep_errors,
                                 on_shape=(lambda _s: bar(1)) if bar else None)
+        if whole:
+            for shape, share in zip(res.shapes, shares):
+                shape.network_share = share
         results.append(res)
     click.echo(format_table(results))
     for res in results:
+        if any(s.network_share is not None for s in res.shapes):
+            click.echo("")
+            click.echo(format_shares(res))
         click.echo("")
         click.echo(format_pgp(res))
         if per_shape:

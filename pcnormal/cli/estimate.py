@@ -9,15 +9,15 @@ import click
 from .. import io
 from ..classical import DEFAULT_PCA_K
 from ..errors import InputError
-from ..estimate import METHODS, ORIENTATIONS, default_method, estimate
-from ..progress import progress_bar, stderr_console
+from ..estimate import METHODS, ORIENTATIONS, QUALITIES, default_method, estimate
+from ..progress import phase_progress, progress_bar
 from . import options
 
 FORMATS = ["ply", "xyz", "pcd", "las", "laz"]
-# A job this large with the default (learned) method gets a warning on the CPU: the fast path runs
-# at roughly 50-140 patches/s on a 2-core AMX machine with bf16 and about 50 in fp32 on a 2-core
-# AVX2 machine (README, Speed), i.e. hours per million points.
-LARGE_CPU_JOB = 1_000_000
+# A job whose network share is this many patches gets a warning on the CPU: the fast path runs
+# at roughly 50-140 patches/s on a 2-core AMX machine with bf16 and about 40-50 on 2-core AMD
+# machines (README, Speed), so 20,000 patches take several minutes.
+LARGE_CPU_JOB = 20_000
 CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
 
 
@@ -52,13 +52,19 @@ CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
 @click.option("--drop-invalid", is_flag=True,
               help="Skip points with non-finite coordinates instead of failing.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
+@click.option("--quality", type=click.Choice(QUALITIES), default="balanced", show_default=True,
+              help="MambaH-Fit on a whole cloud: balanced runs the network at the points where "
+                   "it changes the answer (creases, fine detail; about 15 %% of a 100k-point "
+                   "scan, fewer on denser ones) and carries its accuracy to the rest; fast at "
+                   "about 2 %%; exact at every point (hours per million points on a CPU). With "
+                   "--query-indices the network runs at exactly those points.")
 @options.network
 @options.threads
 @options.quiet
 @options.user_errors
 def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpoint,
-                 input_format, output_format, drop_invalid, overwrite, model, weights, device,
-                 batch_size, precision, views, threads, quiet):
+                 input_format, output_format, drop_invalid, overwrite, quality, model, weights,
+                 device, batch_size, precision, views, threads, quiet):
     """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, LAS/LAZ, or - for stdin).
 
     Several INPUTs are done one after the other in one process (the network is loaded, and on
@@ -104,9 +110,9 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
         _estimate_one(inp, out, method, defaulted, k=k, order=order,
                       query_indices=query_indices, orient=orient, viewpoint=vp,
                       input_format=input_format, output_format=output_format,
-                      drop_invalid=drop_invalid, overwrite=overwrite, model=model, weights=weights,
-                      device=device, batch_size=batch_size, precision=precision, views=views,
-                      threads=threads, quiet=quiet)
+                      drop_invalid=drop_invalid, overwrite=overwrite, quality=quality,
+                      model=model, weights=weights, device=device, batch_size=batch_size,
+                      precision=precision, views=views, threads=threads, quiet=quiet)
 
 
 def _output_paths(inputs, output, output_format) -> list:
@@ -126,8 +132,10 @@ def _output_paths(inputs, output, output_format) -> list:
 
 
 def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indices, orient,
-                  viewpoint, input_format, output_format, drop_invalid, overwrite, model, weights,
-                  device, batch_size, precision, views, threads, quiet) -> None:
+                  viewpoint, input_format, output_format, drop_invalid, overwrite, quality, model,
+                  weights, device, batch_size, precision, views, threads, quiet) -> None:
+    from ..wholecloud import WholeCloudReport, expected_share, settings_for
+
     cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
     query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
     n_query = len(cloud) if query is None else len(query)
@@ -135,26 +143,57 @@ def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indi
         options.warn(f"{input_path}: {len(cloud)} points, fewer than k = {k}; using all of them",
                      quiet)
 
-    if defaulted and method == "mambahfit" and n_query >= LARGE_CPU_JOB:
+    whole = method == "mambahfit" and query is None and quality != "exact"
+    n_patches = n_query
+    if whole:
+        n_patches = int(expected_share(settings_for(quality), n_query) * n_query)
+    if method == "mambahfit" and n_patches * views >= LARGE_CPU_JOB:
         from ..inference import resolve_device, resolve_precision
 
         dev = resolve_device(device)
         if dev.type == "cpu":
             rate = CPU_PATCHES_PER_S[resolve_precision("auto", dev)]
-            hours = n_query * views / rate / 3600
-            options.warn(f"{input_path}: MambaH-Fit (the default) on {n_query:,} points takes "
-                         f"about {hours:.0f} h on this CPU at ~{rate} patches/s; --method pca "
-                         f"takes minutes, --query-indices estimates a subset", quiet)
+            minutes = n_patches * views / rate / 60
+            what = (f"about {n_patches:,} network patches for {n_query:,} points "
+                    f"(--quality {quality})" if whole else f"{n_query:,} network patches")
+            hint = ("; --quality fast takes a fraction of that" if whole and quality != "fast"
+                    else "; --quality balanced runs the network where it matters"
+                    if not whole and query is None else "")
+            options.warn(f"{input_path}: MambaH-Fit: {what} take about {_duration(minutes)} on "
+                         f"this CPU at ~{rate} patches/s{hint}", quiet)
 
     t0 = time.perf_counter()
-    with progress_bar(f"{method} normals", total=n_query, quiet=quiet) as progress:
-        normals = estimate(cloud.points, method=method, k=k, order=order, query_indices=query,
-                           orient=orient, viewpoint=viewpoint, model=model, weights=weights,
-                           device=device, batch_size=batch_size, precision=precision,
-                           views=views, threads=threads, progress=progress)
+    report = WholeCloudReport()
+    if whole:
+        with phase_progress(quiet=quiet) as phase:
+            normals = estimate(cloud.points, method=method, orient=orient, viewpoint=viewpoint,
+                               model=model, weights=weights, device=device,
+                               batch_size=batch_size, precision=precision, views=views,
+                               threads=threads, quality=quality, phase=phase, report=report)
+    else:
+        with progress_bar(f"{method} normals", total=n_query, quiet=quiet) as progress:
+            normals = estimate(cloud.points, method=method, k=k, order=order,
+                               query_indices=query, orient=orient, viewpoint=viewpoint,
+                               model=model, weights=weights, device=device,
+                               batch_size=batch_size, precision=precision, views=views,
+                               threads=threads, quality=quality, progress=progress)
     seconds = time.perf_counter() - t0
     result = cloud if query is None else cloud.take(query)
     io.write(result, normals, output, output_format, overwrite=overwrite)
-    if output != "-":
-        stderr_console(quiet).print(
-            f"wrote {n_query} normals ({method}, orient {orient}) to {output} in {seconds:.1f} s")
+    if output != "-" and not quiet:
+        how = method
+        if whole:
+            how += (f" {quality}: network at {report.n_network:,} points = "
+                    f"{100 * report.network_share:.1f} %")
+        elif method == "mambahfit":
+            how += " at every point" if query is None else " at the query points"
+        click.echo(f"wrote {n_query} normals ({how}, orient {orient}) to {output} in "
+                   f"{seconds:.1f} s", err=True)
+
+
+def _duration(minutes: float) -> str:
+    if minutes < 1.5:
+        return f"{max(1, round(minutes * 60))} s"
+    if minutes < 90:
+        return f"{minutes:.0f} min"
+    return f"{minutes / 60:.1f} h"

@@ -1,0 +1,373 @@
+"""The whole-cloud pipeline: the network at a few points, its accuracy at all of them.
+
+Running MambaH-Fit at every point of a scan costs hours on a CPU, while most of a surface is
+smooth enough that a classical fit at the right scale gives the network's answer. This module
+spends the network where it changes the answer and carries its accuracy to every other point:
+
+1. **Statistics** from a fixed random sample of the cloud (point spacing, the score's quantile), so
+   that every later decision at a point depends only on the point's own surroundings.
+2. **Seeds**: a sparse cover (one point per voxel of a grid sized for ``seed_ratio`` of the points)
+   on which the network always runs. A fixed subset of them **calibrates** the classical scale:
+   the PCA neighbourhood size ``k*`` whose normals agree best with the network there (small on
+   clean data, large under noise, where the network behaves like a wide fit).
+3. **Score**: how much the network would change the classical answer, from the point's own
+   multi-scale PCA (the angle between its small- and ``k*``-scale normals, and its surface
+   variation at ``k*``, each relative to the cloud's typical value so that noise is not mistaken
+   for geometry). The network runs at the ``budget`` share of points with the highest score.
+4. **Refinement**: where the network normals around a point disagree (a crease between network
+   points), the network runs there too, up to ``refine`` more of the cloud.
+5. **Transfer**: every other point chooses, among its own classical normals and the network
+   normals of its nearest neighbours, the one its own neighbourhood supports best (an inlier
+   score), so that points on either side of a crease take their own face's normal.
+
+Every point's answer depends on bounded local information (its neighbourhoods, the network at
+network points among them, and the cloud statistics from the fixed sample), so ``targets`` can
+restrict the work to what a few points depend on, with exactly the answer the full run gives
+there; the benchmark uses this.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from .errors import PcnormalError
+from .neighbours import KNNIndex, batch_slices
+
+__all__ = ["QUALITIES", "Settings", "WholeCloudReport", "settings_for", "whole_cloud_normals"]
+
+#: PCA neighbourhood sizes the calibration chooses ``k*`` from
+SCALES = (12, 24, 48, 96, 160)
+SAMPLE = 4000          # points in the fixed statistics sample
+CALIBRATION = 192      # seeds whose network normals choose k*
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Knobs of the whole-cloud pipeline (``QUALITIES`` names the shipped sets)."""
+
+    budget: float = 0.15        # share of points (by score) the network runs at
+    seed_ratio: float = 0.01    # share of points in the sparse seed cover
+    refine: float = 0.05        # at most this share more (the next-highest scores), where the
+    #                             network normals around a point disagree
+    refine_angle: float = 20.0  # degrees between network normals around a point that trigger it
+    neighbours: int = 16        # neighbourhood of a point's candidate network normals
+    inlier_k: int = 16          # neighbours that score each candidate
+
+
+QUALITIES = {
+    "fast": Settings(budget=0.015, seed_ratio=0.005, refine=0.01),
+    "balanced": Settings(),
+    # "exact": the network at every point (no Settings)
+}
+
+
+def settings_for(quality: str) -> Optional[Settings]:
+    """The :class:`Settings` of ``quality`` ("fast" | "balanced"); None for "exact"."""
+    if quality == "exact":
+        return None
+    if quality not in QUALITIES:
+        raise PcnormalError(f"unknown quality {quality!r}; choose one of "
+                            f"{', '.join(list(QUALITIES) + ['exact'])}")
+    return QUALITIES[quality]
+
+
+@dataclass
+class WholeCloudReport:
+    """What a whole-cloud run did (for the CLI's summary and the benchmark)."""
+
+    n_points: int = 0
+    n_network: int = 0               # patches the network ran (seeds + score + refinement)
+    n_seeds: int = 0
+    n_refined: int = 0
+    k_star: int = 0
+    phases: dict = field(default_factory=dict)    # phase -> seconds
+    refined: Optional[np.ndarray] = None           # cloud indices the refinement added
+
+    @property
+    def network_share(self) -> float:
+        return self.n_network / max(1, self.n_points)
+
+
+ProgressFn = Callable[[int], None]
+# network(cloud indices, progress or None) -> (n, 3) unit normals
+NetworkFn = Callable[[np.ndarray, Optional[ProgressFn]], np.ndarray]
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(norm > 1e-300, norm, 1.0)
+
+
+def _hash01(idx: np.ndarray) -> np.ndarray:
+    """A fixed pseudo-random number in [0, 1) per point index (splitmix64)."""
+    z = idx.astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+
+def multiscale_pca(index: KNNIndex, idx: np.ndarray, scales: Sequence[int] = SCALES,
+                   workers: int = -1):
+    """PCA normals and surface variation at each scale for ``idx`` (cloud indices).
+
+    One kNN query at the largest scale; each smaller scale uses the nearest prefix of it.
+    Returns normals (S, Q, 3) float64, variation (S, Q) = lambda_min / sum(lambda) and the mean
+    squared distance of the neighbours to their plane (S, Q) = lambda_min / k.
+    """
+    scales = [min(int(k), index.n_points) for k in scales]
+    kmax = max(scales)
+    q = len(idx)
+    normals = np.empty((len(scales), q, 3))
+    variation = np.empty((len(scales), q))
+    height2 = np.empty((len(scales), q))
+    step = max(256, (1 << 21) // kmax)
+    for sl in batch_slices(q, step):
+        _, nb = index.query_local(index.rank[idx[sl]], kmax, workers=workers)
+        loc = np.take(index.local_points, nb, axis=0)
+        loc -= loc[:, :1, :].copy()
+        s1 = np.cumsum(loc, axis=1)
+        s2 = np.cumsum(loc[:, :, :, None] * loc[:, :, None, :], axis=1)
+        for i, k in enumerate(scales):
+            mean = s1[:, k - 1] / k
+            cov = s2[:, k - 1] - k * mean[:, :, None] * mean[:, None, :]
+            val, vec = np.linalg.eigh(cov)
+            normals[i, sl] = vec[:, :, 0]
+            tot = val.sum(axis=1)
+            height2[i, sl] = np.clip(val[:, 0], 0, None) / k
+            variation[i, sl] = np.where(tot > 0, np.clip(val[:, 0], 0, None) / np.where(
+                tot > 0, tot, 1.0), 0.0)
+    return normals, variation, height2
+
+
+def _abs_cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.abs(np.einsum("...i,...i->...", a, b))
+
+
+def _voxel_seeds(index: KNNIndex, h: float) -> np.ndarray:
+    """One point per occupied voxel of edge ``h``: the one with the smallest fixed hash."""
+    pts = index.local_points
+    cell = np.floor((pts - pts.min(axis=0)) / h).astype(np.int64)
+    key = (cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663) ^ (cell[:, 2] * 83492791)
+    pri = _hash01(index.order)
+    order = np.lexsort((pri, key))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    return np.sort(index.order[order[first]])
+
+
+def _score(normals: np.ndarray, variation: np.ndarray, ks: int) -> np.ndarray:
+    """How much the network is expected to change the answer: the angle (as 1 - |cos|) between
+    the k*-scale normal and the next smaller scale's (the next larger for the smallest), plus
+    the surface variation at k*. Scales below k* are noise-dominated, so they are not used."""
+    if ks == 0:
+        return variation[0]
+    return (1.0 - _abs_cos(normals[ks - 1], normals[ks])) + variation[ks]
+
+
+def expected_share(settings: Settings, n_points: int) -> float:
+    """The share of ``n_points`` the network is expected to run at, at most (for time
+    estimates before a run): the budget, the seeds and the refinement cap."""
+    if n_points <= 0:
+        return 0.0
+    return min(1.0, settings.budget + settings.seed_ratio + settings.refine
+               + CALIBRATION / n_points)
+
+
+def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settings,
+                        index: Optional[KNNIndex] = None,
+                        targets: Optional[np.ndarray] = None, workers: int = -1,
+                        phase: Optional[Callable[[str, int], Optional[ProgressFn]]] = None,
+                        report: Optional[WholeCloudReport] = None) -> np.ndarray:
+    """Unit, unoriented normals at ``targets`` (default: every point) by the seeded pipeline.
+
+    ``network(idx, progress)`` returns the network's normals at cloud indices ``idx``. With
+    ``targets``, only what those points depend on is computed, and the answer there equals the
+    full run's. ``phase(name, total)`` is called as each phase starts (features, calibrate,
+    network, refine, transfer) and may return a progress callable for it.
+    """
+    from .neighbours import build_tree
+
+    if index is None:
+        index = build_tree(points)
+    rep = report if report is not None else WholeCloudReport()
+    n = index.n_points
+    rep.n_points = n
+    full = targets is None
+    tg = np.arange(n, dtype=np.int64) if full else np.asarray(targets, np.int64).reshape(-1)
+    tick = phase or (lambda name, total: None)
+    clock = _Clock(rep)
+
+    # 1. statistics from a fixed sample, seeds, calibration -----------------------------------
+    sample = np.sort(np.argsort(_hash01(np.arange(n)), kind="stable")[:min(SAMPLE, n)])
+    s_normals, s_var, s_h2 = multiscale_pca(index, sample, workers=workers)
+    dk, _ = index.query(sample, min(16, n), workers=workers)
+    spacing = max(float(np.median(dk[:, -1])) / 2.0, 1e-12)
+    area = n * np.pi * (2 * spacing) ** 2 / 16.0           # ~ surface area of the cloud
+    h = np.sqrt(area / max(1.0, settings.seed_ratio * n))
+    seeds = _voxel_seeds(index, h) if settings.seed_ratio > 0 else np.zeros(0, np.int64)
+    rep.n_seeds = len(seeds)
+    pool = seeds if len(seeds) >= 32 else sample
+    cal = np.sort(pool[np.argsort(_hash01(pool + 7), kind="stable")[:CALIBRATION]])
+    netn = np.zeros((n, 3))                                 # network normals where have
+    have = np.zeros(n, dtype=bool)
+
+    def run_network(idx, name):
+        idx = np.unique(idx)
+        idx = idx[~have[idx]]
+        if len(idx):
+            netn[idx] = network(idx, tick(name, len(idx)))
+            have[idx] = True
+        clock(name)
+        return len(idx)
+
+    clock("statistics")
+    run_network(cal, "calibrate")
+    c_normals, _, _ = multiscale_pca(index, cal, workers=workers)
+    err = np.mean(1.0 - _abs_cos(c_normals, netn[cal][None]) ** 2, axis=1)   # sin^2 per scale
+    ks = int(np.argmin(err))
+    rep.k_star = SCALES[ks]
+    sigma = float(np.sqrt(np.median(s_h2[ks])))             # noise (+ curvature) height
+    s_score = _score(s_normals, s_var, ks)
+    thr = _upper_quantile(s_score, settings.budget)
+    thr_refine = _upper_quantile(s_score, settings.budget + settings.refine)
+
+    # 2. the points the targets depend on, their features, the network at the chosen ----------
+    kt = min(settings.neighbours, n)
+    kr = min(REFINE_NEIGHBOURS, n)
+    if full:
+        outer = region = None
+    else:
+        region = np.unique(index.query(tg, kt, workers=workers)[1])
+        outer = np.unique(index.query(region, kr, workers=workers)[1]) \
+            if settings.refine > 0 else region
+    o_idx = np.arange(n, dtype=np.int64) if outer is None else outer
+    o_nks, o_score = _features(index, o_idx, ks, workers, tick("features", len(o_idx)))
+    clock("features")
+    is_seed = np.zeros(n, dtype=bool)
+    is_seed[seeds] = True
+    run_network(o_idx[(o_score > thr) | is_seed[o_idx]], "network")
+
+    # 3. refinement: high-scoring points whose neighbours' network normals disagree -----------
+    rep.n_refined = 0
+    if settings.refine > 0:
+        r_idx = np.arange(n, dtype=np.int64) if region is None else region
+        r_score = o_score if outer is None else o_score[np.searchsorted(outer, r_idx)]
+        cand = r_idx[(r_score > thr_refine) & ~have[r_idx]]
+        cos = _disagreement(index, cand, kr, have, netn, workers)
+        trig = np.unique(cand[cos < np.cos(np.radians(settings.refine_angle))])
+        rep.refined = trig
+        rep.n_refined = run_network(trig, "refine")
+    rep.n_network = int(have.sum()) if full else _estimated_network(have, o_idx, n)
+
+    # 4. transfer ------------------------------------------------------------------------------
+    out = np.empty((len(tg), 3))
+    ki = min(max(settings.inlier_k, SCALES[ks]), n)
+    bar = tick("transfer", len(tg))
+    for sl in batch_slices(len(tg), max(256, (1 << 20) // ki)):
+        rows = tg[sl]
+        own = have[rows]
+        res = netn[rows]
+        rest = np.flatnonzero(~own)
+        if len(rest):
+            pos = rows[rest] if outer is None else np.searchsorted(outer, rows[rest])
+            res[rest] = _transfer(index, rows[rest], o_nks[pos], have, netn, kt, ki, sigma,
+                                  workers)
+        out[sl] = res
+        if bar is not None:
+            bar(len(rows))
+    clock("transfer")
+    return _unit(out)
+
+
+REFINE_NEIGHBOURS = 8   # neighbours whose network normals decide whether a point is refined
+
+
+class _Clock:
+    """Seconds per phase into ``report.phases``."""
+
+    def __init__(self, report: WholeCloudReport):
+        import time
+
+        self._time = time.perf_counter
+        self._last = self._time()
+        self._report = report
+
+    def __call__(self, name: str) -> None:
+        now = self._time()
+        self._report.phases[name] = self._report.phases.get(name, 0.0) + now - self._last
+        self._last = now
+
+
+SCORE_FLOOR = 1e-5     # below this score (a plane, or a sphere of 100k points) no network
+
+
+def _upper_quantile(score: np.ndarray, share: float) -> float:
+    """The score above which ``share`` of the sample lies (inf for share 0, -inf for 1)."""
+    if share <= 0:
+        return np.inf
+    if share >= 1:
+        return -np.inf
+    return max(float(np.quantile(score, 1.0 - share)), SCORE_FLOOR)
+
+
+def _estimated_network(have: np.ndarray, around: np.ndarray, n: int) -> int:
+    """The network count a full run would have, estimated from the points around the
+    targets (a partial run only knows its own neighbourhood)."""
+    return int(round(have[around].mean() * n)) if len(around) else 0
+
+
+def _features(index: KNNIndex, idx: np.ndarray, ks: int, workers: int, progress=None):
+    """The k*-scale PCA normal and the score at ``idx``, in batches: (Q, 3), (Q,)."""
+    normals = np.empty((len(idx), 3))
+    score = np.empty(len(idx))
+    lo = max(ks - 1, 0)
+    scales = SCALES[lo:ks + 1] if ks > 0 else SCALES[:1]
+    for sl in batch_slices(len(idx), 65536):
+        nrm, var, _ = multiscale_pca(index, idx[sl], scales=scales, workers=workers)
+        normals[sl] = nrm[-1]
+        score[sl] = var[0] if ks == 0 else (1.0 - _abs_cos(nrm[0], nrm[1])) + var[1]
+        if progress is not None:
+            progress(sl.stop - sl.start)
+    return normals, score
+
+
+def _disagreement(index: KNNIndex, rows: np.ndarray, k: int, have: np.ndarray,
+                  netn: np.ndarray, workers: int) -> np.ndarray:
+    """Per row, the smallest |cos| between a network normal among its ``k`` nearest neighbours
+    and their (sign-aligned) mean; 1 where fewer than two of them are network points."""
+    out = np.ones(len(rows))
+    for sl in batch_slices(len(rows), 65536):
+        _, nb = index.query(rows[sl], k, workers=workers)
+        mask = have[nb]                                          # (B, k)
+        v = netn[nb] * mask[:, :, None]
+        first = np.argmax(mask, axis=1)
+        ref = v[np.arange(len(nb)), first]                       # (B, 3)
+        v = v * np.where(np.einsum("bki,bi->bk", v, ref) < 0, -1.0, 1.0)[:, :, None]
+        mean = _unit(v.sum(axis=1))
+        cos = np.abs(np.einsum("bki,bi->bk", v, mean))
+        cos = np.where(mask, cos, 1.0).min(axis=1)
+        out[sl] = np.where(mask.sum(axis=1) >= 2, cos, 1.0)
+    return out
+
+
+def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarray,
+              netn: np.ndarray, kt: int, ki: int, sigma: float, workers: int) -> np.ndarray:
+    """Choose per row between its own k*-scale normal and the network normals of its ``kt``
+    nearest neighbours: the one whose plane (at the neighbourhood's median height) the row's
+    ``ki`` nearest neighbours fit best, by a Gaussian inlier score; (R, 3)."""
+    r = len(rows)
+    d, nb = index.query(rows, max(kt, ki), workers=workers)
+    cands = np.concatenate([own[:, None, :], netn[nb[:, :kt]]], axis=1)      # (R, 1 + kt, 3)
+    valid = np.concatenate([np.ones((r, 1), bool), have[nb[:, :kt]]], axis=1)
+    cen = index.local_points
+    loc = np.take(cen, index.rank[nb[:, :ki]], axis=0)
+    loc -= np.take(cen, index.rank[rows], axis=0)[:, None, :]             # (R, ki, 3)
+    tau = np.maximum(np.maximum(d[:, ki - 1:ki] * 0.1, 2.0 * sigma), 1e-300)   # (R, 1)
+    hgt = np.einsum("rki,rci->rck", loc, cands)                            # (R, C, ki)
+    hgt -= np.median(hgt, axis=2, keepdims=True)
+    fit = np.exp(-(hgt / tau[:, :, None]) ** 2).sum(axis=2)
+    fit = np.where(valid, fit, -np.inf)
+    return cands[np.arange(r), np.argmax(fit, axis=1)]

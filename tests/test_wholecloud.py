@@ -1,0 +1,137 @@
+"""The whole-cloud pipeline (pcnormal.wholecloud): the network at a few points, its accuracy
+carried to the rest. Most tests use an oracle "network" (the exact normals of an analytic
+shape), so that what is tested is where the network runs and how its answers are carried."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pcnormal import classical, wholecloud as wc
+from pcnormal.errors import PcnormalError
+from pcnormal.estimate import estimate
+from pcnormal.evaluate import angle_errors
+from pcnormal.neighbours import build_tree
+from pcnormal.synthetic import box, sphere
+
+REPO = Path(__file__).resolve().parents[1]
+WEIGHTS = REPO / "weights" / "mambahfit-ours-l.safetensors"
+
+
+class Oracle:
+    """A stand-in network that returns the exact normals and records where it was asked."""
+
+    def __init__(self, normals):
+        self.normals = normals
+        self.asked = []
+
+    def __call__(self, idx, progress=None):
+        self.asked.append(np.asarray(idx).copy())
+        if progress is not None:
+            progress(len(idx))
+        return self.normals[idx]
+
+    @property
+    def all_asked(self):
+        return np.concatenate(self.asked) if self.asked else np.zeros(0, np.int64)
+
+
+def edge_distance(points, size=(1.0, 0.8, 0.6)):
+    """Distance of each point on the box surface to the nearest box edge."""
+    half = np.asarray(size) / 2
+    gap = half - np.abs(points)                  # (P, 3): 0 along the face's own axis
+    return np.sort(gap, axis=1)[:, 1]            # the second smallest: to the nearest edge
+
+
+def run(points, normals, settings, targets=None):
+    oracle = Oracle(normals)
+    rep = wc.WholeCloudReport()
+    out = wc.whole_cloud_normals(points, oracle, settings, targets=targets, report=rep)
+    return out, rep, oracle
+
+
+def test_cube_edges_take_their_own_face_normal():
+    pts, nrm = box(30000, seed=1)
+    out, rep, oracle = run(pts, nrm, wc.settings_for("balanced"))
+    err = angle_errors(out, nrm)
+    pca = angle_errors(classical.pca_normals(pts, k=12), nrm)
+    near = edge_distance(pts) < 0.01             # within about two point spacings of an edge
+    assert near.sum() > 500
+    assert np.percentile(err[near], 99) < 1.0, np.percentile(err[near], 99)
+    assert np.percentile(pca[near], 50) > 5.0    # where a small plane fit mixes the faces
+    assert rep.network_share < 0.3               # the faces' interiors are transferred
+    assert len(np.unique(oracle.all_asked)) == rep.n_network
+    assert rep.k_star == 12                      # clean: the smallest scale agrees best
+
+
+def test_sphere_and_noisy_plane_need_little_network_and_stay_accurate():
+    pts, nrm = sphere(20000, seed=2)
+    out, rep, _ = run(pts, nrm, wc.settings_for("balanced"))
+    assert angle_errors(out, nrm).max() < 2.0
+    rng = np.random.default_rng(3)
+    plane = np.c_[rng.uniform(-1, 1, (20000, 2)), rng.normal(0, 0.01, 20000)]
+    up = np.tile([0.0, 0.0, 1.0], (20000, 1))
+    out, rep, _ = run(plane, up, wc.settings_for("balanced"))
+    err = angle_errors(out, up)
+    small = angle_errors(classical.pca_normals(plane, k=12), up)
+    assert rep.k_star >= 96                      # the noise calls for a wide neighbourhood
+    assert np.sqrt(np.mean(err ** 2)) < 3.0 < np.sqrt(np.mean(small ** 2))
+
+
+def test_seeds_are_a_sparse_subset_spread_over_the_surface():
+    pts, nrm = sphere(20000, seed=4)
+    settings = wc.Settings(budget=0.0, seed_ratio=0.01, refine=0.0)
+    out, rep, oracle = run(pts, nrm, settings)
+    asked = np.unique(oracle.all_asked)
+    assert 0.004 * len(pts) < rep.n_seeds < 0.03 * len(pts)
+    assert rep.n_network == len(asked) <= rep.n_seeds + wc.CALIBRATION
+    # every point has a seed within about one seed spacing (the sphere's area is 4 pi)
+    d, _ = build_tree(pts[asked]).query(pts, 1)
+    assert d.max() < 1.5 * np.sqrt(4 * np.pi / rep.n_seeds)
+
+
+def test_refinement_adds_network_points_where_network_normals_disagree():
+    pts, nrm = box(30000, seed=5)
+    base = wc.Settings(budget=0.04, seed_ratio=0.005, refine=0.0)
+    more = wc.Settings(budget=0.04, seed_ratio=0.005, refine=0.2)
+    out0, rep0, _ = run(pts, nrm, base)
+    out1, rep1, _ = run(pts, nrm, more)
+    assert rep0.n_refined == 0 and rep1.n_refined > 0
+    assert rep1.n_network == rep0.n_network + rep1.n_refined
+    assert np.median(edge_distance(pts[rep1.refined])) < 0.02   # next to the edges
+    e0, e1 = angle_errors(out0, nrm), angle_errors(out1, nrm)
+    assert np.sqrt(np.mean(e1 ** 2)) < np.sqrt(np.mean(e0 ** 2))
+
+
+@pytest.mark.parametrize("quality", ["fast", "balanced"])
+def test_targets_give_exactly_the_full_runs_answer(quality):
+    pts, nrm = box(15000, seed=6)
+    full, rep_full, _ = run(pts, nrm, wc.settings_for(quality))
+    targets = np.random.default_rng(7).choice(len(pts), 60, replace=False)
+    part, rep_part, oracle = run(pts, nrm, wc.settings_for(quality), targets=targets)
+    assert np.array_equal(part, full[targets])
+    assert len(np.unique(oracle.all_asked)) < rep_full.n_network     # it computed less
+
+
+def test_bad_quality_is_one_clear_error():
+    with pytest.raises(PcnormalError, match="unknown quality 'best'"):
+        wc.settings_for("best")
+    with pytest.raises(PcnormalError, match="unknown quality"):
+        estimate(np.zeros((10, 3)), method="pca", quality="slow")
+
+
+@pytest.mark.skipif(not WEIGHTS.exists(), reason="shipped weights missing")
+def test_exact_is_per_point_inference_and_default_matches_its_targets():
+    pts, _ = sphere(400, seed=8)
+    exact = estimate(pts, method="mambahfit", quality="exact", precision="fp32")
+    every = estimate(pts, method="mambahfit", query_indices=np.arange(400), precision="fp32")
+    assert np.array_equal(exact, every)
+    rep = wc.WholeCloudReport()
+    whole = estimate(pts, method="mambahfit", precision="fp32", report=rep)
+    assert 0 < rep.n_network < 400
+    q = np.array([3, 50, 222, 399])
+    part = estimate(pts, method="mambahfit", precision="fp32", query_indices=q, whole_cloud=True)
+    assert np.allclose(part, whole[q], atol=1e-6)
+    per_point = estimate(pts, method="mambahfit", precision="fp32", query_indices=q)
+    assert np.array_equal(per_point, every[q])   # --query-indices keeps the per-point meaning
