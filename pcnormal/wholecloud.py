@@ -16,9 +16,15 @@ spends the network where it changes the answer and carries its accuracy to every
    for geometry). The network runs at the ``budget`` share of points with the highest score.
 4. **Refinement**: where the network normals around a point disagree (a crease between network
    points), the network runs there too, up to ``refine`` more of the cloud.
-5. **Transfer**: every other point chooses, among its own classical normals and the network
-   normals of its nearest neighbours, the one its own neighbourhood supports best (an inlier
-   score), so that points on either side of a crease take their own face's normal.
+5. **Transfer**: where the classical fit is sharp (small ``k*``), every other point chooses,
+   among its own ``k*``-scale normal and the network normals of its nearest neighbours, the one
+   its own neighbourhood supports best (an inlier score), so that points on either side of a
+   crease take their own face's normal. Where it is noise-limited (large ``k*``), a choice by
+   fit would chase the noise; the point's own wide-scale normal takes the network's correction
+   of that normal at its network neighbours instead.
+
+The shares are those of a 100k-point cloud and fall as 1/sqrt(points) on denser ones (a crease
+zone is a few neighbourhoods wide, so its share of the points falls with density).
 
 Every point's answer depends on bounded local information (its neighbourhoods, the network at
 network points among them, and the cloud statistics from the fixed sample), so ``targets`` can
@@ -38,26 +44,39 @@ from .neighbours import KNNIndex, batch_slices
 __all__ = ["QUALITIES", "Settings", "WholeCloudReport", "settings_for", "whole_cloud_normals"]
 
 #: PCA neighbourhood sizes the calibration chooses ``k*`` from
-SCALES = (12, 24, 48, 96, 160)
+SCALES = (12, 24, 48, 96, 160, 320, 448)
+#: from this k* on, the classical fit is noise-limited: carry the network's corrections
+NOISE_LIMITED_K = 160
 SAMPLE = 4000          # points in the fixed statistics sample
 CALIBRATION = 192      # seeds whose network normals choose k*
 
 
+#: the shares in :class:`Settings` are those of a cloud of this many points; a denser cloud's
+#: crease zones (a few neighbourhoods wide) hold a share that falls as 1/sqrt(points)
+REF_POINTS = 100_000
+
+
 @dataclass(frozen=True)
 class Settings:
-    """Knobs of the whole-cloud pipeline (``QUALITIES`` names the shipped sets)."""
+    """Knobs of the whole-cloud pipeline (``QUALITIES`` names the shipped sets).
+
+    The shares are those of a cloud of :data:`REF_POINTS` points (at most; smaller clouds keep
+    them) and fall as ``sqrt(REF_POINTS / points)`` on denser clouds; ``max_patches`` caps the
+    network's total (seeds, score and refinement together) whatever the cloud's size.
+    """
 
     budget: float = 0.15        # share of points (by score) the network runs at
     seed_ratio: float = 0.01    # share of points in the sparse seed cover
     refine: float = 0.05        # at most this share more (the next-highest scores), where the
     #                             network normals around a point disagree
+    max_patches: Optional[int] = None
     refine_angle: float = 20.0  # degrees between network normals around a point that trigger it
     neighbours: int = 16        # neighbourhood of a point's candidate network normals
     inlier_k: int = 16          # neighbours that score each candidate
 
 
 QUALITIES = {
-    "fast": Settings(budget=0.015, seed_ratio=0.005, refine=0.01),
+    "fast": Settings(budget=0.015, seed_ratio=0.005, refine=0.01, max_patches=4000),
     "balanced": Settings(),
     # "exact": the network at every point (no Settings)
 }
@@ -123,22 +142,29 @@ def multiscale_pca(index: KNNIndex, idx: np.ndarray, scales: Sequence[int] = SCA
     normals = np.empty((len(scales), q, 3))
     variation = np.empty((len(scales), q))
     height2 = np.empty((len(scales), q))
-    step = max(256, (1 << 21) // kmax)
+    order = np.argsort(scales, kind="stable")
+    step = max(256, (1 << 20) // kmax)
     for sl in batch_slices(q, step):
         _, nb = index.query_local(index.rank[idx[sl]], kmax, workers=workers)
         loc = np.take(index.local_points, nb, axis=0)
         loc -= loc[:, :1, :].copy()
-        s1 = np.cumsum(loc, axis=1)
-        s2 = np.cumsum(loc[:, :, :, None] * loc[:, :, None, :], axis=1)
-        for i, k in enumerate(scales):
-            mean = s1[:, k - 1] / k
-            cov = s2[:, k - 1] - k * mean[:, :, None] * mean[:, None, :]
+        s1 = np.zeros((len(loc), 3))
+        s2 = np.zeros((len(loc), 3, 3))
+        done = 0
+        for i in order:                     # each neighbour enters the sums once
+            k = scales[i]
+            seg = loc[:, done:k]
+            s1 += seg.sum(axis=1)
+            s2 += np.matmul(seg.transpose(0, 2, 1), seg)
+            done = k
+            mean = s1 / k
+            cov = s2 - k * mean[:, :, None] * mean[:, None, :]
             val, vec = np.linalg.eigh(cov)
             normals[i, sl] = vec[:, :, 0]
             tot = val.sum(axis=1)
-            height2[i, sl] = np.clip(val[:, 0], 0, None) / k
-            variation[i, sl] = np.where(tot > 0, np.clip(val[:, 0], 0, None) / np.where(
-                tot > 0, tot, 1.0), 0.0)
+            lam = np.clip(val[:, 0], 0, None)
+            height2[i, sl] = lam / k
+            variation[i, sl] = np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), 0.0)
     return normals, variation, height2
 
 
@@ -167,13 +193,22 @@ def _score(normals: np.ndarray, variation: np.ndarray, ks: int) -> np.ndarray:
     return (1.0 - _abs_cos(normals[ks - 1], normals[ks])) + variation[ks]
 
 
+def shares(settings: Settings, n_points: int) -> tuple[float, float, float]:
+    """(budget, seed ratio, refinement cap) for a cloud of ``n_points``: the settings' shares,
+    falling as 1/sqrt(points) above :data:`REF_POINTS`, scaled down to ``max_patches``."""
+    f = min(1.0, np.sqrt(REF_POINTS / max(1, n_points)))
+    total = (settings.budget + settings.seed_ratio + settings.refine) * f
+    if settings.max_patches is not None and total * n_points > settings.max_patches:
+        f *= settings.max_patches / (total * n_points)
+    return settings.budget * f, settings.seed_ratio * f, settings.refine * f
+
+
 def expected_share(settings: Settings, n_points: int) -> float:
     """The share of ``n_points`` the network is expected to run at, at most (for time
     estimates before a run): the budget, the seeds and the refinement cap."""
     if n_points <= 0:
         return 0.0
-    return min(1.0, settings.budget + settings.seed_ratio + settings.refine
-               + CALIBRATION / n_points)
+    return min(1.0, sum(shares(settings, n_points)) + CALIBRATION / n_points)
 
 
 def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settings,
@@ -199,6 +234,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     tg = np.arange(n, dtype=np.int64) if full else np.asarray(targets, np.int64).reshape(-1)
     tick = phase or (lambda name, total: None)
     clock = _Clock(rep)
+    budget, seed_ratio, refine = shares(settings, n)
 
     # 1. statistics from a fixed sample, seeds, calibration -----------------------------------
     sample = np.sort(np.argsort(_hash01(np.arange(n)), kind="stable")[:min(SAMPLE, n)])
@@ -206,8 +242,8 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     dk, _ = index.query(sample, min(16, n), workers=workers)
     spacing = max(float(np.median(dk[:, -1])) / 2.0, 1e-12)
     area = n * np.pi * (2 * spacing) ** 2 / 16.0           # ~ surface area of the cloud
-    h = np.sqrt(area / max(1.0, settings.seed_ratio * n))
-    seeds = _voxel_seeds(index, h) if settings.seed_ratio > 0 else np.zeros(0, np.int64)
+    h = np.sqrt(area / max(1.0, seed_ratio * n))
+    seeds = _voxel_seeds(index, h) if seed_ratio > 0 else np.zeros(0, np.int64)
     rep.n_seeds = len(seeds)
     pool = seeds if len(seeds) >= 32 else sample
     cal = np.sort(pool[np.argsort(_hash01(pool + 7), kind="stable")[:CALIBRATION]])
@@ -231,8 +267,8 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     rep.k_star = SCALES[ks]
     sigma = float(np.sqrt(np.median(s_h2[ks])))             # noise (+ curvature) height
     s_score = _score(s_normals, s_var, ks)
-    thr = _upper_quantile(s_score, settings.budget)
-    thr_refine = _upper_quantile(s_score, settings.budget + settings.refine)
+    thr = _upper_quantile(s_score, budget)
+    thr_refine = _upper_quantile(s_score, budget + refine)
 
     # 2. the points the targets depend on, their features, the network at the chosen ----------
     kt = min(settings.neighbours, n)
@@ -242,7 +278,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     else:
         region = np.unique(index.query(tg, kt, workers=workers)[1])
         outer = np.unique(index.query(region, kr, workers=workers)[1]) \
-            if settings.refine > 0 else region
+            if refine > 0 else region
     o_idx = np.arange(n, dtype=np.int64) if outer is None else outer
     o_nks, o_score = _features(index, o_idx, ks, workers, tick("features", len(o_idx)))
     clock("features")
@@ -252,7 +288,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
 
     # 3. refinement: high-scoring points whose neighbours' network normals disagree -----------
     rep.n_refined = 0
-    if settings.refine > 0:
+    if refine > 0:
         r_idx = np.arange(n, dtype=np.int64) if region is None else region
         r_score = o_score if outer is None else o_score[np.searchsorted(outer, r_idx)]
         cand = r_idx[(r_score > thr_refine) & ~have[r_idx]]
@@ -265,6 +301,10 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     # 4. transfer ------------------------------------------------------------------------------
     out = np.empty((len(tg), 3))
     ki = min(max(settings.inlier_k, SCALES[ks]), n)
+
+    def nks_of(idx):
+        return o_nks[idx if outer is None else np.searchsorted(outer, idx)]
+
     bar = tick("transfer", len(tg))
     for sl in batch_slices(len(tg), max(256, (1 << 20) // ki)):
         rows = tg[sl]
@@ -273,8 +313,8 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         rest = np.flatnonzero(~own)
         if len(rest):
             pos = rows[rest] if outer is None else np.searchsorted(outer, rows[rest])
-            res[rest] = _transfer(index, rows[rest], o_nks[pos], have, netn, kt, ki, sigma,
-                                  workers)
+            res[rest] = _transfer(index, rows[rest], o_nks[pos], have, netn, nks_of, kt, ki,
+                                  sigma, workers)
         out[sl] = res
         if bar is not None:
             bar(len(rows))
@@ -354,14 +394,34 @@ def _disagreement(index: KNNIndex, rows: np.ndarray, k: int, have: np.ndarray,
 
 
 def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarray,
-              netn: np.ndarray, kt: int, ki: int, sigma: float, workers: int) -> np.ndarray:
-    """Choose per row between its own k*-scale normal and the network normals of its ``kt``
-    nearest neighbours: the one whose plane (at the neighbourhood's median height) the row's
-    ``ki`` nearest neighbours fit best, by a Gaussian inlier score; (R, 3)."""
+              netn: np.ndarray, nks_of, kt: int, ki: int, sigma: float,
+              workers: int) -> np.ndarray:
+    """Normals (R, 3) at non-network ``rows`` from their own k*-scale normal ``own`` and the
+    network normals among their ``kt`` nearest neighbours.
+
+    Where the classical fit is sharp (k* below :data:`NOISE_LIMITED_K`) the row chooses between
+    its own normal and those network normals: the one whose plane (at the neighbourhood's
+    median height) its ``ki`` nearest neighbours fit best, by a Gaussian inlier score; so a
+    point beside a crease takes its own face's normal. Where the fit is noise-limited, choosing
+    by fit would chase the noise; instead the network's correction of the k*-scale normal at
+    the network neighbours (mean of net - classical there) is added to the row's own normal.
+    """
     r = len(rows)
-    d, nb = index.query(rows, max(kt, ki), workers=workers)
-    cands = np.concatenate([own[:, None, :], netn[nb[:, :kt]]], axis=1)      # (R, 1 + kt, 3)
-    valid = np.concatenate([np.ones((r, 1), bool), have[nb[:, :kt]]], axis=1)
+    noisy = ki >= NOISE_LIMITED_K
+    d, nb = index.query(rows, kt if noisy else max(kt, ki), workers=workers)
+    nbt = nb[:, :kt]
+    mask = have[nbt]
+    if noisy:
+        ii, jj = np.nonzero(mask)
+        nk = np.zeros((r, kt, 3))
+        nk[ii, jj] = nks_of(nbt[ii, jj])
+        nk *= np.where(np.einsum("rki,ri->rk", nk, own) < 0, -1.0, 1.0)[:, :, None]
+        nt = netn[nbt]
+        nt *= np.where(np.einsum("rki,rki->rk", nt, nk) < 0, -1.0, 1.0)[:, :, None]
+        delta = ((nt - nk) * mask[:, :, None]).sum(axis=1)
+        return _unit(own + delta / np.maximum(mask.sum(axis=1), 1)[:, None])
+    cands = np.concatenate([own[:, None, :], netn[nbt]], axis=1)          # (R, 1 + kt, 3)
+    valid = np.concatenate([np.ones((r, 1), bool), mask], axis=1)
     cen = index.local_points
     loc = np.take(cen, index.rank[nb[:, :ki]], axis=0)
     loc -= np.take(cen, index.rank[rows], axis=0)[:, None, :]             # (R, ki, 3)
