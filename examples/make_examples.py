@@ -3,12 +3,23 @@
 torus.ply: 6,000 points on a torus (ring radius 0.35, tube radius 0.12), Gaussian noise of
 0.1% of the bounding-box diagonal, per-point RGB colours and a float "intensity", no normals.
 The exact normals are in torus_gt.xyz (x y z nx ny nz, outward) for checking results.
+
+    python examples/make_examples.py                         # the shipped files
+    python examples/make_examples.py --points 200000 --out /tmp/torus200k.ply
+                                         # a scan-sized torus the same way (not shipped)
 """
+import argparse
+from pathlib import Path
+
 import numpy as np
 from plyfile import PlyData, PlyElement
 
+ap = argparse.ArgumentParser(description="write the example torus")
+ap.add_argument("--points", type=int, default=6_000)
+ap.add_argument("--out", default="examples/torus.ply")
+args = ap.parse_args()
 rng = np.random.default_rng(2026)
-n, big, small = 6_000, 0.35, 0.12
+n, big, small = args.points, 0.35, 0.12
 u, v = rng.random(4 * n) * 2 * np.pi, rng.random(4 * n) * 2 * np.pi
 keep = rng.random(4 * n) < (big + small * np.cos(v)) / (big + small)  # area-uniform
 u, v = u[keep][:n], v[keep][:n]
@@ -25,6 +36,7 @@ rgb = (255 * (0.5 + 0.5 * normal)).astype(np.uint8)
 vertex["red"], vertex["green"], vertex["blue"] = rgb.T
 vertex["intensity"] = (np.cos(u) ** 2).astype(np.float32)
 PlyData([PlyElement.describe(vertex, "vertex")], comments=["pcnormal example torus"]).write(
-    "examples/torus.ply")
+    args.out)
 stored = np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float64)
-np.savetxt("examples/torus_gt.xyz", np.hstack([stored, normal]), fmt="%.6f")
+gt = Path(args.out).with_name(Path(args.out).stem + "_gt.xyz")
+np.savetxt(gt, np.hstack([stored, normal]), fmt="%.6f")

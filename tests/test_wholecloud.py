@@ -135,3 +135,16 @@ def test_exact_is_per_point_inference_and_default_matches_its_targets():
     assert np.allclose(part, whole[q], atol=1e-6)
     per_point = estimate(pts, method="mambahfit", precision="fp32", query_indices=q)
     assert np.array_equal(per_point, every[q])   # --query-indices keeps the per-point meaning
+
+
+def test_shares_fall_with_density_and_fast_is_capped():
+    bal = wc.settings_for("balanced")
+    b100k = wc.shares(bal, 100_000)
+    assert b100k == (bal.budget, bal.seed_ratio, bal.refine)
+    assert wc.shares(bal, 20_000) == b100k                       # small clouds keep them
+    b1m = wc.shares(bal, 1_000_000)
+    assert np.allclose(np.array(b1m) * np.sqrt(10), b100k)       # 1/sqrt(points)
+    fast = wc.settings_for("fast")
+    assert sum(wc.shares(fast, 10_000_000)) * 10_000_000 <= fast.max_patches + 1e-6
+    assert wc.expected_share(bal, 1_000_000) < wc.expected_share(bal, 100_000)
+    assert wc.settings_for("exact") is None

@@ -52,7 +52,7 @@ CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
 @click.option("--drop-invalid", is_flag=True,
               help="Skip points with non-finite coordinates instead of failing.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
-@click.option("--quality", type=click.Choice(QUALITIES), default="balanced", show_default=True,
+@click.option("--quality", type=click.Choice(QUALITIES), default=None,
               help="MambaH-Fit on a whole cloud: balanced runs the network at the points where "
                    "it changes the answer (creases, fine detail; about 15 %% of a 100k-point "
                    "scan, fewer on denser ones) and carries its accuracy to the rest; fast at "
@@ -99,15 +99,20 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
         except OSError as err:
             raise InputError(f"{output}: cannot create output folder ({err.strerror})") from None
 
-    defaulted = method is None
     method = method or default_method()
     options.network_heap(method)
     if method == "mambahfit" and k is not None:
         options.warn("-k applies to pca and jet only; MambaH-Fit uses its own patch size", quiet)
     if method != "mambahfit" and views != 1:
         raise click.UsageError("--views applies to --method mambahfit only")
+    if quality is not None and method != "mambahfit":
+        options.warn("--quality applies to --method mambahfit only", quiet)
+    elif quality is not None and quality != "exact" and query_indices is not None:
+        options.warn("--quality applies to whole clouds; with --query-indices the network runs "
+                     "at exactly those points", quiet)
+    quality = quality or "balanced"
     for inp, out in zip(inputs, outputs):
-        _estimate_one(inp, out, method, defaulted, k=k, order=order,
+        _estimate_one(inp, out, method, k=k, order=order,
                       query_indices=query_indices, orient=orient, viewpoint=vp,
                       input_format=input_format, output_format=output_format,
                       drop_invalid=drop_invalid, overwrite=overwrite, quality=quality,
@@ -131,7 +136,7 @@ def _output_paths(inputs, output, output_format) -> list:
     return paths
 
 
-def _estimate_one(input_path, output, method, defaulted, *, k, order, query_indices, orient,
+def _estimate_one(input_path, output, method, *, k, order, query_indices, orient,
                   viewpoint, input_format, output_format, drop_invalid, overwrite, quality, model,
                   weights, device, batch_size, precision, views, threads, quiet) -> None:
     from ..wholecloud import WholeCloudReport, expected_share, settings_for
