@@ -6,8 +6,8 @@
 Each CLOUD is a PCPNet-layout ``NAME.xyz`` with its exact ``NAME.normals`` beside it (as
 `pcnormal make-dataset` writes them). For each cloud, in one run, one after the other on the same
 machine: ``pcnormal estimate CLOUD --method pca`` and ``pcnormal estimate CLOUD --quality Q`` for
-each Q, each as its own process (wall time and peak resident memory of the whole process, from
-``/usr/bin/time``-style ``resource`` accounting), then the RMSE (unoriented, degrees) of each
+each Q, each as its own process (wall time, and peak resident memory of the whole process from
+``resource`` accounting in a fresh parent per run), then the RMSE (unoriented, degrees) of each
 output against the exact normals on a fixed random sample of ``--sample`` points; with
 ``--exact-sample`` also the every-point network (``--quality exact``) at those sample points
 (through ``--query-indices``), the reference the whole-cloud run is meant to match.
@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -34,16 +33,18 @@ from pcnormal.evaluate import angle_errors, rmse  # noqa: E402
 
 def run_estimate(args: list[str]) -> dict:
     """One `pcnormal estimate` process: wall seconds, peak RSS (MiB), its stderr summary."""
+    # a fresh parent per run, so that its RUSAGE_CHILDREN peak is this run's alone
+    wrapper = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True); "
+               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
     t0 = time.perf_counter()
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    proc = subprocess.run([sys.executable, "-m", "pcnormal", "estimate", *args],
-                          capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-c", wrapper, sys.executable, "-m", "pcnormal",
+                           "estimate", *args], capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     if proc.returncode != 0:
         raise SystemExit(f"pcnormal estimate {' '.join(args)} failed:\n{proc.stderr}")
+    peak_kib = int(proc.stdout.split()[-1])
     lines = [x for x in proc.stderr.splitlines() if x.strip()]
-    return {"seconds": wall, "peak_mib": max(peak, before) / 1024.0,
+    return {"seconds": wall, "peak_mib": peak_kib / 1024.0,
             "summary": lines[-1] if lines else "", "stderr": proc.stderr}
 
 
