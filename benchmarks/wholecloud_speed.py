@@ -88,6 +88,7 @@ def main() -> None:
                 normals = io.read(out).normals
                 r["rmse_sample"] = rmse(angle_errors(normals, gt[sample]))
                 r.pop("stderr")
+                out.unlink()
                 row["runs"]["exact@sample"] = r
                 print(f"{cloud.name} exact at the {len(sample)} sample points: "
                       f"RMSE {r['rmse_sample']:.2f} ({r['seconds']:.1f} s)", flush=True)
