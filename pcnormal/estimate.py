@@ -15,9 +15,10 @@ import numpy as np
 from .errors import PcnormalError, WeightsError
 from .progress import ProgressFn
 from .threads import network_threads
+from .wholecloud import QUALITIES as _WHOLE_CLOUD_QUALITIES
 
 METHODS = ("pca", "jet", "mambahfit")
-QUALITIES = ("fast", "balanced", "exact")
+QUALITIES = (*_WHOLE_CLOUD_QUALITIES, "exact")
 ORIENTATIONS = ("none", "viewpoint", "up", "mst")
 VARIANTS = ("ours-l", "ours")
 

@@ -368,7 +368,7 @@ def _features(index: KNNIndex, idx: np.ndarray, ks: int, workers: int, progress=
     for sl in batch_slices(len(idx), 65536):
         nrm, var, _ = multiscale_pca(index, idx[sl], scales=scales, workers=workers)
         normals[sl] = nrm[-1]
-        score[sl] = var[0] if ks == 0 else (1.0 - _abs_cos(nrm[0], nrm[1])) + var[1]
+        score[sl] = _score(nrm, var, len(scales) - 1)
         if progress is not None:
             progress(sl.stop - sl.start)
     return normals, score
