@@ -451,6 +451,49 @@ def test_pcd_binary_compressed_from_literal_only_stream(tmp_path):
     np.testing.assert_array_equal(cloud.properties["hist"], arr["hist"])
 
 
+def test_pcd_binary_compressed_as_pcl_writes_it(tmp_path):
+    # PCL compresses with liblzf itself: an organised depth frame whose invalid pixels are NaN
+    # (long runs, so the stream is mostly back references), with a label and packed rgba.
+    import lzf
+
+    fields = [("label", "U", 4, 1), ("x", "F", 4, 1), ("y", "F", 4, 1), ("z", "F", 4, 1),
+              ("rgba", "U", 4, 1)]
+    width, height = 32, 24
+    r = rng()
+    arr = np.zeros(width * height, dtype=[("label", "<u4"), ("x", "<f4"), ("y", "<f4"),
+                                          ("z", "<f4"), ("rgba", "<u4")])
+    arr["label"] = r.integers(0, 5, len(arr))
+    for c in "xyz":
+        arr[c] = r.normal(size=len(arr))
+    arr["rgba"] = r.integers(0, 2**32, len(arr), dtype=np.uint64)
+    invalid = np.zeros((height, width), bool)
+    invalid[:8] = True
+    invalid[:, :5] = True
+    invalid = invalid.ravel()
+    for c in "xyz":
+        arr[c][invalid] = np.nan
+    f = make_pcd(tmp_path / "frame.pcd", arr, fields, encoding="binary_compressed",
+                 width=width, height=height,
+                 compressor=lambda raw: lzf.compress(raw, 2 * len(raw)))
+    stream = f.read_bytes().split(b"binary_compressed\n", 1)[1][8:]
+    assert len(stream) < len(arr.tobytes()) * 0.8        # the NaN runs did compress
+    expect_error(lambda: pio.read(f), f, "non-finite", "--drop-invalid")
+    cloud = pio.read(f, drop_invalid=True)
+    keep = arr[~invalid]
+    assert len(cloud) == len(keep) and "pcd_organised" not in cloud.meta
+    np.testing.assert_array_equal(raw_bytes(cloud.properties), raw_bytes(keep))
+    np.testing.assert_array_equal(cloud.points,
+                                  np.column_stack([keep[c].astype(np.float64) for c in "xyz"]))
+
+
+def test_pcd_binary_compressed_without_lzf_module(tmp_path, monkeypatch):
+    f = make_pcd(tmp_path / "c.pcd", pcd_points(), encoding="binary_compressed")
+    monkeypatch.setitem(sys.modules, "lzf", None)        # import lzf raises ImportError
+    expect_error(lambda: pio.read(f), f, "needs the lzf module", "python-neo-lzf")
+    g = make_pcd(tmp_path / "b.pcd", pcd_points(), encoding="binary")   # other data still reads
+    assert len(pio.read(g)) == P
+
+
 def test_lzf_decompress_hand_built_stream():
     stream = bytes(
         [0x02]) + b"abc" + bytes([          # literal run "abc"
@@ -807,7 +850,7 @@ def test_unreadable_file_simulated(tmp_path, monkeypatch):
     def denied(*args, **kwargs):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(pio, "open", denied, raising=False)
+    monkeypatch.setattr(pio.files, "open", denied, raising=False)  # where input is opened
     expect_error(lambda: pio.read(f), f, "permission denied")
 
 
