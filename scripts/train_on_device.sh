@@ -14,7 +14,7 @@
 #    checkpoint.pt.part-NN, log.jsonl, config.json, model-fp16.safetensors (when it fits) and
 #    burst.json (device, steps, patches/s, and the form the checkpoint went in: 64 MiB travel
 #    with the work tree, so a large one goes with Adam's moments in bf16, xz-compressed, or
-#    with its momentum zeroed: pcnormal.transfer.export_for_transfer).
+#    with its momentum zeroed: pcnormal.lab.transfer.export_for_transfer).
 # 3. Here again:
 #        scripts/train_on_device.sh import FILES_AT RUN_DIR
 #    puts the checkpoint back into RUN_DIR (keeping this machine's paths and settings) and
@@ -43,7 +43,7 @@ from pathlib import Path
 from pcnormal.datasets import find_meshes, read_list, resolve_list
 from pcnormal.errors import PcnormalError
 from pcnormal.train import load_checkpoint
-from pcnormal.transfer import export_for_transfer
+from pcnormal.lab.transfer import export_for_transfer
 
 run, pack = Path(sys.argv[1]), Path(sys.argv[2])
 MIB = 1 << 20
@@ -119,7 +119,7 @@ import json, os, sys, tarfile, time
 from pathlib import Path
 import torch
 from pcnormal.train import load_checkpoint, read_log, resume_config, train
-from pcnormal.transfer import export_for_transfer, import_transfer, incoming_form
+from pcnormal.lab.transfer import export_for_transfer, import_transfer, incoming_form
 
 minutes, pack, out = float(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
 t0 = time.time()
@@ -185,7 +185,7 @@ import json, sys
 from pathlib import Path
 from pcnormal.errors import PcnormalError
 from pcnormal.train import load_checkpoint
-from pcnormal.transfer import import_transfer
+from pcnormal.lab.transfer import import_transfer
 src, run = Path(sys.argv[1]), Path(sys.argv[2])
 try:
     import_transfer(src, run, force=bool(int(__import__("os").environ.get("FORCE", "0"))))

@@ -141,18 +141,18 @@ def test_stretched_copies_from_make_dataset_and_train(dataset, tmp_path):
 def test_mesh_seed_and_redraw_draw_new_clouds_of_the_same_meshes(dataset, tmp_path, monkeypatch):
     """--mesh-seed is make-dataset's --seed: the run trains on those clouds, and says so;
     --mesh-redraw K draws new ones every K epochs."""
-    import pcnormal.train as tr
     from pcnormal.models import read_weights_metadata
+    from pcnormal.train import data as train_data    # the module that samples the meshes
 
     drawn = {}
-    real = tr.sample_mesh_shapes
+    real = train_data.sample_mesh_shapes
 
     def sample(*args, **kwargs):
         shapes = real(*args, **kwargs)
         drawn[kwargs["seed"]] = {s.name: s.points for s in shapes}
         return shapes
 
-    monkeypatch.setattr(tr, "sample_mesh_shapes", sample)
+    monkeypatch.setattr(train_data, "sample_mesh_shapes", sample)
     meshes = dataset.parent / "meshes"
     for seed, args in ((0, []), (7, ["--mesh-seed", 7])):
         res = run("train", "--meshes", meshes, "--out", tmp_path / f"run{seed}", "--epochs", 1,
@@ -177,10 +177,11 @@ def test_mesh_seed_and_redraw_draw_new_clouds_of_the_same_meshes(dataset, tmp_pa
 
 def test_training_set_too_big_for_memory_is_refused_before_sampling(dataset, tmp_path, monkeypatch):
     import pcnormal.train as tr
+    from pcnormal.train import data as train_data    # where check_memory and sampling look
 
-    monkeypatch.setattr(tr, "available_memory", lambda: 50 << 20)      # 50 MiB
+    monkeypatch.setattr(train_data, "available_memory", lambda: 50 << 20)      # 50 MiB
     sampled = []
-    monkeypatch.setattr(tr, "sample_mesh_shapes", lambda *a, **k: sampled.append(1) or [])
+    monkeypatch.setattr(train_data, "sample_mesh_shapes", lambda *a, **k: sampled.append(1) or [])
     res = run("train", "--meshes", dataset.parent / "meshes", "--stretched-copies", 3,
               "--out", tmp_path / "run", *SMALL)
     assert res.exit_code == 1 and not sampled

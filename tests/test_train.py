@@ -15,9 +15,10 @@ import pytest
 import torch
 
 from pcnormal import train as tr
-from pcnormal import transfer
 from pcnormal.datasets import load_dataset
 from pcnormal.errors import InputError
+from pcnormal.lab import transfer
+from pcnormal.train import loop as train_loop
 
 N = 32   # patch size for the tests (multiple of 4, > K + 1)
 
@@ -271,6 +272,9 @@ def test_checkpoint_is_weights_only_loadable(data_dir, tmp_path):
 
 
 def test_transfer_roundtrip(data_dir, tmp_path):
+    import pcnormal.transfer as old_home   # the module's former name still imports it
+
+    assert old_home.export_for_transfer is transfer.export_for_transfer
     run = tmp_path / "run"
     tr.train(config(data_dir, run, max_steps=1))
     size = (run / "checkpoint.pt").stat().st_size
@@ -491,8 +495,8 @@ def test_max_minutes_counts_the_next_draws_data_build(tmp_path, monkeypatch):
         offset[0] += 600.0
         return load(config, epoch)
 
-    monkeypatch.setattr(tr, "time", Clock())
-    monkeypatch.setattr(tr, "load_training_shapes", slow_load)
+    monkeypatch.setattr(train_loop, "time", Clock())     # the module that runs the loop
+    monkeypatch.setattr(train_loop, "load_training_shapes", slow_load)
     # 15 minutes: the first build and draw 0's two steps fit, a second build does not.
     short = tr.train(redraw_config(meshes, tmp_path / "short", epochs=2, max_minutes=15))
     assert (short.stop_reason, short.global_step, short.epoch) == ("max_minutes", 2, 1)
