@@ -14,78 +14,31 @@ while the network works on the current one.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import functools
 import weakref
 from typing import Callable, Optional, Union
 
 import numpy as np
 import torch
 
+from .device import cpu_has_bf16, resolve_device, resolve_precision
 from .errors import PcnormalError
+from .fastpath import make_inference_fn
 from .patches import FRAME_FLIPS, build_index, extract_patches, flip_frames, to_world
-from .threads import cpu_flags
 
 __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_bf16",
            "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES", "MAX_VIEWS", "average_views"]
 
 DEFAULT_BATCH_SIZE = 64
 # compile="auto" compiles only for jobs at least this large. Compiling costs 25-35 s (1 thread;
-# torch caches it on disk) and then saves ~9 ms per query: examples/torus.ply (6,000 queries,
+# cached in the user cache folder, see pcnormal.fastpath.compiling: a warm cache spares the C++
+# compile of the generated code, not dynamo's tracing and inductor's lowering, 93 s -> 36 s on a
+# loaded 2-core machine) and then saves ~9 ms per query: examples/torus.ply (6,000 queries,
 # Ours-L at N = 448, 1 thread beside a training job) took 131 s compiled, compile included, against
 # 154 s eager, so compiling pays from about 3,500 queries.
 COMPILE_MIN_QUERIES = 4_000
 # views > 1 averages the predictions over the first ``views`` sign patterns of the frame's x and
 # y axes (patches.FRAME_FLIPS): test-time augmentation, ``views`` times the network's work.
 MAX_VIEWS = len(FRAME_FLIPS)
-
-
-@functools.lru_cache(maxsize=1)
-def cpu_has_bf16() -> bool:
-    """True when the CPU has native bf16 matrix support (AMX-BF16 or AVX512-BF16)."""
-    flags = cpu_flags()
-    if flags:
-        return bool(flags & {"amx_bf16", "avx512_bf16"})
-    try:  # non-Linux: torch's dispatch level; AMX implies bf16 tiles
-        return "AMX" in str(torch.backends.cpu.get_cpu_capability()).upper()
-    except Exception:  # noqa: BLE001
-        return False
-
-
-def resolve_device(device: Union[str, torch.device] = "auto") -> torch.device:
-    """"auto" (or None) → CUDA if available, else CPU.
-
-    Raises :class:`~pcnormal.errors.PcnormalError` for "cuda" without CUDA or an unknown name.
-    """
-    if isinstance(device, torch.device):
-        return device
-    d = "auto" if device is None else str(device).lower()
-    if d == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if d.startswith("cuda") and not torch.cuda.is_available():
-        raise PcnormalError("device 'cuda' was requested but this torch build sees no CUDA GPU")
-    if d != "cpu" and not d.startswith("cuda"):
-        raise PcnormalError(f"device must be 'auto', 'cpu' or 'cuda', got {device!r}")
-    return torch.device(d)
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """"auto" (or None) → "bf16" on a bf16-capable CPU (AMX/AVX512-BF16) or CUDA GPU, else "fp32".
-
-    "mixed" (bf16 only in the PSSM) and "fast" (bf16 but for fp32 islands) are fast-path
-    precisions; the plain model has no per-part or per-op precision, so there they resolve to
-    "fp32", the accurate side.
-    """
-    p = "auto" if precision is None else str(precision).lower()
-    if p not in ("auto", "fp32", "mixed", "fast", "bf16"):
-        raise PcnormalError("precision must be 'auto', 'fp32', 'mixed', 'fast' or 'bf16', "
-                            f"got {precision!r}")
-    if p in ("mixed", "fast"):
-        return "fp32"
-    if p != "auto":
-        return p
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    return "bf16" if cpu_has_bf16() else "fp32"
 
 
 def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
@@ -106,7 +59,8 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     index : a :class:`pcnormal.neighbours.KNNIndex` on ``points`` (built if None).
     batch_size : patches built and run per step.
     device : "auto" | "cpu" | "cuda".
-    precision : "auto" | "fp32" | "bf16" (autocast; see :func:`resolve_precision`). On the fast
+    precision : "auto" | "fp32" | "bf16" (autocast; see :func:`pcnormal.device.resolve_precision`,
+        re-exported here as :func:`resolve_precision`). On the fast
         path also "mixed" | "fast", and "auto" means, on bf16 CPUs, "fast" if a one-time check
         on this model's first 32 patches keeps it well within the accuracy guard, else "mixed"
         (see :func:`pcnormal.fastpath.make_inference_fn`; the prepared function, with its
@@ -191,8 +145,6 @@ def _model_signature(model: torch.nn.Module):
 
 
 def _fast_fn(model, prec: str, do_compile: bool):
-    from .fastpath import make_inference_fn
-
     sig = _model_signature(model)
     per_model = _FAST_CACHE.setdefault(model, {})
     key = (prec, do_compile)

@@ -3,6 +3,7 @@
 import contextlib
 import copy
 import io
+import logging
 import os
 from pathlib import Path
 
@@ -359,7 +360,7 @@ def test_inference_fn_pads_partial_micro_batches_and_falls_back_silently(monkeyp
     def broken(fn, **kw):
         raise RuntimeError("no compiler here")
 
-    monkeypatch.setattr(fastpath, "_compile", broken)
+    monkeypatch.setattr(fastpath.runner, "_compile", broken)     # where InferenceFn looks it up
     out_buf, err_buf = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out_buf), contextlib.redirect_stderr(err_buf):
         fn = fastpath.make_inference_fn(m, precision="fp32", compile=True, micro_batch=4)
@@ -403,3 +404,121 @@ def test_train_step_reduces_the_loss_and_skips_non_finite_batches():
     assert step(bad, gt) == (None, {})
     assert all(torch.equal(before[k], v) for k, v in m.state_dict().items()
                if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
+
+
+# ------------------------------------------------------------------------------------------------
+# compiled artefacts: the cache folder and the notice before a cold compile
+# ------------------------------------------------------------------------------------------------
+def test_compiles_and_kernel_builds_are_cached_in_the_user_cache_folder(tmp_path, monkeypatch):
+    from pcnormal.fastpath import compiling
+
+    monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(tmp_path / "pc"))
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+    monkeypatch.delenv("TORCH_EXTENSIONS_DIR", raising=False)
+    assert compiling.use_cache_folder() == tmp_path / "pc" / "inductor"
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "pc" / "inductor")
+    build = kernels.build_directory("pcnormal_cpu_kernels_x")
+    assert build.parent.parent == tmp_path / "pc" / "torch_extensions"
+    assert build.name == "pcnormal_cpu_kernels_x" and torch.__version__ in build.parent.name
+    # torch's default, set by torch._dynamo's import: ours instead, unless the user had set it
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())
+    monkeypatch.setattr(compiling, "_USER_INDUCTOR_DIR", None)
+    assert compiling.use_cache_folder() == tmp_path / "pc" / "inductor"
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())
+    monkeypatch.setattr(compiling, "_USER_INDUCTOR_DIR", default_cache_dir())
+    assert compiling.use_cache_folder() == Path(default_cache_dir())
+    # folders the user chose are kept
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "ext"))
+    assert compiling.use_cache_folder() == tmp_path / "mine"
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "mine")
+    assert kernels.build_directory("k") == tmp_path / "ext" / "k"
+
+
+def _compile_notices(caplog):
+    from pcnormal.fastpath import compiling
+
+    return [r for r in caplog.records if r.name == compiling.__name__
+            and r.getMessage() == compiling.NETWORK_NOTICE]
+
+
+def test_a_cold_compile_is_announced_once_and_a_warm_one_not(tmp_path, monkeypatch, caplog):
+    """The notice comes before the first compile of a graph the inductor folder has not seen, at
+    WARNING on a ``pcnormal.`` logger (the CLI prints those unless --quiet); once compiled, the
+    same model, precision and shape are marked there and a new process says nothing."""
+    from pcnormal.fastpath import compiling
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    compiled = []
+    monkeypatch.setattr(fastpath.runner, "_compile", lambda fn, **kw: compiled.append(1) or fn)
+    monkeypatch.setattr(compiling, "_said", set())
+    m = _calibrated("ours-l", 32, n_blocks=1)
+    pos = _patches(32, q=5, seed=6)
+    caplog.set_level(logging.WARNING, logger="pcnormal")
+    fn = fastpath.make_inference_fn(m, precision="fp32", compile=True, micro_batch=4)
+    out = fn(pos)
+    assert fn.compiled and compiled and out.shape == (5, 3)
+    notes = _compile_notices(caplog)
+    assert len(notes) == 1 and notes[0].levelno == logging.WARNING
+    assert notes[0].name.startswith("pcnormal.")
+    marks = list((tmp_path / "inductor" / compiling._MARKS).iterdir())
+    assert len(marks) == 1                                  # one graph: (4, 32, 3), fp32
+    fn(pos)
+    assert len(_compile_notices(caplog)) == 1
+    # "a new process" (nothing said yet) with the same model: the graph is marked, so no notice
+    monkeypatch.setattr(compiling, "_said", set())
+    fastpath.make_inference_fn(m, precision="fp32", compile=True, micro_batch=4)(pos)
+    assert len(_compile_notices(caplog)) == 1
+    # other weights: another graph, announced (in a new process: once per process)
+    monkeypatch.setattr(compiling, "_said", set())
+    m2 = copy.deepcopy(m)
+    with torch.no_grad():
+        next(m2.parameters()).add_(0.01)
+    fastpath.make_inference_fn(m2, precision="fp32", compile=True, micro_batch=4)(pos)
+    assert len(_compile_notices(caplog)) == 2
+    assert len(list((tmp_path / "inductor" / compiling._MARKS).iterdir())) == 2
+    # eager (compile=False): nothing to announce
+    monkeypatch.setattr(compiling, "_said", set())
+    fastpath.make_inference_fn(m, precision="fp32", compile=False, micro_batch=3)(pos)
+    assert len(_compile_notices(caplog)) == 2
+
+
+def test_the_notice_reaches_stderr_through_the_cli_and_not_with_quiet():
+    """The CLI's --quiet (pcnormal.cli.options.quiet) routes the ``pcnormal`` logger's warnings:
+    one line on stderr, none with -q."""
+    import click
+    from click.testing import CliRunner
+
+    from pcnormal.cli import options
+    from pcnormal.fastpath import compiling
+
+    @click.command()
+    @options.quiet
+    def cmd(quiet):
+        compiling._said.discard(compiling.NETWORK_NOTICE)
+        compiling.notice(compiling.NETWORK_NOTICE)
+
+    loud = CliRunner().invoke(cmd, [])
+    assert loud.exit_code == 0
+    lines = [x for x in loud.stderr.splitlines() if "compiling the MambaH-Fit network" in x]
+    assert len(lines) == 1 and lines[0].startswith("pcnormal: ")
+    quiet = CliRunner().invoke(cmd, ["-q"])
+    assert quiet.exit_code == 0 and "compiling" not in quiet.stderr + quiet.stdout
+
+
+def test_a_kernel_build_is_foreseen_from_its_folder(tmp_path, monkeypatch):
+    from pcnormal.fastpath import compiling
+
+    monkeypatch.setattr(kernels, "_tried", False)
+    monkeypatch.delenv("PCNORMAL_NO_CPP_KERNELS", raising=False)
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    assert compiling.kernels_will_build()                   # no build in the folder
+    name = kernels.extension_name()
+    (tmp_path / name).mkdir()
+    (tmp_path / name / f"{name}.so").touch()
+    assert not compiling.kernels_will_build()               # built before
+    (tmp_path / name / f"{name}.so").unlink()
+    monkeypatch.setattr(kernels, "_tried", True)
+    assert not compiling.kernels_will_build()               # this process tried already

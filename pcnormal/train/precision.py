@@ -1,35 +1,19 @@
-"""The device and autocast precision a training run resolves ``auto`` to."""
+"""The device and autocast precision a training run resolves ``auto`` to (through the one
+resolver, :mod:`pcnormal.device`: bf16 on CUDA devices with bf16 support and on CPUs with AMX,
+else fp32)."""
 from __future__ import annotations
 
 import contextlib
 
 import torch
 
-from ..errors import InputError
-from ..threads import cpu_flags
-
-
-def cpu_has_amx() -> bool:
-    """Whether this CPU has AMX bf16 tiles (Linux /proc/cpuinfo); False when unknown."""
-    return "amx_bf16" in cpu_flags()
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device cuda: no CUDA device is available (use --device cpu)")
-    return dev
+from ..device import cpu_has_amx, resolve_device  # noqa: F401 (re-exported)
+from ..device import resolve_precision as _resolve
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
     """``auto``: bf16 on CUDA devices with bf16 support and on CPUs with AMX, else fp32."""
-    if precision != "auto":
-        return precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    return "bf16" if cpu_has_amx() else "fp32"
+    return _resolve(precision, device, fast="training", cpu_bf16="amx")
 
 
 def _autocast(device: torch.device, precision: str):
