@@ -1,6 +1,7 @@
 """The command line, run through click's CliRunner: formats, pipelines, errors, benchmark."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -159,24 +160,105 @@ def test_fewer_points_than_k_warns_and_works(tmp_path):
     assert np.isfinite(normals).all() and np.allclose(np.linalg.norm(normals, axis=1), 1)
 
 
-@pytest.mark.skipif(not (REPO / "weights" / "mambahfit-ours-l.safetensors").exists(),
-                    reason="shipped weights missing")
-def test_large_default_job_on_cpu_warns_about_time(tmp_path, monkeypatch):
-    from pcnormal.cli import estimate as est_cli
+@pytest.fixture
+def rate_cache(tmp_path, monkeypatch):
+    """The rates cache in a fresh folder (PCNORMAL_CACHE_DIR), any size of sample recorded. The
+    C++ kernels are loaded first, from the real cache, so that they are not rebuilt there."""
+    from pcnormal import rates
+    from pcnormal.models import kernels
 
-    monkeypatch.setattr(est_cli, "LARGE_CPU_JOB", 40)
+    kernels.load()
+    monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(rates, "MIN_SAMPLE_PATCHES", 1)
+    monkeypatch.setattr(rates, "MIN_SAMPLE_SECONDS", 0.0)
+    return tmp_path / "cache"
+
+
+@pytest.fixture
+def tiny_weights(tmp_path):
+    from pcnormal.models import build_model, save_weights
+
+    torch.manual_seed(0)
+    return save_weights(build_model("ours-l", patch_size=64, n_blocks=1),
+                        tmp_path / "tiny.safetensors")
+
+
+def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_cache,
+                                                                 tiny_weights):
+    from pcnormal import rates
+
     path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
-    res = run("estimate", path, "-o", tmp_path / "a.xyz", "--device", "cpu")
-    assert res.exit_code == 0
-    assert "network patches for 300 points (--quality balanced) take about" in res.output
-    from pcnormal.inference import resolve_precision
-    rate = est_cli.CPU_PATCHES_PER_S[resolve_precision("auto", torch.device("cpu"))]
-    assert f"at ~{rate} patches/s" in res.output              # the rate of this CPU's arithmetic
-    assert "--quality fast takes a fraction" in res.output
-    res = run("estimate", path, "-o", tmp_path / "e.xyz", "--device", "cpu", "--quality", "exact")
-    assert res.exit_code == 0 and "300 network patches take about" in res.output
+    args = ["--method", "mambahfit", "--weights", tiny_weights, "--device", "cpu", "--threads", 1]
+    key = rates.network_key("cpu", "auto", 1, None, tiny_weights)
+    assert rates.record(key, 40, 20.0)                    # 2 patches/s: minutes for 300 points
+    res = run("estimate", path, "-o", tmp_path / "a.xyz", *args)
+    assert res.exit_code == 0, res.output
+    from pcnormal.wholecloud import expected_share, settings_for
+
+    n = int(expected_share(settings_for("balanced"), 300) * 300)   # the network's share
+    warning = [line for line in res.output.splitlines() if "take about" in line]
+    assert warning == [f"pcnormal: warning: {path}: MambaH-Fit: about {n} network patches for "
+                       f"300 points (--quality balanced) take about {n / 2 / 60:.1f} min at 2.0 "
+                       "patches/s (measured on this machine, 1 thread, eager); --quality fast "
+                       "takes a fraction of that"]
+    after = rates.load()[key.text()]                      # this run's rate merged in
+    assert after["patches"] > 20 and after["seconds"] != 10.0
+    res = run("estimate", path, "-o", tmp_path / "q.xyz", *args, "--quiet")
+    assert res.exit_code == 0 and res.output == ""        # no warning with --quiet
+    rates.record(key, 10 ** 6, 1.0)                       # now fast: nothing to warn about
+    res = run("estimate", path, "-o", tmp_path / "f.xyz", *args, "--quality", "exact")
+    assert res.exit_code == 0 and "take about" not in res.output
     res = run("estimate", path, "-o", tmp_path / "b.xyz", "--method", "pca")
-    assert res.exit_code == 0 and "takes about" not in res.output    # asked for: no advice
+    assert res.exit_code == 0 and "take about" not in res.output
+
+
+def test_long_job_warning_threshold_and_text():
+    from pcnormal.cli.estimate import LONG_JOB_SECONDS, long_job_message
+    from pcnormal.rates import DEFAULT_CPU_RATE, Rate, RateKey
+
+    measured = Rate(10.0, True, RateKey("cpu x", "ours-l", "auto", 2, True))
+    args = ("in.ply", 6000, 100_000, 1, False, "exact", False)
+    assert long_job_message("in.ply", LONG_JOB_SECONDS, measured, *args[1:]) is None
+    text = long_job_message("in.ply", LONG_JOB_SECONDS + 6, measured, *args[1:])
+    assert text == ("in.ply: MambaH-Fit: 6,000 network patches take about 1.1 min at 10.0 "
+                    "patches/s (measured on this machine, 2 threads, compiled); --quality "
+                    "balanced runs the network where it matters")
+    guess = Rate(DEFAULT_CPU_RATE["fp32"], False)
+    text = long_job_message("in.ply", 7200, guess, 1234, 5678, 2, True, "fast", False)
+    assert text == ("in.ply: MambaH-Fit: about 1,234 network patches for 5,678 points "
+                    "(--quality fast) x 2 views take about 120 min (2.0 h) at 20.0 patches/s "
+                    "(an estimate: no rate measured on this machine yet; `pcnormal info` "
+                    "measures one)")
+    assert long_job_message("in.ply", None, None, *args[1:]) is None       # a GPU, unmeasured
+
+
+@pytest.mark.parametrize("content", [b"{broken", b'{"format": "pcnormal-rates", "rates": 5}'])
+def test_a_corrupt_rate_cache_never_stops_a_run(tmp_path, rate_cache, tiny_weights, content):
+    from pcnormal import rates
+
+    rate_cache.mkdir()
+    (rate_cache / "rates.json").write_bytes(content)
+    path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
+    res = run("estimate", path, "-o", tmp_path / "a.xyz", "--method", "mambahfit", "--weights",
+              tiny_weights, "--quality", "exact", "--threads", 1)
+    assert res.exit_code == 0, res.output
+    assert io.read(tmp_path / "a.xyz").normals.shape == (300, 3)
+    key = rates.network_key("auto", "auto", 1, None, tiny_weights)
+    data = json.loads((rate_cache / "rates.json").read_text())     # replaced by a good one
+    assert data["rates"][key.text()]["patches"] == 300 - 64           # all but the first batch
+
+
+def test_an_unwritable_rate_cache_never_stops_a_run(tmp_path, monkeypatch, tiny_weights):
+    from pcnormal.models import kernels
+
+    kernels.load()
+    (tmp_path / "file").write_text("a file where the cache folder would be")
+    monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(tmp_path / "file" / "cache"))
+    path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
+    res = run("estimate", path, "-o", tmp_path / "a.xyz", "--method", "mambahfit", "--weights",
+              tiny_weights, "--quality", "exact", "--quiet")
+    assert res.exit_code == 0 and res.output == ""
+    assert io.read(tmp_path / "a.xyz").normals.shape == (300, 3)
 
 
 @pytest.mark.skipif(not (REPO / "weights" / "mambahfit-ours-l.safetensors").exists(),

@@ -7,6 +7,7 @@ from .. import __version__
 from .benchmark import benchmark_cmd
 from .compare import compare_cmd
 from .estimate import estimate_cmd
+from .info import info_cmd
 from .make_dataset import make_dataset_cmd
 from .train import train_cmd
 
@@ -22,6 +23,7 @@ cli.add_command(benchmark_cmd)
 cli.add_command(compare_cmd)
 cli.add_command(train_cmd)
 cli.add_command(make_dataset_cmd)
+cli.add_command(info_cmd)
 
 
 def main():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 import sys
 
 import click
@@ -9,7 +10,33 @@ import click
 from ..errors import PcnormalError
 from ..heap import keep_freed_memory
 
-quiet = click.option("--quiet", "-q", is_flag=True, help="No progress bars or summaries on stderr.")
+
+class _WarningLines(logging.Handler):
+    """The library's warnings (logger ``pcnormal``: a C++ kernel build that failed, say) as one
+    ``pcnormal: warning:`` line each on stderr."""
+
+    def emit(self, record):
+        try:
+            click.echo(f"pcnormal: {record.levelname.lower()}: {record.getMessage()}", err=True)
+        except Exception:  # noqa: BLE001 - logging's contract: never raise from emit
+            self.handleError(record)
+
+
+_warning_lines = _WarningLines()
+
+
+def _route_library_warnings(ctx, param, value):
+    """--quiet's callback (click runs it for every command that has the option, given or not):
+    the library's warnings reach stderr through :class:`_WarningLines`, and none with --quiet."""
+    logger = logging.getLogger("pcnormal")
+    if _warning_lines not in logger.handlers:
+        logger.addHandler(_warning_lines)
+    _warning_lines.setLevel(logging.ERROR if value else logging.WARNING)
+    return value
+
+
+quiet = click.option("--quiet", "-q", is_flag=True, callback=_route_library_warnings,
+                     help="No progress bars or summaries on stderr.")
 threads = click.option("--threads", type=click.IntRange(1), default=None,
                        help="CPU threads for neighbour search and the network [default: the "
                             "network uses the cores other jobs leave free, by the load average; "

@@ -2,15 +2,24 @@
 
 The kernels live in ``_cpu_kernels.cpp`` next to this file and are compiled on first use with
 ``torch.utils.cpp_extension.load_inline`` (needs a C++ compiler and ninja; the build, ~30-60 s, is
-cached under ``~/.cache/torch_extensions`` or ``$TORCH_EXTENSIONS_DIR``, in a folder named for this
+cached in the user cache folder (``torch_extensions/`` under :func:`pcnormal.cache.cache_dir`) or
+under ``$TORCH_EXTENSIONS_DIR`` when set (:func:`build_directory`), in a folder named for this
 CPU's instruction set: the build uses ``-march=native``, so a cache shared between machines, a
 home directory on a cluster's nodes say, must not hand one CPU's binary to another, where AVX-512
 code would die of an illegal instruction). torch guards a build with a ``lock`` file in that folder
 and waits, without a time limit, while it exists; a build that was killed (Ctrl-C during the first
 ``pcnormal estimate``, a CI job cancelled) leaves it behind, so :func:`load` first removes a lock
 that no running process holds open (:func:`clear_stale_lock`). When the build is not
-possible, :func:`available` is False and callers fall back to the pure-torch implementations;
-nothing is printed.
+possible, :func:`available` is False, :func:`build_error` says why in one line, and callers fall
+back to the pure-torch implementations; the failure is logged once per process as a warning on
+the ``pcnormal.models.kernels`` logger (one line on stderr where logging is not configured; the
+CLI prints it as ``pcnormal: warning: ...`` and not at all with ``--quiet``). Nothing is logged
+when ``PCNORMAL_NO_CPP_KERNELS`` disables them on purpose.
+
+The source ships as package data (pyproject.toml), and ninja is a dependency of the package:
+torch runs the ``ninja`` executable, which ``pip install`` puts in the environment's ``bin/``,
+not always on ``PATH`` (``venv/bin/pcnormal`` run without activating the venv), so the build
+adds the ``ninja`` package's folder to ``PATH`` when no ``ninja`` is found there.
 
 Registered ops (opaque to ``torch.compile``, with fake-tensor shapes and autograd):
 
@@ -26,7 +35,9 @@ Registered ops (opaque to ``torch.compile``, with fake-tensor shapes and autogra
 
 from __future__ import annotations
 
+import logging
 import os
+import shutil
 import threading
 from pathlib import Path
 from typing import Optional
@@ -41,6 +52,7 @@ _ext = None
 _tried = False
 _error: Optional[str] = None
 _ops_registered = False
+_log = logging.getLogger(__name__)
 
 _DECLS = r"""
 #include <torch/extension.h>
@@ -85,7 +97,7 @@ def extension_name(features: Optional[str] = None) -> str:
 
 def load():
     """The compiled extension module, or None when it cannot be built (reason:
-    :func:`build_error`)."""
+    :func:`build_error`, also logged once as a warning)."""
     global _ext, _tried, _error
     if _tried:
         return _ext
@@ -96,27 +108,85 @@ def load():
             _error = "disabled by PCNORMAL_NO_CPP_KERNELS"
         else:
             try:
-                import contextlib
-                import io
-
-                from torch.utils.cpp_extension import load_inline
-
-                _clear_stale_build_lock(extension_name())
-                src = _SRC.read_text(encoding="utf-8")
-                buf = io.StringIO()
-                with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
-                    _ext = load_inline(name=extension_name(), cpp_sources=[_DECLS, src],
-                                       functions=["scan_fwd", "scan_bwd", "knn_patch",
-                                                  "bn_train_fwd", "bn_train_bwd"],
-                                       extra_cflags=_flags(), extra_ldflags=["-fopenmp"],
-                                       verbose=False)
+                _ext = _build()
             except Exception as exc:  # noqa: BLE001 - no compiler, no ninja, build failure
                 _ext = None
-                _error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1:] or ''}"
+                _error = _summary(exc)
+                _log.warning("the C++ CPU kernels could not be built (%s); MambaH-Fit uses "
+                             "the slower pure-torch path", _error)
         _tried = True
         if _ext is not None:
             _register_ops()
         return _ext
+
+
+def _build():
+    import contextlib
+    import io
+
+    from torch.utils.cpp_extension import load_inline
+
+    if not _SRC.is_file():
+        raise FileNotFoundError(f"{_SRC} is missing (an incomplete install of pcnormal)")
+    folder = build_directory(extension_name())
+    folder.mkdir(parents=True, exist_ok=True)
+    _clear_stale_build_lock(extension_name())
+    src = _SRC.read_text(encoding="utf-8")
+    buf = io.StringIO()
+    torch_log = logging.getLogger("torch.utils.cpp_extension")  # its compiler warnings: the
+    level = torch_log.level                                      # failure is said once, below
+    torch_log.setLevel(logging.ERROR)
+    try:
+        with _ninja_on_path(), contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+            return load_inline(name=extension_name(), cpp_sources=[_DECLS, src],
+                               functions=["scan_fwd", "scan_bwd", "knn_patch",
+                                          "bn_train_fwd", "bn_train_bwd"],
+                               extra_cflags=_flags(), extra_ldflags=["-fopenmp"],
+                               build_directory=str(folder), verbose=False)
+    finally:
+        torch_log.setLevel(level)
+
+
+class _ninja_on_path:
+    """While active: the ``ninja`` package's folder on ``PATH`` if no ``ninja`` is found on it."""
+
+    def __enter__(self):
+        self._old = None
+        if shutil.which("ninja") is not None:
+            return self
+        try:
+            import ninja  # the PyPI package: its executable lies in the environment's bin/
+
+            folder = getattr(ninja, "BIN_DIR", "")
+        except ImportError:
+            folder = ""
+        if folder and os.path.isfile(os.path.join(folder, "ninja")):
+            self._old = os.environ.get("PATH")
+            os.environ["PATH"] = folder + os.pathsep + (self._old or "")
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            os.environ["PATH"] = self._old
+        return False
+
+
+def _summary(exc: BaseException, limit: int = 300) -> str:
+    """One line for a failed build: the exception's first line and, for a compiler failure
+    (torch appends the whole build log), the compiler's first error."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    head = lines[0] if lines else ""
+    if head.startswith("Error building extension"):
+        head = head.split(":", 1)[0]                  # the log follows "Error building ...: "
+        said = [line for line in lines[1:] if " -o " not in line           # not a command
+                and not line.startswith(("[", "FAILED", "ninja:"))]
+        error = next((line for line in said if "error:" in line), None)
+        if error is not None:
+            head += ": " + error[error.index("error:"):]
+        elif said:
+            head += ": " + said[0]
+    text = f"{type(exc).__name__}: {head}" if head else type(exc).__name__
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _lock_is_held(path: Path) -> Optional[bool]:
@@ -179,16 +249,22 @@ def clear_stale_lock(path: Path, *, max_age_s: float = 3600.0, settle_s: float =
     return True
 
 
-def _clear_stale_build_lock(name: str) -> None:
-    # The build folder is torch's choice (TORCH_EXTENSIONS_DIR or its default root); its helper is
-    # private, so a torch without it simply skips the check.
-    try:
-        from torch.utils.cpp_extension import _get_build_directory
+def build_directory(name: str) -> Path:
+    """Where the extension ``name`` is built and cached: ``$TORCH_EXTENSIONS_DIR/name`` when set
+    (torch's rule), else ``torch_extensions/pyXY_torchV/name`` in the user cache folder
+    (:func:`pcnormal.cache.cache_dir`; per Python and torch version, which the binary needs)."""
+    import sys
 
-        folder = Path(_get_build_directory(name, verbose=False))
-    except Exception:  # noqa: BLE001 - private torch API
-        return
-    clear_stale_lock(folder / "lock")
+    from ..cache import cache_dir
+
+    if os.environ.get("TORCH_EXTENSIONS_DIR"):
+        return Path(os.environ["TORCH_EXTENSIONS_DIR"]).expanduser() / name
+    tag = f"py{sys.version_info[0]}{sys.version_info[1]}_torch{torch.__version__}"
+    return cache_dir() / "torch_extensions" / tag / name
+
+
+def _clear_stale_build_lock(name: str) -> None:
+    clear_stale_lock(build_directory(name) / "lock")
 
 
 def available() -> bool:
@@ -197,6 +273,7 @@ def available() -> bool:
 
 
 def build_error() -> Optional[str]:
+    """Why the kernels are not available, in one line (None when built or not tried yet)."""
     return _error
 
 

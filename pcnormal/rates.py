@@ -1,0 +1,309 @@
+"""The network's measured speed on this machine, kept between runs to predict how long a job takes.
+
+Every MambaH-Fit ``pcnormal estimate`` and every ``pcnormal info`` measure how many patches per
+second the network ran at and store it in ``rates.json`` in the user cache folder
+(:func:`pcnormal.cache.cache_dir`), one entry per :class:`RateKey`: the machine (CPU model and
+the instruction-set flags that decide the arithmetic, or the GPU's name), the model (variant,
+patch size and a fingerprint of its architecture), the requested precision, the threads and
+whether the run was compiled. Before a job, :func:`predict` turns the stored rate into seconds;
+with none stored it uses :data:`DEFAULT_CPU_RATE`, a conservative guess, and says so.
+
+A rate counts patch-views (``--views 2`` runs each patch twice) from the second progress
+callback of a network call to its last, so it is the steady throughput (patch building included,
+loading, the precision check and compiling not); :data:`COMPILE_SECONDS` is added for a compiled
+job. Each new measurement is merged with the stored one as ``patches = old / 2 + new`` and
+``seconds = old / 2 + new`` (recent and long runs weigh most).
+
+The cache is an optimisation only: a missing, unreadable or corrupt file reads as empty, and a
+failure to write is ignored, so the cache can never stop a run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+from .cache import cache_dir
+
+__all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS", "cpu_model",
+           "machine", "model_fingerprint", "network_key", "rates_path", "load", "record",
+           "lookup", "predict"]
+
+RATES_FILE = "rates.json"
+FORMAT = "pcnormal-rates"
+FORMAT_VERSION = 1
+#: Patches/s assumed on a CPU before any has been measured, by the arithmetic ``auto`` runs
+#: there: below every rate measured for the fast path (docs/measurements.md: Ours-L at N = 700
+#: ran 43-108 patches/s with bf16 and 43-49 in fp32 on two or one cores), so that the first
+#: prediction errs long.
+DEFAULT_CPU_RATE = {"bf16": 40.0, "fp32": 20.0}
+#: Seconds ``torch.compile`` adds to a compiled CPU job (25-35 s on one thread of the Intel
+#: machine, 56 s on the AVX2 one; inference.COMPILE_MIN_QUERIES).
+COMPILE_SECONDS = 45.0
+#: A network call is measured only over at least this many patch-views and seconds.
+MIN_SAMPLE_PATCHES = 32
+MIN_SAMPLE_SECONDS = 0.2
+#: The instruction-set flags that change the network's arithmetic (bf16, vector width).
+KEY_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "amx_int8")
+#: Model config fields that decide its cost (the loss and initialisation fields do not).
+_ARCH_FIELDS = ("variant", "patch_size", "knn", "fusion", "d_model", "n_blocks", "d_state",
+                "d_conv", "expand", "dt_rank")
+
+
+def cpu_model() -> str:
+    """The CPU's name (``model name`` in /proc/cpuinfo, else :func:`platform.processor`)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith(("model name", "Hardware", "cpu model")):
+                    name = " ".join(line.split(":", 1)[1].split())
+                    if name:
+                        return name
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def key_flags() -> list[str]:
+    """Those of :data:`KEY_FLAGS` this CPU has, in that order."""
+    from .threads import cpu_flags
+
+    have = cpu_flags()
+    return [f for f in KEY_FLAGS if f in have]
+
+
+def machine(device_type: str = "cpu", device_name: Optional[str] = None) -> str:
+    """This machine as a rate key sees it: ``cpu ARCH MODEL [FLAGS]`` or ``cuda GPU-NAME``."""
+    if device_type != "cpu":
+        return f"{device_type} {device_name or 'unknown'}"
+    return f"cpu {platform.machine()} {cpu_model()} [{' '.join(key_flags())}]"
+
+
+def model_fingerprint(config: dict) -> str:
+    """``VARIANT N=PATCH_SIZE #HASH`` for a weights file's config: files of the same architecture
+    (a user's own training of Ours-L, say) share their rates."""
+    arch = {f: config.get(f) for f in _ARCH_FIELDS}
+    digest = hashlib.sha1(json.dumps(arch, sort_keys=True, default=str).encode()).hexdigest()
+    return f"{config.get('variant')} N={config.get('patch_size')} #{digest[:8]}"
+
+
+@dataclass(frozen=True)
+class RateKey:
+    """What a network rate depends on."""
+
+    machine: str
+    model: str
+    precision: str      # as requested ("auto", "fp32", ...): auto resolves the same way here
+    threads: int
+    compiled: bool
+
+    def text(self) -> str:
+        return (f"{self.machine} | {self.model} | {self.precision} | {self.threads} threads | "
+                f"{'compiled' if self.compiled else 'eager'}")
+
+
+@dataclass(frozen=True)
+class Rate:
+    """A rate to predict with: measured (and under which key) or the documented default."""
+
+    patches_per_s: float
+    measured: bool
+    key: Optional[RateKey] = None
+
+
+def network_key(device: str = "auto", precision: str = "auto", threads: Optional[int] = None,
+                model: Optional[str] = None, weights=None, compiled: bool = False,
+                device_obj=None) -> Optional[RateKey]:
+    """The :class:`RateKey` of a MambaH-Fit run with these options (as ``pcnormal estimate``
+    takes them), or None when they do not describe a runnable job (no weights, no such device,
+    an unreadable file): the run itself then says what is wrong."""
+    from .errors import PcnormalError
+    from .estimate import resolve_weights
+    from .inference import resolve_device
+    from .models import read_weights_metadata
+    from .threads import network_threads
+
+    try:
+        dev = device_obj if device_obj is not None else resolve_device(device)
+        path = resolve_weights(model or "ours-l", weights)
+        config = read_weights_metadata(path)["config"]
+        name = None
+        if dev.type == "cuda":
+            import torch
+
+            name = torch.cuda.get_device_name(dev)
+    except (PcnormalError, OSError, RuntimeError, ValueError):
+        return None
+    t = int(threads) if threads is not None else network_threads()
+    return RateKey(machine(dev.type, name), model_fingerprint(config),
+                   str(precision or "auto").lower(), t, bool(compiled and dev.type == "cpu"))
+
+
+def rates_path() -> Path:
+    return cache_dir() / RATES_FILE
+
+
+def _valid(entry) -> bool:
+    try:
+        p, s = float(entry["patches"]), float(entry["seconds"])
+        return math.isfinite(p) and math.isfinite(s) and p > 0 and s > 0
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
+def load() -> dict:
+    """The stored entries, ``{key text: {"machine", "model", "precision", "threads", "compiled",
+    "patches", "seconds", "updated"}}``; empty when the file is missing or unusable, and without
+    the entries that are malformed."""
+    try:
+        data = json.loads(rates_path().read_text(encoding="utf-8"))
+        entries = data["rates"] if data.get("format") == FORMAT else {}
+        return {k: v for k, v in entries.items() if isinstance(k, str) and _valid(v)}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def record(key: RateKey, patches: float, seconds: float) -> bool:
+    """Merge a measurement (``patches`` patch-views in ``seconds``) into the stored rate of
+    ``key``; True when it was written. Never raises for the cache's sake."""
+    if not (patches >= MIN_SAMPLE_PATCHES and seconds >= MIN_SAMPLE_SECONDS
+            and math.isfinite(patches / seconds)):
+        return False
+    entries = load()
+    old = entries.get(key.text(), {"patches": 0.0, "seconds": 0.0})
+    entries[key.text()] = {
+        **dataclasses.asdict(key),
+        "patches": round(float(old["patches"]) / 2 + patches, 3),
+        "seconds": round(float(old["seconds"]) / 2 + seconds, 4),
+        "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    path = rates_path()
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps({"format": FORMAT, "version": FORMAT_VERSION,
+                                   "rates": entries}, indent=1, sort_keys=True) + "\n",
+                       encoding="utf-8")
+        os.replace(tmp, path)
+        return True
+    except OSError:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        return False
+
+
+def lookup(key: RateKey) -> Optional[Rate]:
+    """The stored rate for ``key``; failing that, for the same job eager instead of compiled,
+    then with the most threads below ``key``'s (each slower, so the prediction errs long)."""
+    entries = load()
+    tries = [key] + ([dataclasses.replace(key, compiled=False)] if key.compiled else [])
+    for k in tries:
+        e = entries.get(k.text())
+        if e is not None:
+            return Rate(float(e["patches"]) / float(e["seconds"]), True, k)
+    fewer = []
+    for e in entries.values():
+        try:
+            k = RateKey(str(e["machine"]), str(e["model"]), str(e["precision"]),
+                        int(e["threads"]), bool(e["compiled"]))
+        except (KeyError, TypeError, ValueError):
+            continue
+        same = (k.machine, k.model, k.precision) == (key.machine, key.model, key.precision)
+        if same and k.threads < key.threads and (k.compiled == key.compiled or not k.compiled):
+            fewer.append((k.threads, k.compiled == key.compiled, k, e))
+    if fewer:
+        _, _, k, e = max(fewer, key=lambda t: (t[0], t[1]))
+        return Rate(float(e["patches"]) / float(e["seconds"]), True, k)
+    return None
+
+
+def default_rate(key: RateKey) -> Optional[Rate]:
+    """:data:`DEFAULT_CPU_RATE` for the arithmetic ``key``'s precision runs on this CPU; None
+    for a GPU (no guess worth a warning)."""
+    if not key.machine.startswith("cpu "):
+        return None
+    from .inference import cpu_has_bf16
+
+    bf16 = key.precision != "fp32" and cpu_has_bf16()
+    return Rate(DEFAULT_CPU_RATE["bf16" if bf16 else "fp32"], False, None)
+
+
+def predict(key: RateKey, patches: float) -> tuple[Optional[float], Optional[Rate]]:
+    """Predicted seconds for ``patches`` patch-views under ``key`` and the rate used: the stored
+    one (:func:`lookup`), else the default; (None, None) on a GPU with nothing measured."""
+    rate = lookup(key) or default_rate(key)
+    if rate is None:
+        return None, None
+    return patches / rate.patches_per_s + (COMPILE_SECONDS if key.compiled else 0.0), rate
+
+
+ProgressFn = Callable[[int], None]
+
+
+class RateMeter:
+    """Times network calls through their progress callbacks, then records their rates.
+
+    Wrap the progress callable of a plain run with :meth:`progress`, or the ``phase`` callable of
+    a whole-cloud run with :meth:`phase` (its network phases, not ``calibrate``, which also loads
+    the model and checks its precision). The wrapped callables pass every call on.
+    """
+
+    NETWORK_PHASES = ("network", "refine")
+
+    def __init__(self, views: int = 1, device_type: str = "cpu",
+                 clock: Callable[[], float] = time.perf_counter):
+        self.views = int(views)
+        self.device_type = device_type
+        self._clock = clock
+        self._streams: list[dict] = []
+
+    def progress(self, inner: Optional[ProgressFn], total: int) -> ProgressFn:
+        """A progress callable for one network call over ``total`` queries."""
+        s = {"total": int(total), "n": 0, "t0": None, "t1": None}
+        self._streams.append(s)
+
+        def tick(n: int) -> None:
+            now = self._clock()
+            if s["t0"] is None:
+                s["t0"] = now
+            else:
+                s["n"] += n
+            s["t1"] = now
+            if inner is not None:
+                inner(n)
+        return tick
+
+    def phase(self, inner_phase):
+        def phase(name: str, total: int):
+            inner = inner_phase(name, total) if inner_phase is not None else None
+            return self.progress(inner, total) if name in self.NETWORK_PHASES else inner
+        return phase
+
+    def samples(self) -> dict[bool, tuple[float, float]]:
+        """``{compiled: (patch-views, seconds)}`` over the measured calls."""
+        from .inference import COMPILE_MIN_QUERIES
+
+        out: dict[bool, tuple[float, float]] = {}
+        for s in self._streams:
+            if s["t0"] is None or s["n"] == 0:
+                continue
+            compiled = self.device_type == "cpu" and s["total"] >= COMPILE_MIN_QUERIES
+            p, t = out.get(compiled, (0.0, 0.0))
+            out[compiled] = (p + s["n"] * self.views, t + s["t1"] - s["t0"])
+        return out
+
+    def record(self, key: Optional[RateKey]) -> None:
+        """Store the measured rates under ``key`` (its ``compiled`` set per call)."""
+        if key is None:
+            return
+        for compiled, (patches, seconds) in self.samples().items():
+            record(dataclasses.replace(key, compiled=compiled), patches, seconds)

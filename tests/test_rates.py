@@ -1,0 +1,158 @@
+"""The cache folder rule and the measured network rates (pcnormal.cache, pcnormal.rates)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pcnormal import rates
+from pcnormal.cache import cache_dir
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def key(threads=2, compiled=False, machine="cpu x86_64 Test CPU [avx2]", precision="auto"):
+    return rates.RateKey(machine, "ours-l N=448 #0123abcd", precision, threads, compiled)
+
+
+def test_cache_dir_rule(tmp_path, monkeypatch):
+    monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(tmp_path / "own"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_dir() == tmp_path / "own"
+    monkeypatch.delenv("PCNORMAL_CACHE_DIR")
+    assert cache_dir() == tmp_path / "xdg" / "pcnormal"
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/ignored")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_dir() == tmp_path / "home" / ".cache" / "pcnormal"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert cache_dir() == tmp_path / "home" / ".cache" / "pcnormal"
+    assert not (tmp_path / "home").exists()                     # the rule creates nothing
+
+
+def test_prediction_from_a_stored_rate(cache):
+    k = key()
+    assert rates.record(k, 100, 10.0)
+    seconds, rate = rates.predict(k, 1200)
+    assert rate.measured and rate.key == k and rate.patches_per_s == pytest.approx(10.0)
+    assert seconds == pytest.approx(120.0)
+    assert rates.record(k, 100, 5.0)                 # merged: 100/2 + 100 in 10/2 + 5 s
+    entry = json.loads((cache / "rates.json").read_text())["rates"][k.text()]
+    assert (entry["patches"], entry["seconds"], entry["threads"]) == (150, 10.0, 2)
+    assert rates.predict(k, 1500)[0] == pytest.approx(100.0)
+    # a compiled job with only an eager rate: that rate (slower) plus the compile time
+    seconds, rate = rates.predict(key(compiled=True), 1500)
+    assert rate.key == k and seconds == pytest.approx(100.0 + rates.COMPILE_SECONDS)
+    # more threads than measured: the most threads below (slower); fewer than measured: none
+    assert rates.record(key(threads=1), 100, 20.0)
+    assert rates.lookup(key(threads=4)).key == k
+    assert rates.lookup(key(threads=2)).key == k
+    assert rates.lookup(key(threads=1)).patches_per_s == pytest.approx(5.0)
+    assert rates.lookup(key(precision="fp32")) is None
+    assert rates.lookup(rates.dataclasses.replace(k, model="ours N=700 #ffffffff")) is None
+
+
+def test_default_rate_without_a_measurement(cache, monkeypatch):
+    monkeypatch.setattr("pcnormal.inference.cpu_has_bf16", lambda: True)
+    seconds, rate = rates.predict(key(), 400)
+    assert not rate.measured and rate.key is None
+    assert rate.patches_per_s == rates.DEFAULT_CPU_RATE["bf16"]
+    assert seconds == pytest.approx(400 / rates.DEFAULT_CPU_RATE["bf16"])
+    assert rates.predict(key(precision="fp32"), 400)[1].patches_per_s == \
+        rates.DEFAULT_CPU_RATE["fp32"]
+    monkeypatch.setattr("pcnormal.inference.cpu_has_bf16", lambda: False)
+    assert rates.predict(key(), 400)[1].patches_per_s == rates.DEFAULT_CPU_RATE["fp32"]
+    assert rates.predict(key(machine="cuda NVIDIA H100"), 10 ** 6) == (None, None)
+
+
+@pytest.mark.parametrize("content", [b"{not json", b"\xff\xfe\x00", b"[1, 2]", b"null",
+                                     b'{"format": "pcnormal-rates", "rates": []}',
+                                     b'{"format": "other", "rates": {}}'])
+def test_a_corrupt_cache_file_reads_as_empty_and_is_replaced(cache, content):
+    cache.mkdir()
+    (cache / "rates.json").write_bytes(content)
+    assert rates.load() == {}
+    assert rates.predict(key(), 100)[1].measured is False
+    assert rates.record(key(), 100, 4.0)
+    assert rates.lookup(key()).patches_per_s == pytest.approx(25.0)
+
+
+def test_malformed_entries_are_skipped(cache):
+    cache.mkdir()
+    good = {**rates.dataclasses.asdict(key()), "patches": 50, "seconds": 5}
+    bad = [{**good, "seconds": 0}, {**good, "patches": "many"}, {"machine": "x"}, 7,
+           {**good, "patches": float("nan")}]
+    data = {"format": "pcnormal-rates", "version": 1,
+            "rates": {key().text(): good, **{f"bad{i}": b for i, b in enumerate(bad)}}}
+    (cache / "rates.json").write_text(json.dumps(data))
+    assert list(rates.load()) == [key().text()]
+    assert rates.lookup(key(threads=8)).patches_per_s == pytest.approx(10.0)
+
+
+def test_an_unwritable_cache_never_raises(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(blocker / "cache"))
+    assert rates.record(key(), 100, 4.0) is False
+    assert rates.load() == {} and rates.predict(key(), 100)[1].measured is False
+
+
+def test_too_small_a_sample_is_not_recorded(cache):
+    assert not rates.record(key(), rates.MIN_SAMPLE_PATCHES - 1, 10.0)
+    assert not rates.record(key(), 1000, rates.MIN_SAMPLE_SECONDS / 2)
+    assert not (cache / "rates.json").exists()
+
+
+def test_rate_meter_times_from_the_second_batch(cache, monkeypatch):
+    from pcnormal.inference import COMPILE_MIN_QUERIES
+
+    now = [0.0]
+    meter = rates.RateMeter(views=2, clock=lambda: now[0])
+    seen = []
+
+    def inner_phase(name, total):
+        seen.append((name, total))
+        return lambda n: seen.append(n)
+
+    phase = meter.phase(inner_phase)
+    calibrate = phase("calibrate", 192)
+    for t in (1.0, 2.0):                       # calibrate is not timed (it loads the model)
+        now[0] = t
+        calibrate(96)
+    net = phase("network", COMPILE_MIN_QUERIES)
+    for t, n in ((10.0, 64), (12.0, 64), (13.0, 32)):
+        now[0] = t
+        net(n)
+    refine = phase("refine", 200)
+    for t, n in ((20.0, 64), (21.0, 64), (22.0, 64), (22.5, 8)):
+        now[0] = t
+        refine(n)
+    assert seen[:3] == [("calibrate", 192), 96, 96]              # every call passed on
+    assert meter.samples() == {True: (2 * 96, 3.0), False: (2 * 136, 2.5)}
+    meter.record(key())
+    assert rates.lookup(key()).patches_per_s == pytest.approx(272 / 2.5)
+    assert rates.lookup(key(compiled=True)).patches_per_s == pytest.approx(64.0)
+    plain = rates.RateMeter()
+    tick = plain.progress(None, 10)
+    tick(10)                                   # one batch: nothing to time
+    assert plain.samples() == {}
+
+
+def test_network_key_fingerprints_the_architecture(tmp_path):
+    from pcnormal.models import build_model, save_weights
+
+    a = save_weights(build_model("ours-l", patch_size=64, n_blocks=1), tmp_path / "a.safetensors")
+    b = save_weights(build_model("ours-l", patch_size=64, n_blocks=1, loss_sin=0.5),
+                     tmp_path / "b.safetensors")
+    c = save_weights(build_model("ours-l", patch_size=64, n_blocks=2), tmp_path / "c.safetensors")
+    ka = rates.network_key("cpu", "auto", 3, None, a, compiled=True)
+    assert ka.threads == 3 and ka.compiled and ka.precision == "auto"
+    assert ka.model.startswith("ours-l N=64 #") and ka.machine.startswith("cpu ")
+    assert rates.network_key("cpu", "auto", 3, None, b, compiled=True) == ka    # loss only
+    assert rates.network_key("cpu", "auto", 3, None, c).model != ka.model
+    assert rates.network_key("cpu", "auto", 3, None, tmp_path / "none.safetensors") is None
+    assert Path(rates.rates_path()).name == "rates.json"
