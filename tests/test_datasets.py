@@ -351,3 +351,211 @@ def test_stretched_copies_errors(mesh_dir, tmp_path):
     with pytest.raises(InputError, match="stretched copies must be an integer >= 0"):
         ds.sample_mesh_shapes(mesh_dir, points=100, stretched_copies=-1)
     assert not (tmp_path / "a").exists()
+
+
+# --------------------------------------------------------------------------------- benchmark
+
+BENCH_SUFFIXES = ["", "_noise_white_1.00e-02", "_noise_white_5.00e-02", "_noise_white_1.00e-01",
+                  "_ddist_minmax", "_ddist_minmax_layers"]
+BENCH_LISTS = ["testset_all.txt", "testset_high_noise.txt", "testset_low_noise.txt",
+               "testset_med_noise.txt", "testset_no_noise.txt", "testset_vardensity_gradient.txt",
+               "testset_vardensity_striped.txt"]
+
+
+def run_make_dataset(*args):
+    from click.testing import CliRunner
+
+    from pcnormal.cli.main import cli
+
+    return CliRunner().invoke(cli, ["make-dataset", *map(str, args)], catch_exceptions=False)
+
+
+@pytest.fixture()
+def bench_meshes(tmp_path):
+    """Triangle meshes the lab's make_benchmark.py reads too: a cube (with a face that repeats a
+    vertex and a vertex no face uses, both of which the benchmark keeps) and a ball."""
+    folder = tmp_path / "bench_meshes"
+    folder.mkdir()
+    tris = [[q[0], q[i], q[i + 1]] for q in CUBE_QUADS for i in (1, 2)] + [[0, 0, 1]]
+    write_ply(folder / "tri.ply", np.vstack([CUBE_V, [[2.5, 2.5, 2.5]]]), tris)
+    v, f = icosphere(2)
+    write_ply(folder / "ball.ply", v * 3 + 1, f)
+    return folder
+
+
+def folder_digest(folder):
+    import hashlib
+
+    h = hashlib.sha1()
+    for path in sorted(folder.iterdir()):
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+# What the lab's builder writes for bench_meshes: ``python make_benchmark.py --meshes MESHES
+# --analytic --out OUT --seed 1 --points 1500`` (numpy 2.4), every file's name and bytes.  The
+# README's dev benchmark is that script's output, so a change here means it cannot be rebuilt.
+LAB_DIGEST = "09061aa389d0e36b3a81fec6cfc49a924b24cb2e"
+
+
+def test_benchmark_is_the_lab_builders_byte_for_byte(bench_meshes, tmp_path):
+    out = tmp_path / "bench"
+    res = run_make_dataset(bench_meshes, out, "--benchmark", "--analytic", "--seed", 1,
+                           "--points", 1500, "-q")
+    assert res.exit_code == 0, res.output
+    shapes = ["ball", "tri"] + list(ds.ANALYTIC_SHAPES)
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [n + s + e for n in shapes for s in BENCH_SUFFIXES for e in (".xyz", ".normals", ".pidx")]
+        + BENCH_LISTS)
+    assert folder_digest(out) == LAB_DIGEST
+
+
+def test_benchmark_layout_lists_pidx_noise_and_density(bench_meshes, tmp_path):
+    out = tmp_path / "bench"
+    names = ds.make_benchmark(out, bench_meshes, points=6000, seed=3)
+    assert names == [m + s for m in ("ball", "tri") for s in BENCH_SUFFIXES]
+    assert ds.read_list(out / "testset_no_noise.txt") == ["ball", "tri"]
+    assert ds.read_list(out / "testset_low_noise.txt") == ["ball_noise_white_1.00e-02",
+                                                           "tri_noise_white_1.00e-02"]
+    assert ds.read_list(out / "testset_vardensity_striped.txt") == [
+        "ball_ddist_minmax_layers", "tri_ddist_minmax_layers"]
+    assert ds.read_list(out / "testset_all.txt") == [m + s for s in BENCH_SUFFIXES
+                                                     for m in ("ball", "tri")]
+    shapes = {s.name: s for s in ds.load_dataset(out, "testset_all.txt", require_pidx=True)}
+    for name, shape in shapes.items():
+        assert len(shape.pidx) == min(5000, len(shape)) == len(np.unique(shape.pidx))
+        assert shape.pidx.min() >= 0 and shape.pidx.max() < len(shape)
+        assert np.all(np.diff(shape.pidx) > 0)
+    for mesh in ("ball", "tri"):
+        clean = shapes[mesh]
+        assert len(clean) == 6000
+        lo, hi = clean.points.min(0), clean.points.max(0)      # its own sample's unit box
+        assert abs(np.linalg.norm(hi - lo) - 1.0) < 2e-6 and np.abs(lo + hi).max() < 2e-6
+        for suffix, sigma in ds.NOISE_LEVELS:
+            noisy = shapes[mesh + suffix]
+            np.testing.assert_array_equal(noisy.normals, clean.normals)
+            assert abs(np.std(noisy.points - clean.points) / sigma - 1.0) < 0.05
+        # a density copy keeps a subset of the clean cloud's lines, in order
+        lines = (out / f"{mesh}.xyz").read_text().splitlines()
+        nlines = (out / f"{mesh}.normals").read_text().splitlines()
+        for suffix, _ in ds.DENSITY_VARIANTS:
+            kept = (out / f"{mesh}{suffix}.xyz").read_text().splitlines()
+            assert 0.4 * 6000 < len(kept) < 0.75 * 6000
+            where = {line: i for i, line in enumerate(lines)}
+            idx = np.array([where[line] for line in kept])
+            assert np.all(np.diff(idx) > 0)
+            assert [nlines[i] for i in idx] == (
+                out / f"{mesh}{suffix}.normals").read_text().splitlines()
+    # the cube's normals stay sharp: each is a face axis
+    np.testing.assert_allclose(np.abs(shapes["tri"].normals).max(axis=1), 1.0, atol=1e-6)
+
+
+def test_density_keep_follows_the_profile():
+    x = np.linspace(0.0, 1.0, 200_001)
+    line = np.stack([x, 2 * x, -x], axis=1)          # t along any axis is x or 1 - x
+    for kind, profile in (("gradient", lambda t: 1 - 0.9 * t),
+                          ("striped", lambda t: np.where(np.floor(t * 10) % 2 == 0, 1, 0.15))):
+        keep = ds._density_keep(line, kind, np.random.default_rng(0))
+        bins = np.minimum((x * 20).astype(int), 19)
+        rate = np.bincount(bins, weights=keep) / np.bincount(bins)
+        centre = (np.arange(20) + 0.5) / 20
+        expect = profile(centre)
+        assert (np.abs(rate - expect).max() < 0.02
+                or np.abs(rate - expect[::-1]).max() < 0.02), (kind, rate.round(2))
+    with pytest.raises(ValueError, match="unknown density kind"):
+        ds._density_keep(line, "ramp", np.random.default_rng(0))
+
+
+def test_benchmark_deterministic_and_per_shape(bench_meshes, tmp_path):
+    a, b, c, d = (tmp_path / x for x in "abcd")
+    for out, seed in ((a, 5), (b, 5), (c, 6)):
+        ds.make_benchmark(out, bench_meshes, points=400, seed=seed)
+    assert folder_digest(a) == folder_digest(b)
+    assert (a / "ball.xyz").read_bytes() != (c / "ball.xyz").read_bytes()
+    # a shape's clouds depend on its name and the seed only: not on the other shapes
+    (bench_meshes / "tri.ply").unlink()
+    ds.make_benchmark(d, bench_meshes, analytic=True, points=400, seed=5)
+    for suffix in BENCH_SUFFIXES:
+        for ext in (".xyz", ".normals", ".pidx"):
+            name = f"ball{suffix}{ext}"
+            assert (a / name).read_bytes() == (d / name).read_bytes()
+
+
+def test_benchmark_corner_normals_match_and_chunking_is_exact(bench_meshes):
+    v, f = ds.read_mesh(bench_meshes / "ball.ply")
+    v = ds.benchmark_normalise(v)
+    area2, cn = ds.benchmark_corner_normals(v, f)
+    for slots in (1, 5, 777):
+        a, c = ds.benchmark_corner_normals(v, f, max_slots=slots)
+        assert np.array_equal(a, area2) and np.array_equal(c, cn)
+    a, c = ds.corner_normals(v, f)
+    np.testing.assert_allclose(a, area2, rtol=1e-12)
+    np.testing.assert_allclose(c, cn, atol=1e-12)
+    assert not np.array_equal(cn, np.repeat(c[:, :1], 3, axis=1))   # smooth: corners differ
+
+
+def test_benchmark_analytic_shapes_have_exact_normals(tmp_path):
+    out = tmp_path / "bench"
+    calls = []
+    names = ds.make_benchmark(out, analytic=True, points=3000, seed=0, progress=calls.append)
+    assert calls == [1] * 4 and len(names) == 24
+    assert ds.read_list(out / "testset_no_noise.txt") == list(ds.ANALYTIC_SHAPES)
+    shapes = {}
+    for name in ds.ANALYTIC_SHAPES:
+        s = shapes[name] = ds.load_shape(out, name)
+        assert len(s) == 3000
+        lo, hi = s.points.min(0), s.points.max(0)
+        assert abs(np.linalg.norm(hi - lo) - 1.0) < 2e-6 and np.abs(lo + hi).max() < 2e-6
+    p = shapes["sphere_analytic"]                         # radial normals
+    radial = p.points / np.linalg.norm(p.points, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", radial, p.normals)), 1, atol=1e-4)
+    t = shapes["torus_analytic"]                          # tube centre + r * normal on the ring
+    scale = 0.47 / np.abs(t.points[:, :2]).max()          # the sample's box, not the exact one
+    ring = t.points * scale - 0.12 * t.normals
+    np.testing.assert_allclose(np.linalg.norm(ring[:, :2], axis=1), 0.35, atol=2e-3)
+    np.testing.assert_allclose(ring[:, 2], 0, atol=2e-3)
+    c = shapes["cylinder_analytic"]                       # rims stay sharp: axis or radial
+    cap = np.abs(c.normals[:, 2]) > 0.5
+    assert 0.1 < cap.mean() < 0.3                         # 2 pi r^2 / (2 pi r^2 + 2 pi r h)
+    np.testing.assert_allclose(np.abs(c.normals[cap, 2]), 1, atol=1e-6)
+    np.testing.assert_allclose(c.normals[~cap, 2], 0, atol=1e-6)
+    sh = shapes["sheet_analytic"]                         # unit (-dz/dx, -dz/dy, 1)
+    x, y = (sh.points[:, :2] / (sh.points[:, :2].max(0) - sh.points[:, :2].min(0))).T
+    dzdx = 0.2 * np.cos(2.5 * x) * np.cos(2.5 * y)
+    dzdy = -0.2 * np.sin(2.5 * x) * np.sin(2.5 * y)
+    expect = np.stack([-dzdx, -dzdy, np.ones_like(x)], axis=1)
+    expect /= np.linalg.norm(expect, axis=1, keepdims=True)
+    np.testing.assert_allclose(sh.normals, expect, atol=3e-3)
+    g = ds.load_shape(out, "sphere_analytic_ddist_minmax")
+    assert 0.4 * 3000 < len(g) < 0.75 * 3000
+    best = max(abs(np.mean(g.points @ d > 0) - 0.5)
+               for d in np.eye(3).tolist() + (-np.eye(3)).tolist())
+    assert best > 0.1                                      # a density gradient
+
+
+def test_benchmark_errors(mesh_dir, tmp_path):
+    res = run_make_dataset(mesh_dir, tmp_path / "x", "--analytic")
+    assert res.exit_code == 2 and "--analytic applies to --benchmark" in res.output
+    res = run_make_dataset(mesh_dir, tmp_path / "x", "--benchmark", "--stretched-copies", 1)
+    assert res.exit_code == 2 and "--stretched-copies" in res.output
+    with pytest.raises(InputError, match="nothing to build"):
+        ds.make_benchmark(tmp_path / "y")
+    with pytest.raises(InputError, match="--seed must be >= 0"):
+        ds.make_benchmark(tmp_path / "y", mesh_dir, seed=-1)
+    clash = tmp_path / "clash"
+    clash.mkdir()
+    write_ply(clash / "sphere_analytic.ply", CUBE_V, CUBE_QUADS)
+    with pytest.raises(InputError, match="name of an analytic shape"):
+        ds.make_benchmark(tmp_path / "z", clash, analytic=True)
+    # a bad mesh anywhere in the folder stops the build before anything is written
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    write_ply(flat / "a_good.ply", CUBE_V, CUBE_QUADS)
+    write_ply(flat / "b_flat.ply", [[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]])
+    res = run_make_dataset(flat, tmp_path / "w", "--benchmark")
+    assert res.exit_code != 0 and "b_flat.ply: mesh has zero surface area" in res.output
+    write_ply(flat / "b_flat.ply", [[1, 1, 1], [1, 1, 1], [1, 1, 1]], [[0, 1, 2]])
+    with pytest.raises(InputError, match="b_flat.ply: mesh has zero extent"):
+        ds.make_benchmark(tmp_path / "w", flat)
+    for folder in "xyzw":
+        assert not (tmp_path / folder).exists()

@@ -1,4 +1,5 @@
-"""``pcnormal make-dataset``: sample PCPNet-layout training clouds from triangle meshes."""
+"""``pcnormal make-dataset``: sample PCPNet-layout training clouds, or a test set, from triangle
+meshes."""
 from __future__ import annotations
 
 import click
@@ -20,15 +21,41 @@ from . import options
                    "--max-stretch along each of three random axes), sampled the same way.")
 @click.option("--max-stretch", type=click.FloatRange(1.0), default=1.5, show_default=True,
               help="Largest stretch factor along an axis.")
+@click.option("--benchmark", is_flag=True,
+              help="Write a test set instead: the six clouds per mesh (clean, three noise "
+                   "levels, both density copies) with the PCPNet testset_*.txt lists, for "
+                   "`pcnormal benchmark OUT_DIR`. The same meshes, --analytic, --points and "
+                   "--seed give the same files (the README's dev benchmark is --analytic "
+                   "--seed 1 on the dev meshes).")
+@click.option("--analytic", is_flag=True,
+              help="With --benchmark: add four analytic shapes with exact normals (cylinder, "
+                   "wavy sheet, sphere, torus).")
 @options.quiet
 @options.user_errors
 def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretched_copies,
-                     max_stretch, quiet):
+                     max_stretch, benchmark, analytic, quiet):
     """Sample every mesh in MESHES_DIR (area-uniform, crease-aware normals) into OUT_DIR: clean
-    plus white noise at 0.12%, 0.6% and 1.2% of the bounding-box diagonal, with list files."""
-    from ..datasets import find_meshes, make_dataset
+    plus white noise at 0.12%, 0.6% and 1.2% of the bounding-box diagonal, with list files.
 
+    With --benchmark, a PCPNet-layout test set instead: per mesh (and with --analytic per
+    analytic shape) the clean and noisy clouds of --points points, the gradient and striped
+    density copies (subsets of the clean cloud, about 50-65% of it), each with a 5000-point
+    .pidx, and testset_all.txt plus one testset_*.txt per category.
+    """
+    from ..datasets import ANALYTIC_SHAPES, find_meshes, make_benchmark, make_dataset
+
+    if analytic and not benchmark:
+        raise click.UsageError("--analytic applies to --benchmark only")
+    if benchmark and stretched_copies:
+        raise click.UsageError("--stretched-copies applies to training sets, not --benchmark")
     n_meshes = len(find_meshes(meshes_dir))
+    if benchmark:
+        total = n_meshes + (len(ANALYTIC_SHAPES) if analytic else 0)
+        with progress_bar("sampling shapes", total=total, quiet=quiet) as bar:
+            names = make_benchmark(out_dir, meshes_dir, analytic=analytic, points=points,
+                                   seed=seed, progress=bar)
+        stderr_console(quiet).print(f"wrote {len(names)} clouds ({total} shapes) to {out_dir}")
+        return
     with progress_bar("sampling meshes", total=n_meshes * (stretched_copies + 1),
                       quiet=quiet) as bar:
         names = make_dataset(meshes_dir, out_dir, points=points, seed=seed,
