@@ -6,6 +6,7 @@ else: file handling lives in :mod:`pcnormal.io`, the CLI in :mod:`pcnormal.cli`.
 from __future__ import annotations
 
 import functools
+import logging
 import os
 from pathlib import Path
 from typing import Optional, Sequence
@@ -19,18 +20,73 @@ from .wholecloud import QUALITIES as _WHOLE_CLOUD_QUALITIES
 
 METHODS = ("pca", "jet", "mambahfit")
 QUALITIES = (*_WHOLE_CLOUD_QUALITIES, "exact")
-ORIENTATIONS = ("none", "viewpoint", "up", "mst")
+ORIENTATIONS = ("none", "viewpoint", "up", "mst", "outward")
 VARIANTS = ("ours-l", "ours")
 
-# Shipped weights live in the repository's weights/ folder (next to the package in a source or
-# editable install). PCNORMAL_WEIGHTS_DIR points elsewhere, e.g. for a wheel install.
-WEIGHTS_DIR = Path(os.environ.get("PCNORMAL_WEIGHTS_DIR",
-                                  Path(__file__).resolve().parents[1] / "weights"))
+# Where the shipped weights are found (weights_dir_candidates):
+# 1. $PCNORMAL_WEIGHTS_DIR, when set: only there (it overrides the rest);
+# 2. the package folder pcnormal/weights/: a wheel or `pip install .` puts the repository's weights/
+#    there (pyproject.toml maps the package pcnormal.weights onto that folder);
+# 3. the repository's weights/ beside the package, in a source checkout (a folder with
+#    pyproject.toml above pcnormal/): an editable install or a run from the source tree.
+# A file is taken from the first of these folders that has it.
+_PACKAGE_WEIGHTS = Path(__file__).resolve().parent / "weights"
+_REPOSITORY = Path(__file__).resolve().parents[1]
+DEFAULT_VARIANT = "ours-l"
+_log = logging.getLogger(__name__)
+_fallback_said = False
+
+
+def _weights_name(variant: str) -> str:
+    return f"mambahfit-{variant}.safetensors"
+
+
+def weights_dir_candidates() -> list[Path]:
+    """The folders searched for the shipped weights, in order (see the rule above)."""
+    override = os.environ.get("PCNORMAL_WEIGHTS_DIR")
+    if override:
+        return [Path(override)]
+    folders = [_PACKAGE_WEIGHTS]
+    if (_REPOSITORY / "pyproject.toml").is_file():
+        folders.append(_REPOSITORY / "weights")
+    return folders
+
+
+def weights_dir() -> Path:
+    """The folder the default model's weights come from: the first candidate that has them,
+    else the first candidate that exists, else the first candidate."""
+    folders = weights_dir_candidates()
+    name = _weights_name(DEFAULT_VARIANT)
+    for folder in folders:
+        if (folder / name).is_file():
+            return folder
+    return next((f for f in folders if f.is_dir()), folders[0])
+
+
+# The folder found at import, for callers that read it as a constant; the functions below look
+# again on each call (PCNORMAL_WEIGHTS_DIR set later still counts).
+WEIGHTS_DIR = weights_dir()
 
 
 def shipped_weights(variant: str) -> Path:
-    """Path of the shipped weights file for ``variant`` ("ours-l" or "ours")."""
-    return WEIGHTS_DIR / f"mambahfit-{variant}.safetensors"
+    """Path of the shipped weights file for ``variant`` ("ours-l" or "ours").
+
+    The file in the first folder of :func:`weights_dir_candidates` that has it: with
+    ``PCNORMAL_WEIGHTS_DIR`` set, that folder only; else the installed package's
+    ``pcnormal/weights/`` (a wheel or ``pip install .``), then the repository's ``weights/`` (a
+    source checkout or editable install). Where none has it, the path in the first folder (which
+    does not exist; :func:`resolve_weights` says so).
+    """
+    folders = weights_dir_candidates()
+    for folder in folders:
+        path = folder / _weights_name(variant)
+        if path.is_file():
+            return path
+    return folders[0] / _weights_name(variant)
+
+
+def _searched() -> str:
+    return ", ".join(str(f) for f in weights_dir_candidates())
 
 
 def resolve_weights(variant: str, weights: Optional[str | Path]) -> Path:
@@ -42,14 +98,38 @@ def resolve_weights(variant: str, weights: Optional[str | Path]) -> Path:
         return path
     path = shipped_weights(variant)
     if not path.is_file():
-        raise WeightsError(f"no trained weights are shipped for MambaH-Fit {variant} yet "
-                           f"({path} is missing); pass --weights FILE (e.g. from `pcnormal train`)")
+        raise WeightsError(f"the MambaH-Fit {variant} weights {_weights_name(variant)} are not "
+                           f"found (looked in {_searched()}); pass --weights FILE (e.g. "
+                           f"from `pcnormal train`) or set PCNORMAL_WEIGHTS_DIR")
     return path
 
 
-def default_method() -> str:
-    """"mambahfit" when shipped Ours-L weights exist, else "pca"."""
-    return "mambahfit" if shipped_weights("ours-l").is_file() else "pca"
+def default_method(model: Optional[str] = None, weights: Optional[str | Path] = None) -> str:
+    """The method when none is named: "mambahfit" when the shipped Ours-L weights are found
+    (:func:`shipped_weights`) or a ``model``/``weights`` file is given, else "pca"
+    (:func:`fallback_notice` says why)."""
+    if model is not None or weights is not None:
+        return "mambahfit"
+    return "mambahfit" if shipped_weights(DEFAULT_VARIANT).is_file() else "pca"
+
+
+def fallback_notice() -> Optional[str]:
+    """None when the default model's weights are found; else one line saying that PCA is used
+    instead, and why (for stderr: the fallback is never silent)."""
+    if shipped_weights(DEFAULT_VARIANT).is_file():
+        return None
+    return (f"the default model's weights ({_weights_name(DEFAULT_VARIANT)}) are not found "
+            f"(looked in {_searched()}), so the method is pca, not mambahfit; "
+            f"reinstall pcnormal, set PCNORMAL_WEIGHTS_DIR, or pass --method/--weights")
+
+
+def _say_fallback() -> None:
+    """Log :func:`fallback_notice` once per process (logger ``pcnormal.estimate``)."""
+    global _fallback_said
+    notice = fallback_notice()
+    if notice is not None and not _fallback_said:
+        _fallback_said = True
+        _log.warning(notice)
 
 
 def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[int] = None,
@@ -60,19 +140,25 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
              threads: Optional[int] = None, index=None,
              progress: Optional[ProgressFn] = None, views: int = 1,
              quality: str = "balanced", whole_cloud: bool = False, phase=None,
-             report=None) -> np.ndarray:
+             report=None, meta: Optional[dict] = None, orient_report=None) -> np.ndarray:
     """Estimate unit normals for a point cloud.
 
     Args:
         points: (P, 3) coordinates (any float dtype; work is done in float64 around the centre,
             so coordinates far from the origin lose no precision).
         method: "pca" (plane fit), "jet" (n-jet, Cazals & Pouget) or "mambahfit" (learned);
-            default :func:`default_method` (the shipped Ours-L model).
+            default :func:`default_method`: the shipped Ours-L model, or "pca" where its
+            weights are not found (said once on stderr, through the ``pcnormal`` logger).
         k: neighbourhood size for pca/jet (default: each method's own default).
         order: jet order 1..4 (default 2).
         query_indices: estimate only at these point indices, in this order (default: all).
         orient: "none" (signs as estimated), "viewpoint" (towards ``viewpoint``, default the
-            origin), "up" (towards +z) or "mst" (consistent propagation, outward global sign).
+            origin), "up" (towards +z), "mst" (consistent propagation; closed parts outward,
+            open ones towards the sensor: :mod:`pcnormal.parts`) or "outward" (consistent
+            propagation, every part outward). With ``query_indices``, "mst" and "outward"
+            propagate over the whole cloud and return the query points' signs: pca and jet run
+            at every point for it (the signs are then exactly the whole-cloud run's), MambaH-Fit
+            at the query points only, with PCA normals elsewhere.
         model, weights, device, batch_size, precision: MambaH-Fit options; without ``weights``
             the shipped weights for ``model`` (default "ours-l") are used; with ``weights`` and
             no ``model`` the variant is read from the file.
@@ -93,6 +179,10 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
             given, it is used instead of ``progress`` for that pipeline.
         report: optional :class:`pcnormal.wholecloud.WholeCloudReport`, filled in by the
             whole-cloud pipeline (network share, phases).
+        meta: the file's format data (:attr:`pcnormal.io.PointCloud.meta`): a recorded
+            acquisition viewpoint is the sensor for "mst" when ``viewpoint`` is not given.
+        orient_report: optional :class:`pcnormal.parts.PartReport`, filled in by "mst" with each
+            part's rule (closed/open, outward/sensor/up).
 
     Returns:
         (Q, 3) float64 unit normals in world coordinates, one per query point.
@@ -100,7 +190,10 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
     from . import classical, neighbours
     from .orient import orient as orient_normals
 
-    method = default_method() if method is None else method
+    if method is None:
+        method = default_method(model, weights)
+        if method == "pca":
+            _say_fallback()
     if method not in METHODS:
         raise PcnormalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if views != 1 and method != "mambahfit":
@@ -139,12 +232,25 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         normals = _mambahfit(points, query, index, model, weights, device, batch_size,
                              precision, threads, progress, views)
 
-    if orient != "none":
-        qpoints = points if query is None else points[query]
-        vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
-        normals = orient_normals(qpoints, normals, mode=orient, viewpoint=vp,
-                                 index=index if query is None else None)
-    return normals
+    if orient == "none":
+        return normals
+    vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
+    kw = dict(mode=orient, viewpoint=vp, meta=meta, report=orient_report, workers=workers)
+    if query is None:
+        return orient_normals(points, normals, index=index, **kw)
+    if orient not in ("mst", "outward"):
+        return orient_normals(points[query], normals, **kw)
+    # propagate over the whole cloud: pca and jet (cheap) run everywhere, so the query points
+    # get exactly the whole-cloud run's signs; MambaH-Fit's normals at the queries sit in a PCA
+    # field elsewhere
+    if method in ("pca", "jet"):
+        field = estimate(points, method=method, k=k, order=order, index=index, threads=threads)
+    else:
+        field = classical.pca_normals(points, index=index, workers=workers)
+    field[query] = normals
+    signs = np.sign(np.einsum("ij,ij->i", orient_normals(points, field, index=index, **kw)[query],
+                              normals))
+    return normals * np.where(signs < 0, -1.0, 1.0)[:, None]
 
 
 def _load_cached(path: Path, variant: Optional[str]):
@@ -174,7 +280,7 @@ def _mambahfit(points, query, index, variant, weights, device, batch_size, preci
 
     if variant is not None and variant not in VARIANTS:
         raise PcnormalError(f"unknown model {variant!r}; choose one of {', '.join(VARIANTS)}")
-    path = resolve_weights(variant or "ours-l", weights)
+    path = resolve_weights(variant or DEFAULT_VARIANT, weights)
     net = _load_cached(path, variant)
     kw = {} if batch_size is None else {"batch_size": batch_size}
     before = torch.get_num_threads()

@@ -10,8 +10,12 @@ Modes of :func:`orient`:
 ``up``
     each normal flipped to have n_z >= 0 (terrain, aerial LiDAR).
 ``mst``
-    consistent propagation over a neighbourhood graph (Hoppe et al. 1992), with a defined global
-    sign: outward for closed surfaces.
+    consistent propagation over a neighbourhood graph (Hoppe et al. 1992), then a global sign per
+    connected part by the part's kind (:mod:`pcnormal.parts`): closed parts outward, open parts
+    (single-view scans) towards the sensor (:mod:`pcnormal.sensor`: ``viewpoint``, else the
+    file's, else the origin of a cloud in its sensor's frame), open terrain up.
+``outward``
+    the same propagation with every part outward (what ``mst`` did before it told parts apart).
 
 How ``mst`` works (all steps vectorised; no Python loop over points):
 
@@ -35,16 +39,20 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
 5. **Global sign, per connected component.** Outward: for 26 directions d, the points within 2% of
    the component's extent from its extreme along d lie on the convex hull, where an outward normal
    has n . d > 0; each direction casts a vote sum(n . d) / sum|n . d| over its band and the
-   component is flipped when the votes sum to less than zero. With ``viewpoint`` given, the sign is
-   instead the one that makes most normals face the viewpoint.
+   component is flipped when the votes sum to less than zero. ``mst`` first decides each part's
+   rule (:func:`pcnormal.parts.part_rules`): a part is closed when it has (nearly) no boundary
+   points and its 26 votes agree; closed parts take the outward vote (or, around a given sensor,
+   face it), open parts with a sensor the vote of facing it, open terrain-like parts that of n_z.
 6. **Output.** Each *input* normal keeps its direction and takes the sign that agrees with its
-   oriented guide normal.
+   oriented guide normal; in an open part with a sensor, each normal then faces the sensor
+   unless it is within 2.9 degrees of perpendicular to its line of sight (``GRAZING_COS``),
+   since a single view sees every surface from the sensor's side.
 
 Exact duplicate points are collapsed before all this (copies take their representative's sign).
-Each connected component of the graph is treated as its own closed surface: the inner wall of a
-hollow shell, if it is a separate component, is oriented away from its own centre, and a small
-fragment (a sparse region the kNN graph does not reach) gets a weaker vote. For open surfaces
-(terrain, one-sided scans) outward is undefined; pass ``viewpoint`` or use ``up``/``viewpoint``.
+Each connected component of the graph is its own part: the inner wall of a hollow shell, if it
+is a separate component, is oriented away from its own centre, and a small fragment (a sparse
+region the kNN graph does not reach, under :data:`pcnormal.parts.MIN_PART` points) counts as
+open.
 
 Measured (``python benchmarks/orient_bench.py``, 2 shared vCPUs, kd-tree build included): torus
 and box, clean and sigma = 0.6% of the bbox diagonal, PCA normals at the default k = 150:
@@ -68,10 +76,12 @@ from scipy.sparse.csgraph import (
 )
 
 from .neighbours import KNNIndex, batch_size_for, build_tree
+from .parts import GRAZING_COS, PartReport, part_rules
+from .sensor import Sensor, find_sensor
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "orient", "orient_mst"]
 
-ORIENT_MODES = ("none", "viewpoint", "up", "mst")
+ORIENT_MODES = ("none", "viewpoint", "up", "mst", "outward")
 DEFAULT_MST_K = 10
 DEFAULT_SMOOTH = "auto"
 #: "auto" smoothing: at least SMOOTH_MIN passes, more while the mean |g_i . g_j| over the graph's
@@ -90,6 +100,8 @@ def orient(
     index: Optional[KNNIndex] = None,
     progress: Progress = None,
     workers: int = -1,
+    meta: Optional[dict] = None,
+    report: Optional[PartReport] = None,
 ) -> np.ndarray:
     """Orient unit normals.
 
@@ -97,13 +109,16 @@ def orient(
     ----------
     points : (P, 3) coordinates the normals belong to (world frame, any float dtype).
     normals : (P, 3) normals, signs arbitrary.
-    mode : "none", "viewpoint", "up" or "mst" (see the module docstring).
+    mode : "none", "viewpoint", "up", "mst" or "outward" (see the module docstring).
     viewpoint : (3,) world position; for "viewpoint" the normals face it (default the origin); for
-        "mst" it replaces the outward rule for the global sign of each component.
+        "mst" it is the sensor that open parts face (:mod:`pcnormal.sensor`).
     k : neighbours per point in the "mst" graph.
     index : a prebuilt :class:`~pcnormal.neighbours.KNNIndex` of exactly ``points`` (for "mst").
     progress : optional ``progress(n)`` callable; "mst" advances it over P points.
     workers : kd-tree threads (-1: all cores).
+    meta : the file's format data (:attr:`pcnormal.io.PointCloud.meta`), for "mst": a recorded
+        acquisition viewpoint is the sensor when ``viewpoint`` is not given.
+    report : a :class:`pcnormal.parts.PartReport`, filled in by "mst" with each part's rule.
 
     Returns
     -------
@@ -127,8 +142,11 @@ def orient(
         facing = np.einsum("ij,ij->i", normals, vp - points)
         normals[facing < 0] *= -1.0
         return normals
-    return orient_mst(points, normals, k=k, index=index, viewpoint=viewpoint, progress=progress,
-                      workers=workers)
+    if mode == "outward":
+        return orient_mst(points, normals, k=k, index=index, progress=progress, workers=workers,
+                          rules="outward")
+    return orient_mst(points, normals, k=k, index=index, progress=progress, workers=workers,
+                      sensor=find_sensor(points, viewpoint, meta), report=report)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -144,30 +162,50 @@ def orient_mst(
     smooth: Union[int, str] = DEFAULT_SMOOTH,
     progress: Progress = None,
     workers: int = -1,
+    sensor: Optional[Sensor] = None,
+    rules: str = "parts",
+    report: Optional[PartReport] = None,
 ) -> np.ndarray:
-    """Consistent orientation by MST propagation with an outward global sign (see module doc).
+    """Consistent orientation by MST propagation, with each part's global sign by its rule.
 
-    Exact duplicate points are collapsed first (a kNN graph over many copies of the same point
-    falls apart into small pieces, each with a guessed global sign); every copy then takes the
-    sign of its representative (the copy with the longest normal).
+    ``rules="parts"``: closed parts outward, open ones towards ``sensor`` (or ``viewpoint``,
+    the same as a given sensor), see :mod:`pcnormal.parts`; ``rules="outward"``: every part
+    outward. Exact duplicate points are collapsed first (a kNN graph over many copies of the same
+    point falls apart into small pieces, each with a guessed global sign); every copy then takes
+    the sign of its representative (the copy with the longest normal).
     """
     normals = np.array(normals, dtype=np.float64, copy=True)
     points = np.asarray(points, dtype=np.float64)
+    if sensor is None and viewpoint is not None:
+        sensor = Sensor(np.asarray(viewpoint, dtype=np.float64).reshape(3), "given")
     P = len(points)
     if P == 0:
         return normals
     if P == 1:
-        return orient(points, normals, "viewpoint" if viewpoint is not None else "none", viewpoint)
+        return orient(points, normals, "viewpoint" if sensor is not None else "none",
+                      None if sensor is None else sensor.position)
     if index is None or index.n_points != P:
         index = build_tree(points)
     unit = _unit(normals)
-    guide = _oriented_guide(index, unit, k, viewpoint, smooth, progress, workers)
-    if guide is None:  # exact duplicates: orient the distinct points, then spread to the copies
+    kw = dict(k=k, sensor=sensor, rules=rules, smooth=smooth, workers=workers, report=report)
+    got = _oriented_guide(index, unit, progress=progress, **kw)
+    if got is None:  # exact duplicates: orient the distinct points, then spread to the copies
         first, inverse = _unique_rows(index.centred_points, -np.linalg.norm(normals, axis=1))
-        sub = points[first]
-        guide = _oriented_guide(build_tree(sub), unit[first], k, viewpoint, smooth, None, workers,
-                                allow_duplicates=True)[inverse]
+        guide, face = _oriented_guide(build_tree(points[first]), unit[first], progress=None,
+                                      allow_duplicates=True, **kw)
+        guide, face = guide[inverse], face[inverse]
+    else:
+        guide, face = got
     normals[np.einsum("ij,ij->i", normals, guide) < 0] *= -1.0
+    if face.any():
+        # open parts seen from the sensor: each normal faces it, unless nearly perpendicular to
+        # its line of sight (there the propagated sign stands)
+        v = sensor.position - points[face]
+        n = unit[face]
+        c = np.einsum("ij,ij->i", n, v) / np.maximum(np.linalg.norm(v, axis=1), 1e-300)
+        sel = np.nonzero(face)[0][np.abs(c) > GRAZING_COS]
+        flip = sel[np.einsum("ij,ij->i", normals[sel], sensor.position - points[sel]) < 0]
+        normals[flip] *= -1.0
     return normals
 
 
@@ -184,10 +222,12 @@ def _unique_rows(x: np.ndarray, tiebreak: np.ndarray):
     return order[new], inverse
 
 
-def _oriented_guide(index: KNNIndex, unit: np.ndarray, k: int, viewpoint, smooth: int,
-                    progress: Progress, workers: int, allow_duplicates: bool = False):
-    """Steps 1-5 of the module doc: (P, 3) consistently oriented guide normals, in input order;
-    ``None`` when the cloud holds exact duplicate points (unless ``allow_duplicates``)."""
+def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Optional[Sensor],
+                    rules: str, smooth, progress: Progress, workers: int,
+                    report: Optional[PartReport], allow_duplicates: bool = False):
+    """Steps 1-5 of the module doc: ((P, 3) consistently oriented guide normals, (P,) bool:
+    the points of open parts that face the sensor), in input order; ``None`` when the cloud
+    holds exact duplicate points (unless ``allow_duplicates``)."""
     P = index.n_points
     # Work in the index's spatial order (point r of the working arrays is cloud point perm[r]):
     # neighbours are then close in memory, which makes every gather below 2-3x faster on
@@ -238,17 +278,34 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, k: int, viewpoint, smooth
     rel = np.where(np.einsum("ij,ij->i", guide, guide[parent]) < 0, -1.0, 1.0)
     sign = _path_products(parent, rel)
     guide = guide * sign[:, None]
-    # 5. global sign per component
-    if viewpoint is not None:
-        vp = np.asarray(viewpoint, dtype=np.float64).reshape(3) - index.centre
-        vote = np.bincount(labels, weights=np.sign(np.einsum("ij,ij->i", guide, vp - pts)),
-                           minlength=n_comp)
+    # 5. global sign per component, by its rule (pcnormal.parts)
+    face = np.zeros(P, dtype=bool)
+    votes = _outward_votes(pts, guide, labels, n_comp, per_direction=True)
+    outward = votes.sum(axis=0)
+    if rules == "outward":
+        vote = outward
     else:
-        vote = _outward_votes(pts, guide, labels, n_comp)
+        agreement = np.divide(np.abs(outward), np.abs(votes).sum(axis=0),
+                              out=np.zeros(n_comp), where=outward != 0)
+        part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
+                                   report))
+        vote = outward.copy()
+        towards = np.isin(part, ("inward", "sensor"))
+        if towards.any():
+            s = np.asarray(sensor.position, dtype=np.float64) - index.centre
+            facing = np.bincount(labels, weights=np.sign(np.einsum("ij,ij->i", guide, s - pts)),
+                                 minlength=n_comp)
+            vote[towards] = facing[towards]
+        up = part == "up"
+        if up.any():
+            vote[up] = np.bincount(labels, weights=guide[:, 2], minlength=n_comp)[up]
+        face = (part == "sensor")[labels]
     guide[(vote < 0)[labels]] *= -1.0
     oriented = np.empty_like(guide)
     oriented[perm] = guide  # back in input order
-    return oriented
+    face_out = np.empty_like(face)
+    face_out[perm] = face
+    return oriented, face_out
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -352,17 +409,18 @@ def _directions() -> np.ndarray:
 
 
 def _outward_votes(pts: np.ndarray, n: np.ndarray, labels: np.ndarray, n_comp: int,
-                   band: float = 0.02) -> np.ndarray:
-    """Per-component outward vote (> 0: the normals already point outward)."""
-    vote = np.zeros(n_comp)
-    for d in _directions():
+                   band: float = 0.02, per_direction: bool = False) -> np.ndarray:
+    """Per-component outward vote (> 0: the normals already point outward); with
+    ``per_direction`` the (26, n_comp) votes of the single directions (each in [-1, 1])."""
+    votes = np.zeros((len(_directions()), n_comp))
+    for i, d in enumerate(_directions()):
         proj = pts @ d  # (P,)
         nd = n @ d  # (P,)
         if n_comp == 1:
             hi, lo = proj.max(), proj.min()
             sel = proj >= hi - band * (hi - lo)
             den = np.abs(nd[sel]).sum()
-            vote[0] += nd[sel].sum() / den if den > 0 else 0.0
+            votes[i, 0] = nd[sel].sum() / den if den > 0 else 0.0
             continue
         hi = np.full(n_comp, -np.inf)
         lo = np.full(n_comp, np.inf)
@@ -371,5 +429,5 @@ def _outward_votes(pts: np.ndarray, n: np.ndarray, labels: np.ndarray, n_comp: i
         sel = proj >= (hi - band * (hi - lo))[labels]
         num = np.bincount(labels[sel], weights=nd[sel], minlength=n_comp)
         den = np.bincount(labels[sel], weights=np.abs(nd[sel]), minlength=n_comp)
-        vote += np.divide(num, den, out=np.zeros(n_comp), where=den > 0)
-    return vote
+        votes[i] = np.divide(num, den, out=np.zeros(n_comp), where=den > 0)
+    return votes if per_direction else votes.sum(axis=0)

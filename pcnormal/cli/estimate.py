@@ -9,16 +9,15 @@ import click
 from .. import io
 from ..classical import DEFAULT_PCA_K
 from ..errors import InputError
-from ..estimate import METHODS, ORIENTATIONS, QUALITIES, default_method, estimate
+from ..estimate import METHODS, ORIENTATIONS, QUALITIES, default_method, estimate, \
+    fallback_notice
 from ..progress import phase_progress, progress_bar
 from . import options
 
 FORMATS = ["ply", "xyz", "pcd", "las", "laz"]
-# A job whose network share is this many patches gets a warning on the CPU: the fast path runs
-# at roughly 50-140 patches/s on a 2-core AMX machine with bf16 and about 40-50 on 2-core AMD
-# machines (README, Speed), so 20,000 patches take several minutes.
-LARGE_CPU_JOB = 20_000
-CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
+# A MambaH-Fit job whose network part is predicted to take longer than this gets a warning: the
+# prediction uses the rate measured on this machine (pcnormal.rates), else a conservative default.
+LONG_JOB_SECONDS = 60.0
 
 
 @click.command("estimate")
@@ -28,8 +27,8 @@ CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
                    "The format follows the extension unless --format is given. With several "
                    "INPUTs, a folder (created if missing) that receives NAME_normals.EXT for each.")
 @click.option("--method", type=click.Choice(METHODS), default=None,
-              help="Estimator [default: mambahfit with the shipped Ours-L weights; pca while "
-                   "none are shipped].")
+              help="Estimator [default: mambahfit with the shipped Ours-L weights, or with "
+                   "--model/--weights; pca, with a warning, where those weights are not found].")
 @click.option("-k", "k", type=click.IntRange(1), default=None,
               help=f"Neighbours for pca/jet [default: {DEFAULT_PCA_K}, chosen on the dev "
                    f"benchmark; about 20 suits clean, sharp-featured data].")
@@ -39,12 +38,15 @@ CPU_PATCHES_PER_S = {"bf16": 100, "fp32": 50}
                    "write only those points, in the file's order (one INPUT only).")
 @click.option("--orient", type=click.Choice(ORIENTATIONS), default="none", show_default=True,
               help="none: signs as the estimator left them (arbitrary); viewpoint: towards "
-                   "--viewpoint; up: towards +z (terrain, aerial LiDAR); mst: consistent "
-                   "propagation over a neighbour graph, outward on closed surfaces.")
+                   "--viewpoint, per point; up: towards +z (terrain, aerial LiDAR); mst: "
+                   "consistent propagation over a neighbour graph, then per connected part: "
+                   "closed ones outward, open ones (single-view scans) towards the sensor "
+                   "(--viewpoint, else the file's, else the origin of a cloud in its sensor's "
+                   "frame), terrain up; outward: the same propagation, every part outward.")
 @click.option("--viewpoint", type=str, default=None,
               help="X,Y,Z for --orient viewpoint [default: 0,0,0, the scanner for most scans]; "
-                   "with --orient mst, each part's global sign faces it instead of outward "
-                   "(one-sided scans).")
+                   "with --orient mst, the sensor that open parts face (closed parts stay "
+                   "outward unless they enclose it).")
 @click.option("--input-format", type=click.Choice(FORMATS), default=None,
               help="Format of INPUT (required when INPUT is -).")
 @click.option("--format", "output_format", type=click.Choice(FORMATS), default=None,
@@ -99,7 +101,11 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
         except OSError as err:
             raise InputError(f"{output}: cannot create output folder ({err.strerror})") from None
 
-    method = method or default_method()
+    if method is None:
+        method = default_method(model, weights)
+        notice = fallback_notice() if method == "pca" else None
+        if notice is not None:          # said even with --quiet: the answer is not the default's
+            click.echo(f"pcnormal: warning: {notice}", err=True)
     options.network_heap(method)
     if method == "mambahfit" and k is not None:
         options.warn("-k applies to pca and jet only; MambaH-Fit uses its own patch size", quiet)
@@ -139,6 +145,7 @@ def _output_paths(inputs, output, output_format) -> list:
 def _estimate_one(input_path, output, method, *, k, order, query_indices, orient,
                   viewpoint, input_format, output_format, drop_invalid, overwrite, quality, model,
                   weights, device, batch_size, precision, views, threads, quiet) -> None:
+    from ..parts import PartReport
     from ..wholecloud import WholeCloudReport, expected_share, settings_for
 
     cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
@@ -152,37 +159,40 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
     n_patches = n_query
     if whole:
         n_patches = int(expected_share(settings_for(quality), n_query) * n_query)
-    if method == "mambahfit" and n_patches * views >= LARGE_CPU_JOB:
-        from ..inference import resolve_device, resolve_precision
+    key = None
+    if method == "mambahfit":
+        from ..inference import COMPILE_MIN_QUERIES
+        from ..rates import network_key
 
-        dev = resolve_device(device)
-        if dev.type == "cpu":
-            rate = CPU_PATCHES_PER_S[resolve_precision("auto", dev)]
-            minutes = n_patches * views / rate / 60
-            what = (f"about {n_patches:,} network patches for {n_query:,} points "
-                    f"(--quality {quality})" if whole else f"{n_query:,} network patches")
-            hint = ("; --quality fast takes a fraction of that" if whole and quality != "fast"
-                    else "; --quality balanced runs the network where it matters"
-                    if not whole and query is None else "")
-            options.warn(f"{input_path}: MambaH-Fit: {what} take about {_duration(minutes)} on "
-                         f"this CPU at ~{rate} patches/s{hint}", quiet)
+        key = network_key(device, precision, threads, model, weights,
+                          compiled=n_patches >= COMPILE_MIN_QUERIES)
+        _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query, quiet)
+    meter = _rate_meter(key, views)
 
     t0 = time.perf_counter()
     report = WholeCloudReport()
+    parts = PartReport()
     if whole:
         with phase_progress(quiet=quiet) as phase:
             normals = estimate(cloud.points, method=method, orient=orient, viewpoint=viewpoint,
                                model=model, weights=weights, device=device,
+                               meta=cloud.meta, orient_report=parts,
                                batch_size=batch_size, precision=precision, views=views,
-                               threads=threads, quality=quality, phase=phase, report=report)
+                               threads=threads, quality=quality, report=report,
+                               phase=phase if meter is None else meter.phase(phase))
     else:
         with progress_bar(f"{method} normals", total=n_query, quiet=quiet) as progress:
             normals = estimate(cloud.points, method=method, k=k, order=order,
                                query_indices=query, orient=orient, viewpoint=viewpoint,
                                model=model, weights=weights, device=device,
+                               meta=cloud.meta, orient_report=parts,
                                batch_size=batch_size, precision=precision, views=views,
-                               threads=threads, quality=quality, progress=progress)
+                               threads=threads, quality=quality,
+                               progress=progress if meter is None
+                               else meter.progress(progress, n_query))
     seconds = time.perf_counter() - t0
+    if meter is not None:
+        meter.record(key)                   # this machine's rate, for the next prediction
     result = cloud if query is None else cloud.take(query)
     io.write(result, normals, output, output_format, overwrite=overwrite)
     if output != "-" and not quiet:
@@ -192,13 +202,65 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
                     f"{100 * report.network_share:.1f} %")
         elif method == "mambahfit":
             how += " at every point" if query is None else " at the query points"
+        if parts.rules:
+            click.echo(f"pcnormal: orient {orient}: {parts.summary()}", err=True)
         click.echo(f"wrote {n_query} normals ({how}, orient {orient}) to {output} in "
                    f"{seconds:.1f} s", err=True)
 
 
+def _rate_meter(key, views):
+    """A :class:`pcnormal.rates.RateMeter` for a MambaH-Fit run with a rate key, else None."""
+    if key is None:
+        return None
+    from ..rates import RateMeter
+
+    return RateMeter(views=views, device_type=key.machine.split(" ", 1)[0])
+
+
+def _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query, quiet):
+    """One line on stderr when the network part is predicted to take over
+    :data:`LONG_JOB_SECONDS` (see :func:`long_job_message`)."""
+    if key is None or quiet:
+        return
+    from ..rates import predict
+
+    seconds, rate = predict(key, n_patches * views)
+    message = long_job_message(input_path, seconds, rate, n_patches, n_query, views, whole,
+                               quality, query is not None)
+    if message is not None:
+        options.warn(message, quiet)
+
+
+def long_job_message(input_path, seconds, rate, n_patches, n_query, views, whole, quality,
+                     has_query) -> "str | None":
+    """The warning for a predicted ``seconds`` of network time at ``rate``
+    (:class:`pcnormal.rates.Rate`), or None at or below :data:`LONG_JOB_SECONDS`."""
+    if seconds is None or rate is None or not seconds > LONG_JOB_SECONDS:
+        return None
+    what = (f"about {n_patches:,} network patches for {n_query:,} points (--quality {quality})"
+            if whole else f"{n_patches:,} network patches")
+    if views > 1:
+        what += f" x {views} views"
+    if rate.measured:
+        k = rate.key
+        source = (f"measured on this machine, {k.threads} thread{'s' if k.threads != 1 else ''}"
+                  f", {'compiled' if k.compiled else 'eager'}")
+    else:
+        source = "an estimate: no rate measured on this machine yet; `pcnormal info` measures one"
+    hint = ("; --quality fast takes a fraction of that" if whole and quality != "fast"
+            else "; --quality balanced runs the network where it matters"
+            if not whole and not has_query else "")
+    return (f"{input_path}: MambaH-Fit: {what} take about {_duration(seconds / 60)} at "
+            f"{_rate(rate.patches_per_s)} patches/s ({source}){hint}")
+
+
 def _duration(minutes: float) -> str:
-    if minutes < 1.5:
-        return f"{max(1, round(minutes * 60))} s"
+    if minutes < 10:
+        return f"{minutes:.1f} min"
     if minutes < 90:
         return f"{minutes:.0f} min"
-    return f"{minutes / 60:.1f} h"
+    return f"{minutes:.0f} min ({minutes / 60:.1f} h)"
+
+
+def _rate(patches_per_s: float) -> str:
+    return f"{patches_per_s:.1f}" if patches_per_s < 100 else f"{patches_per_s:.0f}"

@@ -1,0 +1,145 @@
+"""Orientation of single-view scans and of sparse queries, by estimator: today's rule against the
+per-part rule of ``--orient mst``.
+
+Clouds, each with an exact orientation truth:
+  street-N   a synthetic 64-ring LiDAR sweep (pcnormal.scans.street_scene: ground, house fronts,
+             cars, posts, bushes) from sensor position N, in the sensor's frame (60 m range);
+             truth: the ray-cast surface normal, facing the sensor
+  MESH-vN    a depth-camera view (320 x 240, 60 x 45 degrees) of a mesh from --meshes standing on
+             a floor, in the camera's frame (z-buffer of a dense surface sample); truth as above
+  REAL       real depth frames (--real: PCD files with the sensor at the origin, e.g. the PCL
+             sample frames); truth: a correct normal faces the sensor, n . (0 - p) > 0
+Orientations: ``outward`` (every part outward: what ``--orient mst`` did before parts) and
+``mst`` (closed parts outward, open parts towards the sensor; no --viewpoint given, so the
+sensor comes from the cloud: the origin of a sensor-frame cloud). Score: % of normals correct.
+
+Queries (``--queries``): each mesh sampled at 100k points (clean and at sigma = 0.6 % of the
+bbox diagonal), 2,500 random query points; ``--orient mst`` with the query points alone, before
+(orienting the queries among themselves) and now (propagating over the whole cloud), scored
+against the exact outward normals, with the whole-cloud run's score beside it.
+
+Usage::
+
+    python benchmarks/orient_scans.py --meshes MESH_DIR --real PCD_DIR --out orient.json
+    python benchmarks/orient_scans.py --estimators pca,jet          # no network: minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pcnormal import io, scans
+from pcnormal.datasets import MeshSampler, read_mesh
+from pcnormal.estimate import estimate
+from pcnormal.orient import orient
+
+STREET_SENSORS = [(3.0, 0.5, 1.8), (-20.0, -2.0, 1.8), (25.0, 3.0, 1.8)]
+VIEW_AZIMUTHS = (0.3, 2.2)
+
+
+def street_scans():
+    scene = scans.street_scene(0)
+    for i, s in enumerate(STREET_SENSORS):
+        p, n = scans.raycast(scene, s, scans.lidar_rays(), max_range=60.0)
+        yield f"street-{i}", p - np.asarray(s), n
+
+
+def mesh_scans(mesh: Path, rng: np.random.Generator):
+    v, f = read_mesh(mesh)
+    pts, nrm = MeshSampler(v, f).sample(1_500_000, rng)
+    z0 = pts[:, 2].min()
+    floor = np.c_[rng.uniform(-1, 1, (400_000, 2)), np.full(400_000, z0)]
+    P = np.r_[pts, floor]
+    N = np.r_[nrm, np.tile([0.0, 0.0, 1.0], (len(floor), 1))]
+    for j, az in enumerate(VIEW_AZIMUTHS):
+        cam = np.array([1.3 * np.cos(az), 1.3 * np.sin(az), z0 + 0.6])
+        p, n = scans.zbuffer_scan(P, N, cam, scans.camera_rays(-cam + [0, 0, 0.3 * z0]))
+        yield f"{mesh.stem}-v{j}", p - cam, n
+
+
+def real_frames(folder: Path):
+    for f in sorted(folder.glob("*.pcd")):
+        c = io.read(f, drop_invalid=True)
+        yield f.stem, c.points, None
+
+
+def _normals(points, method, quality):
+    return estimate(points, method=method, quality=quality)
+
+
+def _score(points, oriented, truth):
+    ref = -points if truth is None else truth
+    return 100.0 * float(np.mean(np.einsum("ij,ij->i", oriented, ref) > 0))
+
+
+def run_scans(clouds, estimators, quality, rows):
+    for name, p, truth in clouds:
+        row = {"cloud": name, "points": len(p)}
+        for method in estimators:
+            t = time.perf_counter()
+            n = _normals(p, method, quality)
+            row[f"{method} s"] = round(time.perf_counter() - t, 1)
+            for mode in ("outward", "mst"):
+                row[f"{method} {mode}"] = round(_score(p, orient(p, n, mode), truth), 2)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+
+
+def run_queries(meshes, estimators, quality, rows, seed=0):
+    rng = np.random.default_rng(seed)
+    for mesh in meshes:
+        v, f = read_mesh(mesh)
+        p0, n = MeshSampler(v, f).sample(100_000, np.random.default_rng(seed))
+        for sigma in (0.0, 0.006):
+            p = p0 + rng.normal(size=p0.shape) * sigma
+            q = rng.choice(len(p), 2500, replace=False)
+            row = {"cloud": f"{mesh.stem} sigma {sigma}"}
+            for method in estimators:
+                got = estimate(p, method=method, orient="mst", query_indices=q, quality="exact")
+                before = orient(p[q], got, "outward")
+                row[f"{method} before"] = round(_score(None, before, n[q]), 2)
+                row[f"{method} now"] = round(_score(None, got, n[q]), 2)
+                if method != "mambahfit":
+                    whole = estimate(p, method=method, orient="mst")
+                    row[f"{method} whole"] = round(_score(None, whole, n), 2)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--meshes", type=Path, nargs="*", default=[],
+                    help="mesh files (PLY/OBJ/OFF) for the camera views and the queries")
+    ap.add_argument("--real", type=Path, default=None, help="folder of real PCD frames")
+    ap.add_argument("--estimators", default="pca,jet,mambahfit")
+    ap.add_argument("--quality", default="fast", help="MambaH-Fit's --quality on the scans")
+    ap.add_argument("--queries", action="store_true", help="also the sparse-query table")
+    ap.add_argument("--no-scans", action="store_true")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    estimators = args.estimators.split(",")
+    rows, qrows = [], []
+    if not args.no_scans:
+        clouds = list(street_scans())
+        rng = np.random.default_rng(0)
+        for m in args.meshes:
+            clouds += list(mesh_scans(m, rng))
+        if args.real is not None:
+            clouds += list(real_frames(args.real))
+        run_scans(clouds, estimators, args.quality, rows)
+    if args.queries:
+        run_queries(args.meshes, estimators, args.quality, qrows)
+    result = {"machine": platform.processor() or platform.machine(), "scans": rows,
+              "queries": qrows, "quality": args.quality}
+    if args.out is not None:
+        args.out.write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
