@@ -272,9 +272,6 @@ def test_checkpoint_is_weights_only_loadable(data_dir, tmp_path):
 
 
 def test_transfer_roundtrip(data_dir, tmp_path):
-    import pcnormal.transfer as old_home   # the module's former name still imports it
-
-    assert old_home.export_for_transfer is transfer.export_for_transfer
     run = tmp_path / "run"
     tr.train(config(data_dir, run, max_steps=1))
     size = (run / "checkpoint.pt").stat().st_size

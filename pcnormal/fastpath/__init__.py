@@ -44,7 +44,7 @@ from .forward import (_USE_BN_KERNEL, FastMambaHFit, _bn_apply, _causal_conv,  #
                       _gather, _lin_bn, _max_k)
 from .precision import (FAST_OPS, MIXED_PARTS, PRECISIONS, _apply_precision,  # noqa: F401
                         resolve_fast_precision)
-from .runner import (_INFERENCE_COMPILE_OK, CHECK_MAX_DEG, CHECK_MEAN_DEG,  # noqa: F401
+from .runner import (CHECK_MAX_DEG, CHECK_MEAN_DEG,  # noqa: F401
                      CHECK_PATCHES, DEFAULT_MICRO_BATCH, InferenceFn, make_inference_fn)
 from .trainstep import (LOSS_PARTS, TRAIN_COMPILED_PARTS, TrainStep, _LossModule,  # noqa: F401
                         make_train_step)

@@ -37,8 +37,6 @@ CHECK_PATCHES = 32
 CHECK_MEAN_DEG = 0.08
 CHECK_MAX_DEG = 1.0
 
-_INFERENCE_COMPILE_OK: Dict[tuple, bool] = {}
-
 
 class InferenceFn:
     """``fn(pos) -> normals``: the fast inference path built by :func:`make_inference_fn`.
@@ -73,6 +71,7 @@ class InferenceFn:
         self._compiled_fn = None
         self._shape_failed: set = set()
         self._state_digest: Optional[str] = None
+        self._compiled_shapes: set = set()        # input shapes this graph has compiled for
         # One call at a time: the function is shared (pcnormal.estimate caches models, and
         # pcnormal.inference one function per model), and auto's check may switch its precision.
         self._lock = threading.Lock()
@@ -90,7 +89,7 @@ class InferenceFn:
                 import torch._inductor.config as icfg
 
                 t0 = time.perf_counter()
-                first = not _INFERENCE_COMPILE_OK.get((id(self), key), False)
+                first = key not in self._compiled_shapes
                 graph = self._graph_key(key) if first else None
                 if graph is not None and not compiling.graph_cached(graph):
                     compiling.notice(compiling.NETWORK_NOTICE)      # inductor's cache is cold
@@ -98,7 +97,7 @@ class InferenceFn:
                     out = self._compiled_fn(x)[0]
                 if first:
                     self.compile_seconds += time.perf_counter() - t0
-                    _INFERENCE_COMPILE_OK[(id(self), key)] = True
+                    self._compiled_shapes.add(key)
                     if graph is not None:
                         compiling.mark_graph_cached(graph)
                 self.compiled = True
@@ -174,8 +173,7 @@ class InferenceFn:
         self.precision = "mixed"
         self._bf16 = _apply_precision(self.net, "mixed")
         self._compiled_fn = None                                          # a fresh graph
-        for key in [k for k in _INFERENCE_COMPILE_OK if k[0] == id(self)]:
-            del _INFERENCE_COMPILE_OK[key]
+        self._compiled_shapes.clear()
         return self._batches(x)
 
 
