@@ -86,7 +86,10 @@ def run_scans(clouds, estimators, quality, rows):
             n = _normals(p, method, quality)
             row[f"{method} s"] = round(time.perf_counter() - t, 1)
             for mode in ("outward", "mst"):
-                row[f"{method} {mode}"] = round(_score(p, orient(p, n, mode), truth), 2)
+                got = orient(p, n, mode)
+                row[f"{method} {mode}"] = round(_score(p, got, truth), 2)
+                if truth is not None:        # the real frames' criterion, for comparison
+                    row[f"{method} {mode} facing"] = round(_score(p, got, None), 2)
         rows.append(row)
         print(json.dumps(row), flush=True)
 
