@@ -11,6 +11,10 @@ needs every normal to point to the same side.
     python examples/poisson.py                       # PCA k = 20, mst orientation
     python examples/poisson.py --method mambahfit    # the shipped learned model (about 2 min)
     python examples/poisson.py --orient none         # the failure case
+    # a scan-sized cloud: the default estimate on the command line, then Poisson on its output
+    python examples/make_examples.py --points 100000 --out /tmp/torus100k.ply
+    pcnormal estimate /tmp/torus100k.ply --orient mst -o /tmp/torus100k_normals.ply
+    python examples/poisson.py --normals /tmp/torus100k_normals.ply --depth 8
 
 Writes the mesh to /tmp/torus_poisson.ply (or --out).
 """
@@ -40,15 +44,24 @@ def main() -> None:
     ap.add_argument("--trim", type=float, default=0.0,
                     help="drop this fraction of the least-supported vertices (open scans: ~0.05)")
     ap.add_argument("--out", default="/tmp/torus_poisson.ply")
+    ap.add_argument("--normals", default=None,
+                    help="a cloud with oriented normals (e.g. pcnormal estimate's output): "
+                         "reconstruct from it instead of estimating")
     args = ap.parse_args()
     try:
         import open3d as o3d
     except ImportError as exc:
         raise SystemExit(f"this example needs open3d: pip install -e '.[open3d]' ({exc})")
 
-    cloud = io.read(args.cloud)
-    k = args.k if args.k is not None else (20 if args.method != "mambahfit" else None)
-    normals = pcnormal.estimate(cloud.points, method=args.method, k=k, orient=args.orient)
+    if args.normals is not None:
+        cloud = io.read(args.normals)
+        if cloud.normals is None:
+            raise SystemExit(f"{args.normals}: no normals in this file")
+        normals, args.method = cloud.normals, f"normals of {args.normals}"
+    else:
+        cloud = io.read(args.cloud)
+        k = args.k if args.k is not None else (20 if args.method != "mambahfit" else None)
+        normals = pcnormal.estimate(cloud.points, method=args.method, k=k, orient=args.orient)
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
     pcd.normals = o3d.utility.Vector3dVector(normals)
@@ -62,7 +75,9 @@ def main() -> None:
     dist = torus_distance(verts)
     diag = np.linalg.norm(cloud.points.max(0) - cloud.points.min(0))
     volume = mesh.get_volume() if mesh.is_watertight() else float("nan")
-    print(f"{args.method} normals, orient {args.orient}: {len(mesh.triangles)} triangles, "
+    how = (args.method if args.normals is not None
+           else f"{args.method} normals, orient {args.orient}")
+    print(f"{how}: {len(mesh.triangles)} triangles, "
           f"vertex distance to the true torus: mean {100 * dist.mean() / diag:.3f} %, "
           f"max {100 * dist.max() / diag:.2f} % of the bbox diagonal; "
           f"watertight {mesh.is_watertight()}, volume {volume:.4f} "

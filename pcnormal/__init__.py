@@ -14,5 +14,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 from .errors import InputError, PcnormalError, WeightsError  # noqa: E402
 from .estimate import estimate  # noqa: E402
+from .tiles import estimate_tiled  # noqa: E402
 
-__all__ = ["estimate", "PcnormalError", "InputError", "WeightsError", "__version__"]
+__all__ = ["estimate", "estimate_tiled", "PcnormalError", "InputError", "WeightsError",
+           "__version__"]

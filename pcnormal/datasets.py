@@ -499,6 +499,16 @@ class MeshSampler:
         return density_sample(self.sample, self.vertices[np.unique(self.faces)], n, kind, rng)
 
 
+def _density_prob(t: np.ndarray, kind: str) -> np.ndarray:
+    """Keep probability at position ``t`` in [0, 1] along the density axis: falling linearly
+    from 1 to 0.1 (``gradient``) or alternating 1 / 0.15 in ten bands (``striped``)."""
+    if kind == "gradient":
+        return 1.0 - 0.9 * t
+    if kind == "striped":
+        return np.where(np.floor(t * 10).astype(int) % 2 == 0, 1.0, 0.15)
+    raise ValueError(f"unknown density kind {kind!r}")
+
+
 def density_sample(sample: Callable, support: np.ndarray, n: int, kind: str,
                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """``n`` points of ``sample(m, rng) -> (points, normals)`` thinned to a density that varies
@@ -512,14 +522,7 @@ def density_sample(sample: Callable, support: np.ndarray, n: int, kind: str,
     got_p, got_n, have = [], [], 0
     while have < n:
         p, nn = sample(2 * n, rng)
-        t = (p @ axis - lo) / span
-        if kind == "gradient":
-            prob = 1.0 - 0.9 * t
-        elif kind == "striped":
-            prob = np.where(np.floor(t * 10).astype(int) % 2 == 0, 1.0, 0.15)
-        else:
-            raise ValueError(f"unknown density kind {kind!r}")
-        keep = rng.random(len(p)) < prob
+        keep = rng.random(len(p)) < _density_prob((p @ axis - lo) / span, kind)
         got_p.append(p[keep])
         got_n.append(nn[keep])
         have += int(keep.sum())
@@ -935,13 +938,7 @@ def _density_keep(points: np.ndarray, kind: str, rng: np.random.Generator) -> np
     axis = _unit(rng.normal(size=(1, 3)))[0]
     t = points @ axis
     t = (t - t.min()) / max(t.max() - t.min(), 1e-12)
-    if kind == "gradient":
-        prob = 1.0 - 0.9 * t
-    elif kind == "striped":
-        prob = np.where(np.floor(t * 10).astype(int) % 2 == 0, 1.0, 0.15)
-    else:
-        raise ValueError(f"unknown density kind {kind!r}")
-    return rng.random(len(points)) < prob
+    return rng.random(len(points)) < _density_prob(t, kind)
 
 
 def benchmark_clouds(name: str, sample: Callable, points: int = 100_000,

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from click.testing import CliRunner
 
 from pcnormal import io
@@ -172,15 +171,6 @@ def rate_cache(tmp_path, monkeypatch):
     monkeypatch.setattr(rates, "MIN_SAMPLE_PATCHES", 1)
     monkeypatch.setattr(rates, "MIN_SAMPLE_SECONDS", 0.0)
     return tmp_path / "cache"
-
-
-@pytest.fixture
-def tiny_weights(tmp_path):
-    from pcnormal.models import build_model, save_weights
-
-    torch.manual_seed(0)
-    return save_weights(build_model("ours-l", patch_size=64, n_blocks=1),
-                        tmp_path / "tiny.safetensors")
 
 
 def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_cache,

@@ -29,15 +29,6 @@ def cache(tmp_path, monkeypatch):
     return tmp_path / "cache"
 
 
-@pytest.fixture
-def tiny_weights(tmp_path):
-    from pcnormal.models import build_model, save_weights
-
-    torch.manual_seed(0)
-    return save_weights(build_model("ours-l", patch_size=64, n_blocks=1),
-                        tmp_path / "tiny.safetensors")
-
-
 def test_json_fields_match_the_library(cache):
     from pcnormal.estimate import VARIANTS, default_method, resolve_weights, shipped_weights
     from pcnormal.fastpath import resolve_fast_precision

@@ -32,3 +32,14 @@ def test_poisson_example_needs_oriented_normals(tmp_path):
     bad = re.search(pat, _run("examples/poisson.py", "--orient", "none",
                               "--out", str(tmp_path / "b.ply")))
     assert bad and bad.group(1) == "False"          # unoriented normals: a broken surface
+
+
+def test_poisson_example_reconstructs_from_a_file_of_normals(tmp_path):
+    pytest.importorskip("open3d")
+    normals = tmp_path / "torus_normals.ply"
+    subprocess.run([sys.executable, "-m", "pcnormal", "estimate", "examples/torus.ply",
+                    "--method", "pca", "-k", "20", "--orient", "mst", "-o", str(normals),
+                    "--quiet"], cwd=REPO, check=True)
+    out = _run("examples/poisson.py", "--normals", str(normals), "--out", str(tmp_path / "m.ply"))
+    m = re.search(r"watertight (\w+), volume ([\d.na]+) \(exact ([\d.]+)\)", out)
+    assert m and m.group(1) == "True" and abs(float(m.group(2)) / float(m.group(3)) - 1) < 0.02

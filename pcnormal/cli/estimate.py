@@ -60,13 +60,22 @@ LONG_JOB_SECONDS = 60.0
                    "scan, fewer on denser ones) and carries its accuracy to the rest; fast at "
                    "about 2 %%; exact at every point (hours per million points on a CPU). With "
                    "--query-indices the network runs at exactly those points.")
+@click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
+              help="Estimate in spatial tiles with halos on a local Dask cluster of this many "
+                   "processes (needs the dask extra); 1: in this process.")
+@click.option("--scheduler", type=str, default=None,
+              help="ADDRESS of an existing Dask scheduler that estimates the tiles.")
+@click.option("--tile-points", type=click.IntRange(1), default=None,
+              help="Estimate in tiles of about this many points (with --workers/--scheduler: "
+                   "default 1,000,000); pca, jet and --quality exact equal the untiled run.")
 @options.network
 @options.threads
 @options.quiet
 @options.user_errors
 def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpoint,
-                 input_format, output_format, drop_invalid, overwrite, quality, model, weights,
-                 device, batch_size, precision, views, threads, quiet):
+                 input_format, output_format, drop_invalid, overwrite, quality, workers,
+                 scheduler, tile_points, model, weights, device, batch_size, precision, views,
+                 threads, quiet):
     """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, LAS/LAZ, or - for stdin).
 
     Several INPUTs are done one after the other in one process (the network is loaded, and on
@@ -117,8 +126,16 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
         options.warn("--quality applies to whole clouds; with --query-indices the network runs "
                      "at exactly those points", quiet)
     quality = quality or "balanced"
+    tiled = None
+    if workers > 1 or scheduler is not None or tile_points is not None:
+        if query_indices is not None:
+            raise click.UsageError("--query-indices cannot be combined with tiles "
+                                   "(--workers, --scheduler, --tile-points)")
+        from ..tiles import DEFAULT_TILE_POINTS
+        tiled = dict(workers=workers, scheduler=scheduler,
+                     tile_points=tile_points or DEFAULT_TILE_POINTS)
     for inp, out in zip(inputs, outputs):
-        _estimate_one(inp, out, method, k=k, order=order,
+        _estimate_one(inp, out, method, k=k, order=order, tiled=tiled,
                       query_indices=query_indices, orient=orient, viewpoint=vp,
                       input_format=input_format, output_format=output_format,
                       drop_invalid=drop_invalid, overwrite=overwrite, quality=quality,
@@ -142,9 +159,25 @@ def _output_paths(inputs, output, output_format) -> list:
     return paths
 
 
+def _tile_lines(phase):
+    """``tile_done(n_done, n_tiles)`` for :func:`pcnormal.estimate_tiled`: one bar on a terminal,
+    else one phase line per tile done."""
+    state = {}
+
+    def line(done, total):
+        if "bar" not in state:
+            state["bar"] = phase("tiles", total)
+        if state["bar"] is not None:
+            state["bar"](1)
+        else:
+            click.echo(f"pcnormal: tile {done}/{total} done", err=True)
+    return line
+
+
 def _estimate_one(input_path, output, method, *, k, order, query_indices, orient,
                   viewpoint, input_format, output_format, drop_invalid, overwrite, quality, model,
-                  weights, device, batch_size, precision, views, threads, quiet) -> None:
+                  weights, device, batch_size, precision, views, threads, quiet,
+                  tiled=None) -> None:
     from ..parts import PartReport
     from ..wholecloud import WholeCloudReport, expected_share, settings_for
 
@@ -167,12 +200,24 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
         key = network_key(device, precision, threads, model, weights,
                           compiled=n_patches >= COMPILE_MIN_QUERIES)
         _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query, quiet)
-    meter = _rate_meter(key, views)
+    meter = _rate_meter(key, views) if tiled is None else None
 
     t0 = time.perf_counter()
     report = WholeCloudReport()
     parts = PartReport()
-    if whole:
+    tile_stats = {}
+    if tiled is not None:
+        from ..tiles import estimate_tiled
+
+        with phase_progress(quiet=quiet) as phase:
+            normals = estimate_tiled(cloud.points, method=method, k=k, order=order,
+                                     orient=orient, viewpoint=viewpoint, meta=cloud.meta,
+                                     orient_report=parts, model=model, weights=weights,
+                                     device=device, batch_size=batch_size, precision=precision,
+                                     views=views, threads=threads, quality=quality,
+                                     tile_done=None if quiet else _tile_lines(phase),
+                                     stats=tile_stats, **tiled)
+    elif whole:
         with phase_progress(quiet=quiet) as phase:
             normals = estimate(cloud.points, method=method, orient=orient, viewpoint=viewpoint,
                                model=model, weights=weights, device=device,
@@ -197,7 +242,11 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
     io.write(result, normals, output, output_format, overwrite=overwrite)
     if output != "-" and not quiet:
         how = method
-        if whole:
+        if tiled is not None:
+            how += f" in {tile_stats['tiles']} tiles"
+            if method == "mambahfit":
+                how += f" ({quality})"
+        elif whole:
             how += (f" {quality}: network at {report.n_network:,} points = "
                     f"{100 * report.network_share:.1f} %")
         elif method == "mambahfit":

@@ -1,0 +1,185 @@
+"""Tiled estimation (pcnormal.tiles): tiles and halos, the halo check, tiled == untiled, Dask."""
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from pcnormal import PcnormalError, estimate, estimate_tiled, synthetic
+from pcnormal.tiles import _estimate_tile, _tile_args, first_halo, make_tiling
+
+
+@pytest.fixture(scope="module")
+def torus():
+    p, n = synthetic.torus(12000, seed=3)
+    return p + np.array([5e5, 4e6, 100.0]), n          # LiDAR-like offsets
+
+
+@pytest.fixture(scope="module")
+def box():
+    return synthetic.box(12000, seed=4)
+
+
+def _angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", a, b)), 0, 1)))
+
+
+def test_tiles_cover_every_point_once(torus):
+    p, _ = torus
+    tiling = make_tiling(p, tile_points=1500)
+    assert len(tiling.tiles) >= 4
+    own = np.concatenate([t.own for t in tiling.tiles])
+    assert np.array_equal(np.sort(own), np.arange(len(p)))          # each point exactly once
+    for t in tiling.tiles:
+        assert np.all(p[t.own] >= t.lo) and np.all(p[t.own] <= t.hi)
+    mean = len(p) / len(tiling.tiles)
+    assert 500 < mean < 4500                                         # about the target size
+    assert len(make_tiling(p, tile_points=len(p)).tiles) == 1
+
+
+@pytest.mark.parametrize("method,k", [("pca", 30), ("jet", 20)])
+@pytest.mark.parametrize("shape", ["torus", "box"])
+def test_tiled_equals_untiled_bitwise(method, k, shape, request):
+    p, n = request.getfixturevalue(shape)
+    untiled = estimate(p, method=method, k=k)
+    stats = {}
+    tiled = estimate_tiled(p, method=method, k=k, tile_points=2000, stats=stats)
+    assert stats["tiles"] >= 4
+    assert np.array_equal(tiled, untiled)                            # bit for bit
+    assert np.median(_angle_deg(tiled, n)) < 5.0                     # and right
+
+
+def test_halo_check_triggers_and_fixes_a_small_halo(torus):
+    p, _ = torus
+    untiled = estimate(p, method="pca", k=30)
+    stats = {}
+    tiled = estimate_tiled(p, method="pca", k=30, tile_points=2000, halo=1e-3, stats=stats)
+    assert stats["reruns"] > 0
+    assert np.array_equal(tiled, untiled)
+    # the check is what makes it right: the same small halo, unchecked (k=None), is wrong at the
+    # tile edges, and checked, it refuses the tile
+    tiling = make_tiling(p, tile_points=2000)
+    centre = 0.5 * (tiling.lo + tiling.hi)
+    tile = max(tiling.tiles, key=lambda t: len(t.own))
+    args = _tile_args(p, tile, tiling, centre, 1e-3, 30)
+    normals, failing = _estimate_tile(*args, "pca", {"k": 30})
+    assert normals is None and failing > 0
+    unchecked, _ = _estimate_tile(*args[:-1], None, "pca", {"k": 30})
+    assert not np.array_equal(unchecked, untiled[tile.own])
+    good = _tile_args(p, tile, tiling, centre, first_halo(p, 30), 30)
+    normals, failing = _estimate_tile(*good, "pca", {"k": 30})
+    assert failing is None and np.array_equal(normals, untiled[tile.own])
+
+
+def test_orientation_of_the_assembled_cloud(torus):
+    p, n = torus
+    untiled = estimate(p, method="pca", k=30, orient="outward")
+    tiled = estimate_tiled(p, method="pca", k=30, tile_points=2000, orient="outward")
+    assert np.array_equal(tiled, untiled)
+    assert np.mean(np.einsum("ij,ij->i", tiled, n) > 0) > 0.995
+
+
+def test_mambahfit_per_point_tiled_equals_untiled(tiny_weights):
+    p, _ = synthetic.torus(1000, seed=5)
+    kw = dict(weights=tiny_weights, quality="exact", device="cpu", precision="fp32", threads=1)
+    untiled = estimate(p, method="mambahfit", **kw)
+    stats = {}
+    tiled = estimate_tiled(p, method="mambahfit", tile_points=300, stats=stats, **kw)
+    assert stats["tiles"] >= 3
+    # the same patches; the network's float32 batches differ (measured max 2e-7 here, 1.1e-6
+    # on 6000 points)
+    assert np.abs(tiled - untiled).max() < 1e-5
+
+
+def test_mambahfit_whole_cloud_runs_per_tile(tiny_weights):
+    p, _ = synthetic.torus(1000, seed=5)
+    kw = dict(weights=tiny_weights, device="cpu", precision="fp32", threads=1)
+    stats = {}
+    tiled = estimate_tiled(p, method="mambahfit", tile_points=300, stats=stats, **kw)
+    assert stats["tiles"] >= 3 and np.allclose(np.linalg.norm(tiled, axis=1), 1.0)
+    # each tile is the whole-cloud run on its points + halo, answered at its own points
+    tiling = make_tiling(p, tile_points=300)
+    tile = tiling.tiles[0]
+    args = _tile_args(p, tile, tiling, 0.5 * (tiling.lo + tiling.hi), stats["halo"], None)
+    direct = estimate(args[0], method="mambahfit", query_indices=np.arange(args[1]),
+                      whole_cloud=True, **kw)
+    assert np.array_equal(tiled[tile.own], direct)
+
+
+def test_mambahfit_per_point_patch_size_sets_the_halo(tiny_weights):
+    from pcnormal.tiles import neighbourhood_size
+
+    assert neighbourhood_size("mambahfit", {"weights": tiny_weights, "quality": "exact"}) == 64
+    assert neighbourhood_size("mambahfit", {"weights": tiny_weights}) is None
+    assert neighbourhood_size("pca", {}) == 150 and neighbourhood_size("jet", {"k": 12}) == 12
+
+
+def test_missing_dask_is_one_line(torus, monkeypatch):
+    p, _ = torus
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with pytest.raises(PcnormalError) as err:
+        estimate_tiled(p, method="pca", workers=2)
+    msg = str(err.value)
+    assert "\n" not in msg and "'distributed'" in msg and "pcnormal[dask]" in msg
+
+
+def test_bad_arguments(torus):
+    p, _ = torus
+    with pytest.raises(PcnormalError, match="workers"):
+        estimate_tiled(p, method="pca", workers=0)
+    with pytest.raises(PcnormalError, match="query_indices"):
+        estimate_tiled(p, method="pca", query_indices=[0, 1])
+
+
+def test_cli_tile_points_equals_untiled(tmp_path, torus):
+    from pcnormal.cli.main import cli
+
+    p, _ = torus
+    src = tmp_path / "t.xyz"
+    np.savetxt(src, p[:6000])
+    outs = []
+    for extra in ([], ["--tile-points", "1500"]):
+        out = tmp_path / f"o{len(extra)}.xyz"
+        res = CliRunner().invoke(cli, ["estimate", str(src), "-o", str(out), "--method", "pca",
+                                       "-k", "20", *extra], catch_exceptions=False)
+        assert res.exit_code == 0, res.output
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+    assert "tile 1/" in res.output and "tiles" in res.output
+    res = CliRunner().invoke(cli, ["estimate", str(src), "--method", "pca", "--workers", "2",
+                                   "--query-indices", str(src)])
+    assert res.exit_code != 0 and "--query-indices" in res.output
+
+
+def test_local_cluster_two_workers(torus):
+    pytest.importorskip("distributed")
+    p, _ = torus
+    untiled = estimate(p, method="pca", k=30)
+    stats = {}
+    done = []
+    tiled = estimate_tiled(p, method="pca", k=30, tile_points=3000, workers=2, stats=stats,
+                           tile_done=lambda i, n: done.append((i, n)))
+    assert np.array_equal(tiled, untiled)
+    assert done[-1] == (stats["tiles"], stats["tiles"]) and len(done) == stats["tiles"]
+
+
+def test_existing_scheduler_library_and_cli(tmp_path, torus):
+    distributed = pytest.importorskip("distributed")
+    from pcnormal.cli.main import cli
+
+    p, _ = torus
+    p = p[:6000]
+    untiled = estimate(p, method="pca", k=20)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        tiled = estimate_tiled(p, method="pca", k=20, tile_points=2000,
+                               scheduler=cluster.scheduler_address)
+        assert np.array_equal(tiled, untiled)
+        src, out = tmp_path / "t.xyz", tmp_path / "o.xyz"
+        np.savetxt(src, p)
+        res = CliRunner().invoke(cli, ["estimate", str(src), "-o", str(out), "--method", "pca",
+                                       "-k", "20", "--scheduler", cluster.scheduler_address],
+                                 catch_exceptions=False)
+        assert res.exit_code == 0, res.output
+    normals = np.loadtxt(out)[:, 3:6]
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", normals, untiled)), 1.0, atol=1e-6)
