@@ -132,6 +132,17 @@ def _say_fallback() -> None:
         _log.warning(notice)
 
 
+def checked_points(points) -> np.ndarray:
+    """``points`` as a float64 (P, 3) array; a one-line error if it is empty, of another shape, or
+    holds non-finite coordinates."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise PcnormalError(f"points must be a non-empty (P, 3) array, got shape {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise PcnormalError("points contain non-finite coordinates")
+    return points
+
+
 def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[int] = None,
              order: Optional[int] = None, query_indices: Optional[Sequence[int]] = None,
              orient: str = "none", viewpoint: Optional[Sequence[float]] = None,
@@ -203,11 +214,7 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
     if orient not in ORIENTATIONS:
         raise PcnormalError(f"unknown orientation {orient!r}; "
                             f"choose one of {', '.join(ORIENTATIONS)}")
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise PcnormalError(f"points must be a non-empty (P, 3) array, got shape {points.shape}")
-    if not np.all(np.isfinite(points)):
-        raise PcnormalError("points contain non-finite coordinates")
+    points = checked_points(points)
     query = None if query_indices is None else np.asarray(query_indices, dtype=np.int64)
     if query is not None and len(query) and (query.min() < 0 or query.max() >= len(points)):
         raise PcnormalError(f"query indices must lie in [0, {len(points)})")

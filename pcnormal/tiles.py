@@ -280,7 +280,7 @@ def estimate_tiled(points: np.ndarray, *, method: str, tile_points: int = DEFAUL
     Returns:
         (P, 3) float64 unit normals in input order.
     """
-    from .estimate import METHODS, ORIENTATIONS
+    from .estimate import METHODS, ORIENTATIONS, checked_points
 
     for bad in ("query_indices", "index", "progress", "phase", "report"):
         if estimate_kwargs.get(bad) is not None:
@@ -291,11 +291,7 @@ def estimate_tiled(points: np.ndarray, *, method: str, tile_points: int = DEFAUL
     if orient not in ORIENTATIONS:
         raise PcnormalError(f"unknown orientation {orient!r}; "
                             f"choose one of {', '.join(ORIENTATIONS)}")
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise PcnormalError(f"points must be a non-empty (P, 3) array, got shape {points.shape}")
-    if not np.all(np.isfinite(points)):
-        raise PcnormalError("points contain non-finite coordinates")
+    points = checked_points(points)
     workers = int(workers)
     if workers < 1:
         raise PcnormalError(f"workers must be at least 1, got {workers}")
