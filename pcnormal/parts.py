@@ -123,19 +123,23 @@ def part_rules(index, guide: np.ndarray, labels: np.ndarray, n_comp: int, sensor
     on_edge = np.bincount(labels[rows], weights=hits, minlength=n_comp)
     frac = np.divide(on_edge, tested, out=np.ones(n_comp), where=tested > 0)
     closed = (~small) & (tested > 0) & (frac <= OPEN_FRACTION) & (agreement >= MIN_AGREEMENT)
-    rules = []
-    pts = index.local_points
-    for c in range(n_comp):
-        if closed[c]:
-            rule = "outward"
-            if sensor is not None and sensor.source != "sensor frame":
-                rule = "inward" if _encloses(pts, guide, labels, c, sensor, index) else rule
-        elif sensor is not None:
-            rule = "sensor"
-        else:
-            nz = np.abs(guide[labels == c, 2]) if n_comp > 1 else np.abs(guide[:, 2])
-            rule = "up" if np.median(nz) > np.cos(np.radians(45)) else "outward (guess)"
-        rules.append(rule)
+    # per-part shares, one pass over the points each (no loop over parts: a cloud may have
+    # thousands of fragments)
+    vertical = np.bincount(labels, weights=np.abs(guide[:, 2]) > np.cos(np.radians(45)),
+                           minlength=n_comp) / np.maximum(sizes, 1)
+    encloses = np.zeros(n_comp, dtype=bool)
+    if sensor is not None and sensor.source != "sensor frame" and closed.any():
+        s = np.asarray(sensor.position, dtype=np.float64) - index.centre
+        facing = np.einsum("ij,ij->i", guide, s - index.local_points) > 0
+        share = np.bincount(labels, weights=facing, minlength=n_comp) / np.maximum(sizes, 1)
+        # seen from inside, an outward-signed closed surface faces away from the sensor nearly
+        # everywhere (from outside, about half of it faces the sensor)
+        encloses = np.minimum(share, 1 - share) < 0.1
+    if sensor is not None:
+        opened = np.full(n_comp, "sensor", dtype=object)
+    else:
+        opened = np.where(vertical > 0.5, "up", "outward (guess)").astype(object)
+    rules = np.where(closed, np.where(encloses, "inward", "outward"), opened).tolist()
     if report is not None:
         report.sensor = sensor
         report.sizes = [int(s) for s in sizes]
@@ -143,13 +147,3 @@ def part_rules(index, guide: np.ndarray, labels: np.ndarray, n_comp: int, sensor
         report.boundary_fraction = [float(f) for f in frac]
         report.agreement = [float(a) for a in agreement]
     return rules
-
-
-def _encloses(pts, guide, labels, c, sensor, index) -> bool:
-    """Whether closed part ``c`` encloses ``sensor``: seen from inside, an outward-signed closed
-    surface faces away from the sensor nearly everywhere (from outside, about half faces it)."""
-    sel = labels == c
-    s = np.asarray(sensor.position, dtype=np.float64) - index.centre
-    facing = np.einsum("ij,ij->i", guide[sel], s - pts[sel]) > 0
-    frac = facing.mean()
-    return bool(min(frac, 1 - frac) < 0.1)
