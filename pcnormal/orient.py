@@ -79,7 +79,8 @@ from .neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
 from .sensor import Sensor, find_sensor
 
-__all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "orient", "orient_mst"]
+__all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
+           "orient_mst"]
 
 ORIENT_MODES = ("none", "viewpoint", "up", "mst", "outward")
 DEFAULT_MST_K = 10
@@ -209,6 +210,34 @@ def orient_mst(
     return normals
 
 
+def consistent_guide(points: np.ndarray, normals: np.ndarray, *, k: int = DEFAULT_MST_K,
+                     index: Optional[KNNIndex] = None, smooth: Union[int, str] = DEFAULT_SMOOTH,
+                     workers: int = -1):
+    """Steps 1-4 of the module doc alone, with no global sign: ``(guide, labels, n_comp)``, the
+    (P, 3) guide normals signed consistently within each connected component of the graph, each
+    point's component and their number, in input order. Tiles (:mod:`pcnormal.tiles.stitch`)
+    propagate this way and choose the global signs over all tiles. Exact duplicate points take
+    their representative's guide and component."""
+    points = np.asarray(points, dtype=np.float64)
+    P = len(points)
+    if index is None or index.n_points != P:
+        index = build_tree(points)
+    unit = _unit(np.asarray(normals, dtype=np.float64))
+    if P < 2:
+        return unit.copy(), np.zeros(P, dtype=np.int64), P
+    kw = dict(k=k, smooth=smooth, progress=None, workers=workers)
+    got = _propagate(index, unit[index.order], **kw)
+    if got is not None:
+        guide, labels, n_comp = got
+        out_g, out_l = np.empty_like(guide), np.empty_like(labels)
+        out_g[index.order], out_l[index.order] = guide, labels
+        return out_g, out_l, n_comp
+    first, inverse = _unique_rows(index.centred_points, -np.linalg.norm(normals, axis=1))
+    g, lab, n_comp = consistent_guide(points[first], unit[first], k=k, smooth=smooth,
+                                      workers=workers)
+    return g[inverse], lab[inverse], n_comp
+
+
 def _unique_rows(x: np.ndarray, tiebreak: np.ndarray):
     """(first, inverse): one representative per distinct row of ``x`` (the one with the smallest
     ``tiebreak``), and for every row the position of its representative in ``first``."""
@@ -234,8 +263,48 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     # shuffled clouds.
     perm = index.order
     pts = index.local_points
-    unit = unit[perm]
+    got = _propagate(index, unit[perm], k=k, smooth=smooth, progress=progress, workers=workers,
+                     allow_duplicates=allow_duplicates)
+    if got is None:
+        return None
+    guide, labels, n_comp = got
+    # 5. global sign per component, by its rule (pcnormal.parts)
+    face = np.zeros(P, dtype=bool)
+    votes = _outward_votes(pts, guide, labels, n_comp, per_direction=True)
+    outward = votes.sum(axis=0)
+    if rules == "outward":
+        vote = outward
+    else:
+        agreement = np.divide(np.abs(outward), np.abs(votes).sum(axis=0),
+                              out=np.zeros(n_comp), where=outward != 0)
+        part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
+                                   report))
+        vote = outward.copy()
+        towards = np.isin(part, ("inward", "sensor"))
+        if towards.any():
+            s = np.asarray(sensor.position, dtype=np.float64) - index.centre
+            facing = np.bincount(labels, weights=np.sign(np.einsum("ij,ij->i", guide, s - pts)),
+                                 minlength=n_comp)
+            vote[towards] = facing[towards]
+        up = part == "up"
+        if up.any():
+            vote[up] = np.bincount(labels, weights=guide[:, 2], minlength=n_comp)[up]
+        face = (part == "sensor")[labels]
+    guide[(vote < 0)[labels]] *= -1.0
+    oriented = np.empty_like(guide)
+    oriented[perm] = guide  # back in input order
+    face_out = np.empty_like(face)
+    face_out[perm] = face
+    return oriented, face_out
 
+
+def _propagate(index: KNNIndex, unit: np.ndarray, *, k: int, smooth, progress: Progress,
+               workers: int, allow_duplicates: bool = False):
+    """Steps 1-4 of the module doc on ``unit`` (the input normals in the index's local order):
+    ((P, 3) guide normals signed consistently within each connected component, (P,) component
+    labels, number of components), all in local order; ``None`` when the cloud holds exact
+    duplicate points (unless ``allow_duplicates``)."""
+    P = index.n_points
     # 1. kNN graph: row i lists its k nearest other points; of a mutual pair only one entry is
     #    kept, so every undirected edge appears once (CSR: indptr, cols; row of each edge: rows)
     nbr, duplicates = _knn_graph(index, k, workers, progress)  # (P, k), bool
@@ -278,34 +347,7 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     rel = np.where(np.einsum("ij,ij->i", guide, guide[parent]) < 0, -1.0, 1.0)
     sign = _path_products(parent, rel)
     guide = guide * sign[:, None]
-    # 5. global sign per component, by its rule (pcnormal.parts)
-    face = np.zeros(P, dtype=bool)
-    votes = _outward_votes(pts, guide, labels, n_comp, per_direction=True)
-    outward = votes.sum(axis=0)
-    if rules == "outward":
-        vote = outward
-    else:
-        agreement = np.divide(np.abs(outward), np.abs(votes).sum(axis=0),
-                              out=np.zeros(n_comp), where=outward != 0)
-        part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
-                                   report))
-        vote = outward.copy()
-        towards = np.isin(part, ("inward", "sensor"))
-        if towards.any():
-            s = np.asarray(sensor.position, dtype=np.float64) - index.centre
-            facing = np.bincount(labels, weights=np.sign(np.einsum("ij,ij->i", guide, s - pts)),
-                                 minlength=n_comp)
-            vote[towards] = facing[towards]
-        up = part == "up"
-        if up.any():
-            vote[up] = np.bincount(labels, weights=guide[:, 2], minlength=n_comp)[up]
-        face = (part == "sensor")[labels]
-    guide[(vote < 0)[labels]] *= -1.0
-    oriented = np.empty_like(guide)
-    oriented[perm] = guide  # back in input order
-    face_out = np.empty_like(face)
-    face_out[perm] = face
-    return oriented, face_out
+    return guide, labels, n_comp
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from typing import List, Optional
 import numpy as np
 
 __all__ = ["BOUNDARY_K", "BOUNDARY_GAP_DEG", "OPEN_FRACTION", "MIN_PART", "GRAZING_COS",
-           "PartReport", "boundary_mask", "part_rules", "RULES"]
+           "PartReport", "boundary_mask", "decide_rules", "part_rules", "RULES"]
 
 BOUNDARY_K = 32
 BOUNDARY_GAP_DEG = 150.0
@@ -121,17 +121,36 @@ def part_rules(index, guide: np.ndarray, labels: np.ndarray, n_comp: int, sensor
     hits = boundary_mask(index, guide, rows, workers) if len(rows) else np.zeros(0, bool)
     tested = np.bincount(labels[rows], minlength=n_comp)
     on_edge = np.bincount(labels[rows], weights=hits, minlength=n_comp)
-    frac = np.divide(on_edge, tested, out=np.ones(n_comp), where=tested > 0)
-    closed = (~small) & (tested > 0) & (frac <= OPEN_FRACTION) & (agreement >= MIN_AGREEMENT)
     # per-part shares, one pass over the points each (no loop over parts: a cloud may have
     # thousands of fragments)
     vertical = np.bincount(labels, weights=np.abs(guide[:, 2]) > np.cos(np.radians(45)),
-                           minlength=n_comp) / np.maximum(sizes, 1)
-    encloses = np.zeros(n_comp, dtype=bool)
-    if sensor is not None and sensor.source != "sensor frame" and closed.any():
+                           minlength=n_comp)
+    facing = None
+    if sensor is not None and sensor.source != "sensor frame":
         s = np.asarray(sensor.position, dtype=np.float64) - index.centre
-        facing = np.einsum("ij,ij->i", guide, s - index.local_points) > 0
-        share = np.bincount(labels, weights=facing, minlength=n_comp) / np.maximum(sizes, 1)
+        facing = np.bincount(labels, weights=np.einsum("ij,ij->i", guide,
+                                                       s - index.local_points) > 0,
+                             minlength=n_comp)
+    return decide_rules(sizes, tested, on_edge, agreement, vertical, facing, sensor, report)
+
+
+def decide_rules(sizes: np.ndarray, tested: np.ndarray, on_edge: np.ndarray,
+                 agreement: np.ndarray, vertical: np.ndarray, facing: Optional[np.ndarray],
+                 sensor, report: Optional[PartReport] = None) -> List[str]:
+    """The rules of :func:`part_rules` from per-part counts: ``sizes`` (points), ``tested`` and
+    ``on_edge`` (boundary tests and hits), ``agreement`` of the outward votes, ``vertical``
+    (points whose guide is within 45 degrees of vertical), ``facing`` (points whose
+    consistently signed guide faces the sensor; None without a sensor, or for a sensor known
+    only from the sensor frame). Tiles (:mod:`pcnormal.tiles.stitch`) sum these over tiles."""
+    sizes = np.asarray(sizes)
+    n_comp = len(sizes)
+    small = sizes < MIN_PART
+    frac = np.divide(on_edge, tested, out=np.ones(n_comp), where=tested > 0)
+    closed = (~small) & (tested > 0) & (frac <= OPEN_FRACTION) & (agreement >= MIN_AGREEMENT)
+    vertical = np.asarray(vertical) / np.maximum(sizes, 1)
+    encloses = np.zeros(n_comp, dtype=bool)
+    if facing is not None and closed.any():
+        share = np.asarray(facing) / np.maximum(sizes, 1)
         # seen from inside, an outward-signed closed surface faces away from the sensor nearly
         # everywhere (from outside, about half of it faces the sensor)
         encloses = np.minimum(share, 1 - share) < 0.1

@@ -6,7 +6,10 @@ import pytest
 from click.testing import CliRunner
 
 from pcnormal import PcnormalError, estimate, estimate_tiled, synthetic
-from pcnormal.tiles import _estimate_tile, _tile_args, first_halo, make_tiling
+from pcnormal.tiles import first_halo, make_tiling
+from pcnormal.tiles.cells import MemoryCells
+from pcnormal.tiles.run import tile_args
+from pcnormal.tiles.tasks import estimate_tile
 
 
 @pytest.fixture(scope="module")
@@ -58,24 +61,28 @@ def test_halo_check_triggers_and_fixes_a_small_halo(torus):
     assert np.array_equal(tiled, untiled)
     # the check is what makes it right: the same small halo, unchecked (k=None), is wrong at the
     # tile edges, and checked, it refuses the tile
-    tiling = make_tiling(p, tile_points=2000)
-    centre = 0.5 * (tiling.lo + tiling.hi)
-    tile = max(tiling.tiles, key=lambda t: len(t.own))
-    args = _tile_args(p, tile, tiling, centre, 1e-3, 30)
-    normals, failing = _estimate_tile(*args, "pca", {"k": 30})
+    cells = MemoryCells(p, tile_points=2000)
+    t = max(range(len(cells.tiling.tiles)), key=lambda t: cells.tiling.tiles[t].n_own)
+    own, args = tile_args(cells, t, 1e-3, 30)
+    normals, failing = estimate_tile(*args, "pca", {"k": 30})
     assert normals is None and failing > 0
-    unchecked, _ = _estimate_tile(*args[:-1], None, "pca", {"k": 30})
-    assert not np.array_equal(unchecked, untiled[tile.own])
-    good = _tile_args(p, tile, tiling, centre, first_halo(p, 30), 30)
-    normals, failing = _estimate_tile(*good, "pca", {"k": 30})
-    assert failing is None and np.array_equal(normals, untiled[tile.own])
+    unchecked, _ = estimate_tile(*args[:-1], None, "pca", {"k": 30})
+    assert not np.array_equal(unchecked, untiled[own])
+    own, good = tile_args(cells, t, first_halo(p, len(p), 30), 30)
+    normals, failing = estimate_tile(*good, "pca", {"k": 30})
+    assert failing is None and np.array_equal(normals, untiled[own])
 
 
 def test_orientation_of_the_assembled_cloud(torus):
     p, n = torus
     untiled = estimate(p, method="pca", k=30, orient="outward")
-    tiled = estimate_tiled(p, method="pca", k=30, tile_points=2000, orient="outward")
-    assert np.array_equal(tiled, untiled)
+    stats = {}
+    tiled = estimate_tiled(p, method="pca", k=30, tile_points=2000, orient="outward",
+                           stats=stats)
+    assert stats["tiles"] >= 4 and stats["nodes"] >= stats["tiles"] and stats["parts"] >= 1
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", tiled, untiled)), 1.0)
+    agree = np.mean(np.einsum("ij,ij->i", tiled, untiled) > 0)
+    assert agree > 0.995, agree
     assert np.mean(np.einsum("ij,ij->i", tiled, n) > 0) > 0.995
 
 
@@ -98,12 +105,10 @@ def test_mambahfit_whole_cloud_runs_per_tile(tiny_weights):
     tiled = estimate_tiled(p, method="mambahfit", tile_points=300, stats=stats, **kw)
     assert stats["tiles"] >= 3 and np.allclose(np.linalg.norm(tiled, axis=1), 1.0)
     # each tile is the whole-cloud run on its points + halo, answered at its own points
-    tiling = make_tiling(p, tile_points=300)
-    tile = tiling.tiles[0]
-    args = _tile_args(p, tile, tiling, 0.5 * (tiling.lo + tiling.hi), stats["halo"], None)
+    own, args = tile_args(MemoryCells(p, tile_points=300), 0, stats["halo"], None)
     direct = estimate(args[0], method="mambahfit", query_indices=np.arange(args[1]),
                       whole_cloud=True, **kw)
-    assert np.array_equal(tiled[tile.own], direct)
+    assert np.array_equal(tiled[own], direct)
 
 
 def test_mambahfit_per_point_patch_size_sets_the_halo(tiny_weights):
@@ -158,9 +163,10 @@ def test_local_cluster_two_workers(torus):
     stats = {}
     done = []
     tiled = estimate_tiled(p, method="pca", k=30, tile_points=3000, workers=2, stats=stats,
-                           tile_done=lambda i, n: done.append((i, n)))
+                           tile_done=lambda what, i, n: done.append((what, i, n)))
     assert np.array_equal(tiled, untiled)
-    assert done[-1] == (stats["tiles"], stats["tiles"]) and len(done) == stats["tiles"]
+    assert done[-1] == ("estimate", stats["tiles"], stats["tiles"])
+    assert len(done) == stats["tiles"]
 
 
 def test_existing_scheduler_library_and_cli(tmp_path, torus):

@@ -160,17 +160,17 @@ def _output_paths(inputs, output, output_format) -> list:
 
 
 def _tile_lines(phase):
-    """``tile_done(n_done, n_tiles)`` for :func:`pcnormal.estimate_tiled`: one bar on a terminal,
-    else one phase line per tile done."""
-    state = {}
+    """``tile_done(what, n_done, n_tiles)`` for :func:`pcnormal.estimate_tiled`: one bar per
+    phase on a terminal, else one line per tile done."""
+    bars = {}
 
-    def line(done, total):
-        if "bar" not in state:
-            state["bar"] = phase("tiles", total)
-        if state["bar"] is not None:
-            state["bar"](1)
+    def line(what, done, total):
+        if what not in bars:
+            bars[what] = phase(f"tiles: {what}", total)
+        if bars[what] is not None:
+            bars[what](1)
         else:
-            click.echo(f"pcnormal: tile {done}/{total} done", err=True)
+            click.echo(f"pcnormal: {what}: tile {done}/{total} done", err=True)
     return line
 
 

@@ -73,6 +73,7 @@ from .indices import read_indices
 from .las import _las_output, _read_las, _write_las
 from .pcd import _read_pcd, _write_pcd, lzf_decompress
 from .ply import _read_ply, _write_ply
+from .stream import Source, open_source, write_like
 from .xyz import _read_xyz, _write_xyz
 
 __all__ = [
@@ -84,6 +85,9 @@ __all__ = [
     "check_not_same",
     "read_indices",
     "lzf_decompress",
+    "open_source",
+    "Source",
+    "write_like",
     "FORMATS",
 ]
 
@@ -137,6 +141,13 @@ def read(path: PathLike, fmt: Optional[str] = None, *, drop_invalid: bool = Fals
     InputError
         For any problem with the file; the one-line message names the file and the problem.
     """
+    cloud, name = _read_unchecked(path, fmt)
+    return _check_finite(cloud, name, drop_invalid)
+
+
+def _read_unchecked(path: PathLike, fmt: Optional[str] = None) -> tuple[PointCloud, str]:
+    """:func:`read` before the finite-coordinates check: the cloud as stored, and the file's
+    display name (the streaming reader needs the rows before any drop)."""
     name = STDIN_NAME if _is_stdio(path) else _display(path)
     if fmt is not None or _is_stdio(path):
         kind = _resolve_format(path, fmt, name, reading=True)
@@ -160,7 +171,7 @@ def read(path: PathLike, fmt: Optional[str] = None, *, drop_invalid: bool = Fals
     finally:
         f.close()
     cloud.source = source
-    return _check_finite(cloud, name, drop_invalid)
+    return cloud, name
 
 
 def _check_finite(cloud: PointCloud, name: str, drop_invalid: bool) -> PointCloud:

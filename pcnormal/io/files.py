@@ -99,13 +99,11 @@ def check_not_same(input_path: PathLike, output_path: PathLike) -> None:
         raise InputError(f"{output_path}: output would overwrite the input file")
 
 
-@contextlib.contextmanager
-def _atomic_file(path: PathLike, name: str, *, overwrite: bool,
-                 source: Optional[Path] = None) -> Iterator[BinaryIO]:
-    """A binary file to write ``path`` through: a temporary file in the target folder, renamed
-    over ``path`` when the ``with`` block completes and removed on any error (an OSError becomes
-    an InputError naming ``name``). Refuses, before creating anything, to replace ``source``, a
-    directory, or an existing file unless ``overwrite``, and a target in a missing folder."""
+def _check_target(path: PathLike, name: str, *, overwrite: bool,
+                  source: Optional[Path] = None) -> Path:
+    """:func:`_atomic_file`'s refusals, without creating anything (for a caller that has work
+    to do before it writes): the input itself, a directory, an existing file unless
+    ``overwrite``, a missing folder."""
     target = Path(path)
     if source is not None:
         check_not_same(source, target)
@@ -113,9 +111,20 @@ def _atomic_file(path: PathLike, name: str, *, overwrite: bool,
         raise InputError(f"{name}: is a directory")
     if (target.exists() or target.is_symlink()) and not overwrite:
         raise InputError(f"{name}: already exists (use --overwrite to replace it)")
+    if not target.parent.is_dir():
+        raise InputError(f"{name}: folder {str(target.parent)!r} does not exist")
+    return target
+
+
+@contextlib.contextmanager
+def _atomic_file(path: PathLike, name: str, *, overwrite: bool,
+                 source: Optional[Path] = None) -> Iterator[BinaryIO]:
+    """A binary file to write ``path`` through: a temporary file in the target folder, renamed
+    over ``path`` when the ``with`` block completes and removed on any error (an OSError becomes
+    an InputError naming ``name``). Refuses, before creating anything, to replace ``source``, a
+    directory, or an existing file unless ``overwrite``, and a target in a missing folder."""
+    target = _check_target(path, name, overwrite=overwrite, source=source)
     folder = target.parent
-    if not folder.is_dir():
-        raise InputError(f"{name}: folder {str(folder)!r} does not exist")
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
     except OSError as e:

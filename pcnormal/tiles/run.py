@@ -1,0 +1,294 @@
+"""The tile pipeline: estimate every tile (halo-checked), orient across tiles, put the results
+back; for an array in memory (:func:`estimate_tiled`) or for files read and written in chunks
+(:func:`estimate_files`)."""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from ..errors import PcnormalError
+from .cells import CHUNK_ROWS, Cells, DiskCells, MemoryCells
+from .engine import Engine
+from .grid import DEFAULT_TILE_POINTS, first_halo, sample_of
+from .stitch import Stitcher
+from .tasks import estimate_tile, orient_tile, vote_tile
+
+#: the orientation halo: this many neighbours' radius around each tile (the graph's 10-NN and
+#: the boundary test's 32-NN stay complete, and neighbouring tiles share a band to compare)
+ORIENT_HALO_K = 128
+TileDone = Optional[Callable[[str, int, int], None]]
+
+
+def neighbourhood_size(method: str, estimate_kwargs: dict) -> Optional[int]:
+    """The k whose neighbourhoods must be complete in a tile: pca/jet's ``k`` (or its default),
+    MambaH-Fit per point: the model's patch size N; None for the whole-cloud MambaH-Fit (no
+    exact tiling, no check)."""
+    from .. import classical
+
+    if method in ("pca", "jet"):
+        k = estimate_kwargs.get("k")
+        if k is None:
+            k = classical.DEFAULT_PCA_K if method == "pca" else classical.DEFAULT_JET_K
+        return int(k)
+    if estimate_kwargs.get("quality", "balanced") != "exact":
+        return None
+    return patch_size(estimate_kwargs)
+
+
+def patch_size(estimate_kwargs: dict) -> int:
+    """The MambaH-Fit model's patch size N (the model is loaded once and cached)."""
+    from ..estimate import DEFAULT_VARIANT, _load_cached, resolve_weights
+
+    variant = estimate_kwargs.get("model")
+    path = resolve_weights(variant or DEFAULT_VARIANT, estimate_kwargs.get("weights"))
+    return int(_load_cached(path, variant).cfg.patch_size)
+
+
+def _checked_options(method: str, orient: str, workers: int, estimate_kwargs: dict) -> None:
+    from ..estimate import METHODS, ORIENTATIONS
+
+    for bad in ("query_indices", "index", "progress", "phase", "report"):
+        if estimate_kwargs.get(bad) is not None:
+            raise PcnormalError(f"tiled estimation does not take {bad}")
+        estimate_kwargs.pop(bad, None)
+    if method not in METHODS:
+        raise PcnormalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if orient not in ORIENTATIONS:
+        raise PcnormalError(f"unknown orientation {orient!r}; "
+                            f"choose one of {', '.join(ORIENTATIONS)}")
+    if int(workers) < 1:
+        raise PcnormalError(f"workers must be at least 1, got {workers}")
+
+
+def estimate_tiled(points: np.ndarray, *, method: str, tile_points: int = DEFAULT_TILE_POINTS,
+                   workers: int = 1, scheduler: Optional[str] = None, halo: Optional[float] = None,
+                   orient: str = "none", viewpoint=None, meta: Optional[dict] = None,
+                   orient_report=None, tile_done: TileDone = None,
+                   stats: Optional[dict] = None, **estimate_kwargs) -> np.ndarray:
+    """Normals of ``points`` estimated tile by tile (:mod:`pcnormal.tiles`: tiles, halo check,
+    orientation across tiles, what is guaranteed), as :func:`pcnormal.estimate` would give them.
+
+    Args:
+        points: (P, 3) coordinates.
+        method: "pca", "jet" or "mambahfit" (as :func:`pcnormal.estimate`).
+        tile_points: own points per tile, on average.
+        workers: 1: in this process, no Dask; N > 1: a local Dask cluster of N processes.
+        scheduler: address of an existing Dask scheduler (then ``workers`` is not used).
+        halo: the first halo width (default: sized from the density by
+            :func:`~pcnormal.tiles.grid.first_halo`); tiles whose check fails are run again
+            with twice theirs.
+        orient, viewpoint, meta, orient_report: as :func:`pcnormal.estimate`; ``mst`` and
+            ``outward`` propagate per tile and stitch the tiles' signs
+            (:mod:`pcnormal.tiles.stitch`).
+        tile_done: optional ``tile_done(phase, n_done, n_tiles)``, called as each tile of a
+            phase ("estimate", "orient") comes back.
+        stats: optional dict, filled with ``tiles``, ``reruns`` (tiles sent again), ``halo``
+            and, when oriented across tiles, ``orient_halo``, ``nodes`` and ``parts``.
+        estimate_kwargs: the other :func:`pcnormal.estimate` options (k, order, model, weights,
+            quality, threads, ...); not ``query_indices``, ``index`` or progress callables.
+
+    Returns:
+        (P, 3) float64 unit normals in input order.
+    """
+    from ..estimate import checked_points
+
+    _checked_options(method, orient, workers, estimate_kwargs)
+    points = checked_points(points)
+    cells = MemoryCells(points, tile_points)
+    out = np.empty_like(points)
+
+    def put(ids, normals):
+        out[ids] = normals
+
+    _pipeline(cells, sample_of(points), lambda ids: out[ids], put, method=method,
+              workers=workers, scheduler=scheduler, halo=halo, orient=orient,
+              viewpoint=viewpoint, meta=meta, orient_report=orient_report,
+              tile_done=tile_done, stats=stats, arrays=_memory_arrays(len(points)),
+              estimate_kwargs=estimate_kwargs)
+    return out
+
+
+def _memory_arrays(n: int):
+    return lambda: (np.zeros(n, dtype=np.int8), np.full(n, -1, dtype=np.int64))
+
+
+def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str,
+                   input_format: Optional[str] = None, output_format: Optional[str] = None,
+                   drop_invalid: bool = False, overwrite: bool = False,
+                   work_dir: Optional[str] = None, tile_points: int = DEFAULT_TILE_POINTS,
+                   workers: int = 1, scheduler: Optional[str] = None,
+                   halo: Optional[float] = None, orient: str = "none", viewpoint=None,
+                   orient_report=None, tile_done: TileDone = None,
+                   read_progress: Optional[Callable[[int], None]] = None,
+                   stats: Optional[dict] = None, rows: int = CHUNK_ROWS,
+                   **estimate_kwargs) -> int:
+    """Estimate the files ``inputs`` as ONE cloud in tiles (halos cross files) and write each
+    input's points with their normals to its ``outputs`` entry, every dimension kept
+    (:func:`pcnormal.io.write_like`). LAS/LAZ and binary PLY are read and written in chunks
+    of ``rows``: no process holds the cloud; its cells, normals and signs live in a scratch
+    folder in ``work_dir`` (default: beside the first output), removed at the end. Other
+    formats are read whole. Returns the number of points. Options as :func:`estimate_tiled`.
+    """
+    from .. import io
+
+    _checked_options(method, orient, workers, estimate_kwargs)
+    if len(outputs) != len(inputs):
+        raise PcnormalError("estimate_files needs one output per input")
+    sources = [io.open_source(p, input_format, drop_invalid=drop_invalid) for p in inputs]
+    where = work_dir or os.path.dirname(os.path.abspath(outputs[0]))
+    try:
+        folder = tempfile.mkdtemp(prefix=".pcnormal-tiles-", dir=where)
+    except OSError as err:
+        raise PcnormalError(f"{where}: cannot create the tiles' scratch folder "
+                            f"({err.strerror})") from None
+    try:
+        cells = DiskCells(sources, os.path.join(folder, "cells"), tile_points, rows=rows,
+                          progress=read_progress)
+        n = cells.n
+        normals = np.lib.format.open_memmap(os.path.join(folder, "normals.npy"), "w+",
+                                            np.float32, (max(n, 1), 3))
+
+        def arrays():
+            sign = np.lib.format.open_memmap(os.path.join(folder, "sign.npy"), "w+", np.int8,
+                                             (max(n, 1),))
+            node = np.lib.format.open_memmap(os.path.join(folder, "node.npy"), "w+",
+                                             np.int64, (max(n, 1),))
+            return sign, node
+
+        def put(ids, values):
+            normals[ids] = values
+
+        meta = sources[0].meta if len(sources) == 1 else None
+        _pipeline(cells, cells.sample, lambda ids: normals[ids].astype(np.float64), put,
+                  method=method, workers=workers, scheduler=scheduler, halo=halo,
+                  orient=orient, viewpoint=viewpoint, meta=meta, orient_report=orient_report,
+                  tile_done=tile_done, stats=stats, arrays=arrays,
+                  estimate_kwargs=estimate_kwargs)
+        cells.remove()
+        for i, (src, out) in enumerate(zip(sources, outputs)):
+            kept = cells.kept_rows(i)
+            base = int(cells.offsets[i])
+
+            def normals_of(start, stop, kept=kept, base=base):
+                a, b = np.searchsorted(kept, [start, stop])
+                block = np.zeros((stop - start, 3), dtype=np.float32)
+                block[kept[a:b] - start] = normals[base + a:base + b]
+                return block
+
+            io.write_like(src, out, output_format, normals_of, overwrite=overwrite, rows=rows)
+        return n
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _pipeline(cells: Cells, sample: np.ndarray, get, put, *, method, workers, scheduler, halo,
+              orient, viewpoint, meta, orient_report, tile_done, stats, arrays,
+              estimate_kwargs) -> None:
+    """The phases on any store: estimate (halo-checked tiles), then orient."""
+    kwargs = dict(estimate_kwargs)
+    n = cells.n
+    k = neighbourhood_size(method, kwargs)
+    if halo is None:
+        # the whole-cloud MambaH-Fit: no check, a halo of one patch radius
+        halo = first_halo(sample, n, k if k is not None else patch_size(kwargs))
+    info = {"tiles": len(cells.tiling.tiles), "reruns": 0, "halo": float(halo)}
+    with Engine(workers, scheduler) as engine:
+        if engine.distributed and kwargs.get("threads") is None:
+            kwargs["threads"] = 1                 # one thread per worker process
+        _estimate_phase(engine, cells, method, kwargs, k, float(halo), put, tile_done, info)
+        if orient in ("mst", "outward"):
+            _orient_phase(engine, cells, sample, get, put, orient, viewpoint, meta,
+                          orient_report, kwargs.get("threads"), tile_done, info, arrays)
+    if orient in ("viewpoint", "up"):
+        from ..orient import orient as orient_normals
+
+        for t in range(len(cells.tiling.tiles)):
+            ids, pts = cells.own(t)
+            put(ids, orient_normals(pts, get(ids), mode=orient, viewpoint=viewpoint))
+    if stats is not None:
+        stats.update(info)
+
+
+def tile_args(cells: Cells, t: int, halo: float, k: Optional[int]):
+    """(own ids, the arguments of :func:`~pcnormal.tiles.tasks.estimate_tile` before method and
+    options) for tile ``t`` with a halo of ``halo``: its region, the region's box and which of
+    its faces have points beyond them, and the checked ``k``."""
+    tiling = cells.tiling
+    ids, pts, n_own = cells.region(t, halo)
+    tile = tiling.tiles[t]
+    r_lo, r_hi = tile.lo - halo, tile.hi + halo
+    return ids[:n_own], (pts, n_own, tiling.centre, r_lo, r_hi, r_lo > tiling.lo,
+                         r_hi < tiling.hi, k)
+
+
+def _estimate_phase(engine: Engine, cells: Cells, method: str, kwargs: dict, k, halo: float,
+                    put, tile_done: TileDone, info: dict) -> None:
+    tiling = cells.tiling
+    n_tiles = len(tiling.tiles)
+    pending = {t: halo for t in range(n_tiles)}
+    done = 0
+    while pending:
+        def jobs(pending=pending):
+            for t, h in pending.items():
+                own, args = tile_args(cells, t, h, k)
+                yield (t, own), (*args, method, kwargs)
+        again = {}
+        for (t, own), (normals, failing) in engine.map(estimate_tile, jobs()):
+            if normals is None:
+                again[t] = 2.0 * pending[t]
+                info["reruns"] += 1
+                continue
+            put(own, normals)
+            done += 1
+            if tile_done is not None:
+                tile_done("estimate", done, n_tiles)
+        pending = again
+
+
+def _orient_phase(engine: Engine, cells: Cells, sample, get, put, orient, viewpoint, meta,
+                  report, threads, tile_done: TileDone, info: dict, arrays) -> None:
+    from ..orient import DEFAULT_MST_K
+    from ..parts import BOUNDARY_SAMPLE
+    from ..sensor import find_sensor
+
+    tiling = cells.tiling
+    n_tiles = len(tiling.tiles)
+    sensor = None
+    if orient == "mst":
+        sensor = find_sensor(sample, viewpoint, meta)
+    halo = first_halo(sample, cells.n, ORIENT_HALO_K)
+    step = max(1, math.ceil(cells.n / BOUNDARY_SAMPLE))
+    sign, node = arrays()
+    stitcher = Stitcher(sign, node, sensor, rules="parts" if orient == "mst" else "outward")
+    pos = None if sensor is None else np.asarray(sensor.position, dtype=np.float64)
+
+    def jobs():
+        for t in range(n_tiles):
+            ids, pts, n_own = cells.region(t, halo)
+            yield (ids, n_own), (pts, get(ids), n_own, tiling.centre, pos, DEFAULT_MST_K, step,
+                                 threads)
+    done = 0
+    for (ids, n_own), result in engine.map(orient_tile, jobs()):
+        stitcher.add(ids, n_own, result)
+        done += 1
+        if tile_done is not None:
+            tile_done("orient", done, n_tiles)
+    thresholds = stitcher.solve()
+    for t in range(n_tiles):                       # the votes: a cheap pass, here
+        ids, pts = cells.own(t)
+        s, part = stitcher.part_signs(ids)
+        parts, local = np.unique(part, return_inverse=True)
+        num, den = vote_tile(pts, get(ids) * s[:, None], local, tiling.centre,
+                             thresholds[:, parts])
+        stitcher.add_votes(parts, num, den)
+    stitcher.decide(report)
+    for t in range(n_tiles):
+        ids, pts = cells.own(t)
+        put(ids, stitcher.orient(ids, pts, get(ids)))
+    info.update(orient_halo=float(halo), nodes=int(stitcher.n_nodes),
+                parts=int(stitcher.n_parts))
