@@ -86,6 +86,38 @@ def test_orientation_of_the_assembled_cloud(torus):
     assert np.mean(np.einsum("ij,ij->i", tiled, n) > 0) > 0.995
 
 
+@pytest.mark.parametrize("shape", ["torus", "box"])
+def test_mst_across_tiles_is_as_consistent_as_untiled(shape):
+    p, n = getattr(synthetic, shape)(30000, seed=7)
+    diag = np.linalg.norm(p.max(0) - p.min(0))
+    p = p + np.random.default_rng(1).normal(scale=0.006 * diag, size=p.shape)   # 0.6 % noise
+    untiled = estimate(p, method="pca", k=30, orient="mst")
+    stats = {}
+    tiled = estimate_tiled(p, method="pca", k=30, tile_points=4000, orient="mst", stats=stats)
+    assert stats["tiles"] >= 6 and stats["parts"] == 1          # stitched into one part
+    right_u = np.mean(np.einsum("ij,ij->i", untiled, n) > 0)
+    right_t = np.mean(np.einsum("ij,ij->i", tiled, n) > 0)
+    assert right_u > 0.99 and right_t > right_u - 0.005, (right_u, right_t)
+    assert np.mean(np.einsum("ij,ij->i", tiled, untiled) > 0) > 0.995
+
+
+def test_stitching_undoes_the_signs_a_tile_chose(torus):
+    """The input signs of one tile are arbitrary: flipping every input normal of one tile's own
+    points must not change the stitched result."""
+    from pcnormal.tiles import orient_tiled
+
+    p, n = torus
+    base = estimate(p, method="pca", k=30)
+    tiling = make_tiling(p, tile_points=2000)
+    flipped = base.copy()
+    flipped[tiling.tiles[len(tiling.tiles) // 2].own] *= -1.0
+    a = orient_tiled(p, base, orient="mst", tile_points=2000)
+    b = orient_tiled(p, flipped, orient="mst", tile_points=2000)
+    assert np.allclose(a, b)
+    assert np.mean(np.einsum("ij,ij->i", a, n) > 0) > 0.995
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", a, base)), 1.0)   # directions kept
+
+
 def test_mambahfit_per_point_tiled_equals_untiled(tiny_weights):
     p, _ = synthetic.torus(1000, seed=5)
     kw = dict(weights=tiny_weights, quality="exact", device="cpu", precision="fp32", threads=1)

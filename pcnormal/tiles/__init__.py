@@ -56,7 +56,8 @@ tiles), :mod:`~pcnormal.tiles.engine` (Dask), :mod:`~pcnormal.tiles.run` (the pi
 """
 from .engine import missing_dask
 from .grid import DEFAULT_TILE_POINTS, Tile, Tiling, first_halo, make_tiling
-from .run import ORIENT_HALO_K, estimate_files, estimate_tiled, neighbourhood_size
+from .run import ORIENT_HALO_K, estimate_files, estimate_tiled, neighbourhood_size, orient_tiled
 
 __all__ = ["DEFAULT_TILE_POINTS", "ORIENT_HALO_K", "Tile", "Tiling", "estimate_files",
-           "estimate_tiled", "first_halo", "make_tiling", "missing_dask", "neighbourhood_size"]
+           "estimate_tiled", "first_halo", "make_tiling", "missing_dask", "neighbourhood_size",
+           "orient_tiled"]

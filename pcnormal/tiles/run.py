@@ -113,6 +113,34 @@ def estimate_tiled(points: np.ndarray, *, method: str, tile_points: int = DEFAUL
     return out
 
 
+def orient_tiled(points: np.ndarray, normals: np.ndarray, *, orient: str = "mst",
+                 tile_points: int = DEFAULT_TILE_POINTS, workers: int = 1,
+                 scheduler: Optional[str] = None, viewpoint=None, meta: Optional[dict] = None,
+                 orient_report=None, tile_done: TileDone = None, stats: Optional[dict] = None,
+                 threads: Optional[int] = None) -> np.ndarray:
+    """Orient given ``normals`` of ``points`` tile by tile, as :func:`pcnormal.orient.orient`
+    would on the whole cloud (``mst``/``outward``: stitched across tiles, see
+    :mod:`pcnormal.tiles.stitch`; ``viewpoint``/``up``: per point). Returns (P, 3) float64."""
+    from ..estimate import checked_points
+
+    _checked_options("pca", orient, workers, {})
+    points = checked_points(points)
+    out = np.array(normals, dtype=np.float64, copy=True)
+    if out.shape != points.shape:
+        raise PcnormalError(f"normals {out.shape} and points {points.shape} must both be (P, 3)")
+    cells = MemoryCells(points, tile_points)
+
+    def put(ids, values):
+        out[ids] = values
+
+    _pipeline(cells, sample_of(points), lambda ids: out[ids], put, method=None,
+              workers=workers, scheduler=scheduler, halo=0.0, orient=orient,
+              viewpoint=viewpoint, meta=meta, orient_report=orient_report,
+              tile_done=tile_done, stats=stats, arrays=_memory_arrays(len(points)),
+              estimate_kwargs={"threads": threads})
+    return out
+
+
 def _memory_arrays(n: int):
     return lambda: (np.zeros(n, dtype=np.int8), np.full(n, -1, dtype=np.int64))
 
@@ -192,7 +220,7 @@ def _pipeline(cells: Cells, sample: np.ndarray, get, put, *, method, workers, sc
     """The phases on any store: estimate (halo-checked tiles), then orient."""
     kwargs = dict(estimate_kwargs)
     n = cells.n
-    k = neighbourhood_size(method, kwargs)
+    k = None if method is None else neighbourhood_size(method, kwargs)
     if halo is None:
         # the whole-cloud MambaH-Fit: no check, a halo of one patch radius
         halo = first_halo(sample, n, k if k is not None else patch_size(kwargs))
@@ -200,7 +228,9 @@ def _pipeline(cells: Cells, sample: np.ndarray, get, put, *, method, workers, sc
     with Engine(workers, scheduler) as engine:
         if engine.distributed and kwargs.get("threads") is None:
             kwargs["threads"] = 1                 # one thread per worker process
-        _estimate_phase(engine, cells, method, kwargs, k, float(halo), put, tile_done, info)
+        if method is not None:              # None: orient the normals already there
+            _estimate_phase(engine, cells, method, kwargs, k, float(halo), put, tile_done,
+                            info)
         if orient in ("mst", "outward"):
             _orient_phase(engine, cells, sample, get, put, orient, viewpoint, meta,
                           orient_report, kwargs.get("threads"), tile_done, info, arrays)
