@@ -123,6 +123,7 @@ class Source:
                 xyz = np.ascontiguousarray(xyz[finite])
             kept += len(xyz)
             yield start, xyz, keep, raw
+            del xyz, keep, raw, finite      # not held while the next chunk is read
         if kept == 0:
             raise InputError(f"{self._name}: all {self.n_rows} points have non-finite coordinates")
         self._n_kept = kept
@@ -346,6 +347,7 @@ class _LasBackend:
             xyz[:, 1] = np.asarray(record.y, dtype=np.float64)
             xyz[:, 2] = np.asarray(record.z, dtype=np.float64)
             yield start, xyz, ((record, reader) if payload else None)
+            del xyz, record
 
     def whole(self, drop_invalid: bool):
         return _read_whole(self.path, drop_invalid, self.name)
@@ -374,6 +376,7 @@ class _LasBackend:
                         writer = laspy.LasWriter(f, first, do_compress=compress, closefd=False)
                     writer.write_points(out.points)
                 ranges.add(out.points, writer.header)
+                del xyz, record, normals, las, out
             with _las_errors(name, compress):
                 ranges.apply(writer.header)
                 if first.version.minor >= 4 and first.evlrs is not None:
@@ -554,6 +557,7 @@ class _PlyBackend:
                 for i, c in enumerate("xyz"):
                     xyz[:, i] = part[c]
                 yield start, xyz, (part if payload else None)
+                del xyz, part
         finally:
             del vertex
 
@@ -589,7 +593,7 @@ class _PlyBackend:
         with open(self.path, "rb") as f:
             for prop in element.properties:
                 if isinstance(prop, plyfile.PlyListProperty):
-                    len_t, val_t = prop.list_dtype(self.order)
+                    len_t, val_t = (np.dtype(t) for t in prop.list_dtype(self.order))
                     f.seek(at)
                     raw = f.read(len_t.itemsize)
                     if len(raw) < len_t.itemsize:
@@ -651,6 +655,7 @@ class _PlyBackend:
                 data, _ = _ply_vertex_array(chunk, normals)
                 f.write(data.astype(out_dtype, copy=False).data)    # as plyfile writes it
                 written += len(data)
+                del xyz, props, normals, chunk, data
             if written != n_kept:     # the file changed under us since the count
                 raise InputError(f"{self.name}: changed while being read")
             for element, offset, dt in after:

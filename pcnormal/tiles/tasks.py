@@ -49,10 +49,11 @@ def orient_tile(points: np.ndarray, normals: np.ndarray, n_own: int, centre: np.
     Returns a dict of arrays: ``sign`` (int8, every region point: +1 where its normal agrees
     with the tile's propagated guide), ``label`` (int32, its component in the tile's graph),
     ``n_comp``; and per component, over the *own* points only: ``size``, ``tested`` and
-    ``hits`` (the boundary test at every ``step``-th own point), ``vertical`` (guide within 45 degrees of
-    vertical), ``up`` (sum of the guide's z), ``facing``/``facing_sum`` (with a ``sensor``:
-    the count and the sum of the signs of guide . (sensor - point)), ``proj_hi``/``proj_lo``
-    ((26, n_comp) extremes of the centred points along the 26 directions).
+    ``hits`` (the boundary test at every ``step``-th own point), ``vertical`` (guide within
+    45 degrees of vertical), ``up`` (sum of the guide's z), ``facing``/``facing_sum`` (with a
+    ``sensor``: the count and the sum of the signs of guide . (sensor - point)),
+    ``proj_hi``/``proj_lo`` ((26, n_comp) extremes of the centred points along the 26
+    directions).
     """
     from ..orient import _directions, consistent_guide
     from ..parts import boundary_mask
