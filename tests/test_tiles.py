@@ -221,3 +221,104 @@ def test_existing_scheduler_library_and_cli(tmp_path, torus):
         assert res.exit_code == 0, res.output
     normals = np.loadtxt(out)[:, 3:6]
     assert np.allclose(np.abs(np.einsum("ij,ij->i", normals, untiled)), 1.0, atol=1e-6)
+
+
+def _las_with_intensity(path, points):
+    laspy = pytest.importorskip("laspy")
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.offsets = points.min(axis=0)
+    header.scales = np.array([1e-4, 1e-4, 1e-4])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
+    las.intensity = (np.arange(len(points)) % 65535).astype(np.uint16)
+    las.write(str(path))
+
+
+@pytest.mark.parametrize("ext", ["las", "ply"])
+def test_files_in_tiles_write_what_the_untiled_run_writes(tmp_path, torus, ext):
+    """Streamed tiles (estimate_files): the output file is byte for byte the untiled CLI's,
+    every dimension kept, and the scratch folder is gone afterwards."""
+    from pcnormal import io
+    from pcnormal.cli.main import cli
+    from pcnormal.io.cloud import PointCloud
+
+    p, _ = torus
+    src = tmp_path / f"t.{ext}"
+    if ext == "las":
+        _las_with_intensity(src, p)
+    else:
+        props = np.empty(len(p), dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("quality", "f4")])
+        for i, c in enumerate("xyz"):
+            props[c] = p[:, i]
+        props["quality"] = np.arange(len(p), dtype=np.float32)
+        io.write(PointCloud(p, properties=props, fmt="ply"), None, src)
+    src_bytes = src.read_bytes()
+    outs = []
+    work = tmp_path / "work"
+    work.mkdir()
+    for extra in ([], ["--tile-points", "2000", "--work-dir", str(work)]):
+        out = tmp_path / f"o{len(extra)}.{ext}"
+        res = CliRunner().invoke(cli, ["estimate", str(src), "-o", str(out), "--method", "pca",
+                                       "-k", "30", *extra], catch_exceptions=False)
+        assert res.exit_code == 0, res.output
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+    assert "tiles: read" in res.output and "estimate: tile 1/" in res.output
+    assert list(work.iterdir()) == [] and src.read_bytes() == src_bytes
+    got = io.read(tmp_path / f"o4.{ext}")
+    assert len(got) == len(p) and got.normals is not None
+
+
+def test_one_cloud_halos_cross_files(tmp_path, torus):
+    """--one-cloud: two LAS files split through the torus are one cloud; each file's output
+    holds the untiled whole cloud's normals at its points (PCA: exactly, up to float32)."""
+    from pcnormal import io
+    from pcnormal.cli.main import cli
+
+    p, _ = torus
+    left = p[:, 0] < np.median(p[:, 0])
+    paths = [tmp_path / "a.las", tmp_path / "b.las"]
+    _las_with_intensity(paths[0], p[left])
+    _las_with_intensity(paths[1], p[~left])
+    q = np.concatenate([io.read(x).points for x in paths])        # as the files store them
+    whole = estimate(q, method="pca", k=30, orient="outward").astype(np.float32)
+    res = CliRunner().invoke(cli, ["estimate", *map(str, paths), "-o", str(tmp_path / "out"),
+                                   "--method", "pca", "-k", "30", "--orient", "outward",
+                                   "--one-cloud", "--tile-points", "3000"],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    got = np.concatenate([io.read(tmp_path / "out" / f"{x.stem}_normals.las").normals
+                          for x in paths])
+    assert np.array_equal(np.abs(got), np.abs(whole))                 # directions: exact
+    assert np.mean(np.einsum("ij,ij->i", got, whole) > 0) > 0.995     # signs: stitched
+    # each file on its own: the points at the cut lack half their neighbourhood
+    res = CliRunner().invoke(cli, ["estimate", *map(str, paths), "-o", str(tmp_path / "sep"),
+                                   "--method", "pca", "-k", "30", "--tile-points", "3000"],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    sep = np.concatenate([io.read(tmp_path / "sep" / f"{x.stem}_normals.las").normals
+                          for x in paths])
+    assert not np.array_equal(np.abs(sep), np.abs(whole))
+
+
+def test_files_in_tiles_bad_input_is_one_line_and_writes_nothing(tmp_path):
+    from pcnormal.cli.main import cli
+
+    bad = tmp_path / "bad.las"
+    bad.write_bytes(b"LASF" + b"\0" * 50)
+    out = tmp_path / "o.las"
+    res = CliRunner().invoke(cli, ["estimate", str(bad), "-o", str(out), "--method", "pca",
+                                   "--tile-points", "1000"])
+    assert res.exit_code != 0 and "bad.las" in res.output
+    assert not out.exists() and sorted(x.name for x in tmp_path.iterdir()) == ["bad.las"]
+
+
+def test_unreachable_scheduler_is_one_line(torus, monkeypatch):
+    pytest.importorskip("distributed")
+    from pcnormal.tiles import engine
+
+    monkeypatch.setattr(engine, "CONNECT_TIMEOUT", "1s")
+    with pytest.raises(PcnormalError) as err:
+        estimate_tiled(torus[0][:2000], method="pca", scheduler="tcp://127.0.0.1:1")
+    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:1" in str(err.value)
+    assert "\n" not in str(err.value)

@@ -68,14 +68,21 @@ LONG_JOB_SECONDS = 60.0
 @click.option("--tile-points", type=click.IntRange(1), default=None,
               help="Estimate in tiles of about this many points (with --workers/--scheduler: "
                    "default 1,000,000); pca, jet and --quality exact equal the untiled run.")
+@click.option("--one-cloud", is_flag=True,
+              help="With tiles: the INPUTs are pieces of ONE cloud (LiDAR tiles of one "
+                   "survey): halos and orientation cross files; each INPUT still gets its own "
+                   "output. Without it each INPUT is a cloud of its own.")
+@click.option("--work-dir", type=click.Path(file_okay=False), default=None,
+              help="With tiles: where the scratch files go (the cloud's cells, normals; about "
+                   "65 bytes a point, removed at the end) [default: the output's folder].")
 @options.network
 @options.threads
 @options.quiet
 @options.user_errors
 def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpoint,
                  input_format, output_format, drop_invalid, overwrite, quality, workers,
-                 scheduler, tile_points, model, weights, device, batch_size, precision, views,
-                 threads, quiet):
+                 scheduler, tile_points, one_cloud, work_dir, model, weights, device, batch_size,
+                 precision, views, threads, quiet):
     """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, LAS/LAZ, or - for stdin).
 
     Several INPUTs are done one after the other in one process (the network is loaded, and on
@@ -127,13 +134,29 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
                      "at exactly those points", quiet)
     quality = quality or "balanced"
     tiled = None
-    if workers > 1 or scheduler is not None or tile_points is not None:
+    if workers > 1 or scheduler is not None or tile_points is not None or one_cloud:
         if query_indices is not None:
             raise click.UsageError("--query-indices cannot be combined with tiles "
-                                   "(--workers, --scheduler, --tile-points)")
+                                   "(--workers, --scheduler, --tile-points, --one-cloud)")
         from ..tiles import DEFAULT_TILE_POINTS
         tiled = dict(workers=workers, scheduler=scheduler,
                      tile_points=tile_points or DEFAULT_TILE_POINTS)
+    elif work_dir is not None:
+        options.warn("--work-dir applies to tiles (--workers, --scheduler, --tile-points)", quiet)
+    network = dict(model=model, weights=weights, device=device, batch_size=batch_size,
+                   precision=precision, views=views, threads=threads, quality=quality)
+    if tiled is not None and "-" not in inputs and "-" not in outputs:
+        groups = [(list(inputs), outputs)] if one_cloud else \
+            [([i], [o]) for i, o in zip(inputs, outputs)]
+        for group_in, group_out in groups:
+            _estimate_files(group_in, group_out, method, k=k, order=order, orient=orient,
+                            viewpoint=vp, input_format=input_format,
+                            output_format=output_format, drop_invalid=drop_invalid,
+                            overwrite=overwrite, work_dir=work_dir, tiled=tiled, quiet=quiet,
+                            **network)
+        return
+    if one_cloud and len(inputs) > 1:
+        raise click.UsageError("--one-cloud needs files, not stdin/stdout")
     for inp, out in zip(inputs, outputs):
         _estimate_one(inp, out, method, k=k, order=order, tiled=tiled,
                       query_indices=query_indices, orient=orient, viewpoint=vp,
@@ -172,6 +195,37 @@ def _tile_lines(phase):
         else:
             click.echo(f"pcnormal: {what}: tile {done}/{total} done", err=True)
     return line
+
+
+def _estimate_files(inputs, outputs, method, *, k, order, orient, viewpoint, input_format,
+                    output_format, drop_invalid, overwrite, work_dir, tiled, quiet,
+                    **network) -> None:
+    """Tiles on files: read and written in chunks (:func:`pcnormal.tiles.estimate_files`)."""
+    from ..parts import PartReport
+    from ..tiles import estimate_files
+
+    t0 = time.perf_counter()
+    parts = PartReport()
+    stats = {}
+    with phase_progress(quiet=quiet) as phase:
+        n = estimate_files(inputs, outputs, method=method, k=k, order=order,
+                           input_format=input_format, output_format=output_format,
+                           drop_invalid=drop_invalid, overwrite=overwrite, work_dir=work_dir,
+                           orient=orient, viewpoint=viewpoint, orient_report=parts,
+                           tile_done=None if quiet else _tile_lines(phase),
+                           read_progress=lambda rows: phase("tiles: read", rows),
+                           stats=stats, **tiled, **network)
+    seconds = time.perf_counter() - t0
+    if quiet:
+        return
+    how = f"{method} in {stats['tiles']} tiles"
+    if method == "mambahfit":
+        how += f" ({network['quality']})"
+    if parts.rules:
+        click.echo(f"pcnormal: orient {orient}: {parts.summary()}", err=True)
+    where = outputs[0] if len(outputs) == 1 else f"{len(outputs)} files"
+    click.echo(f"wrote {n} normals ({how}, orient {orient}) to {where} in {seconds:.1f} s",
+               err=True)
 
 
 def _estimate_one(input_path, output, method, *, k, order, query_indices, orient,

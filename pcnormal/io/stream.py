@@ -7,7 +7,8 @@
 
 What streams (``Source.streamable``):
 
-- **LAS/LAZ**: ``laspy.open(...).chunk_iterator``; only the header is read up front.
+- **LAS/LAZ**: ``laspy.open(...)`` read a chunk at a time (``read_points``, what its
+  ``chunk_iterator`` does); only the header is read up front.
 - **binary PLY** (little- or big-endian): an ``np.memmap`` of the ``vertex`` element, when the
   vertex element has no list properties and every element before it has fixed-size rows (its
   offset is then known from the header alone).
@@ -36,8 +37,8 @@ import numpy as np
 
 from ..errors import InputError
 from .cloud import PointCloud, _indexes_vertices, _native
-from .files import (STDOUT_NAME, PathLike, _atomic_file, _check_target, _display, _is_stdio,
-                    _one_line, _open_input)
+from .files import (STDIN_NAME, STDOUT_NAME, PathLike, _atomic_file, _check_target, _display,
+                    _is_stdio, _one_line, _open_input)
 from .las import _las_output, _las_truncation, _laspy, _no_laz_backend
 from .ply import _ply_vertex_array
 
@@ -48,7 +49,8 @@ Chunk = tuple[int, np.ndarray, Optional[np.ndarray]]
 NormalsOf = Callable[[int, int], np.ndarray]
 
 _DEFAULT_ROWS = 1_000_000
-_COPY_BYTES = 64 << 20          # other PLY elements are converted this many bytes at a time
+_BLOCK = 1 << 15                # write_like converts a chunk this many rows at a time
+_COPY_BYTES = 16 << 20          # other PLY elements are converted this many bytes at a time
 
 
 class Source:
@@ -101,14 +103,15 @@ class Source:
         :class:`InputError` (with ``io.read``'s message; the count is the chunk's), and with it
         a file with no finite row raises once the last chunk is consumed.
         """
-        for start, xyz, keep, _ in self._checked(_check_rows(rows)):
+        for start, xyz, keep, _ in self._checked(_ranges(self.n_rows, _check_rows(rows))):
             yield start, xyz, keep
 
-    def _checked(self, rows: int, payload: bool = False):
-        """The backend's chunks with the finite-coordinates rule of ``io.read`` applied;
-        ``payload`` (for writing) is the chunk's raw record, or None."""
+    def _checked(self, ranges, payload: bool = False):
+        """The backend's chunks over ``ranges`` (consecutive ``(start, stop)`` from row 0 to the
+        end) with the finite-coordinates rule of ``io.read`` applied; ``payload`` (for
+        writing) is the chunk's raw record, or None."""
         kept = 0
-        for start, xyz, raw in self._backend.raw_chunks(rows, payload):
+        for start, xyz, raw in self._backend.raw_chunks(ranges, payload):
             finite = np.isfinite(xyz).all(axis=1)
             keep = None
             if not finite.all():
@@ -134,7 +137,7 @@ class Source:
         if not self.drop_invalid:
             return self.n_rows
         if self._n_kept is None:
-            for _ in self._checked(rows):
+            for _ in self._checked(_ranges(self.n_rows, rows)):
                 pass
         return self._n_kept
 
@@ -154,17 +157,16 @@ def open_source(path: PathLike, fmt: Optional[str] = None, *,
     """
     from . import _resolve_format
 
-    name = _display(path)
     if _is_stdio(path):
-        kind = _resolve_format(path, fmt, "<stdin>", reading=True)
+        kind = _resolve_format(path, fmt, STDIN_NAME, reading=True)
         return _memory_source(path, fmt, kind, drop_invalid)
     f, name, _ = _open_input(path)      # missing file / directory before the extension
     try:
         kind = _resolve_format(path, fmt, name, reading=True)
         if kind in ("las", "laz"):
-            backend = _LasBackend.open(f, path, name)
+            backend = _LasBackend.open(f, path, name, fmt)
         elif kind == "ply":
-            backend = _PlyBackend.open(f, path, name)
+            backend = _PlyBackend.open(f, path, name, fmt)
         else:
             backend = None
     finally:
@@ -188,9 +190,10 @@ def write_like(source: Source, output: PathLike, fmt: Optional[str], normals_of:
     per chunk of ``rows`` file rows, in file order. The bytes written are those of
     ``io.write(io.read(source.path, drop_invalid=source.drop_invalid), normals, output, fmt,
     overwrite=overwrite)``. LAS/LAZ to LAS/LAZ and binary PLY to binary PLY stream: memory is
-    bounded by the chunk size (a ``drop_invalid`` PLY needs one extra pass over its
-    coordinates first, to know the vertex count its header states, unless a full pass of
-    ``source.chunks()`` has already counted them). Any other combination, ``"-"`` (standard
+    bounded by one chunk's normals plus a block of 32768 rows being converted (a
+    ``drop_invalid`` PLY needs one extra pass over its coordinates first, to know the vertex
+    count its header states, unless a full pass of ``source.chunks()`` has already counted
+    them). Any other combination, ``"-"`` (standard
     output), a PLY whose elements after the vertices have lists of varying length, and a
     source that is not streamable fall back to ``io.read`` + ``io.write`` (the whole cloud in
     memory).
@@ -243,6 +246,30 @@ def _normals_chunk(normals_of: NormalsOf, start: int, stop: int) -> np.ndarray:
     return normals
 
 
+def _ranges(n: int, rows: int, block: Optional[int] = None) -> Iterator[tuple[int, int]]:
+    """``(start, stop)`` of the chunks of ``rows`` rows, each cut in blocks of ``block``."""
+    for start in range(0, n, rows):
+        stop = min(start + rows, n)
+        for a in range(start, stop, block or rows):
+            yield a, min(a + (block or rows), stop)
+
+
+class _NormalsByChunk:
+    """``normals_of`` called once per chunk of ``rows`` file rows, served block by block."""
+
+    def __init__(self, normals_of: NormalsOf, n: int, rows: int) -> None:
+        self.normals_of, self.n, self.rows = normals_of, n, rows
+        self.start, self.normals = None, None
+
+    def block(self, a: int, b: int) -> np.ndarray:
+        start = a - a % self.rows
+        if start != self.start:
+            self.normals = None         # let the last chunk's go before asking for the next
+            self.normals = _normals_chunk(self.normals_of, start, min(start + self.rows, self.n))
+            self.start = start
+        return self.normals[a - start:b - start]
+
+
 def _check_rows(rows) -> int:
     if isinstance(rows, bool) or not isinstance(rows, (int, np.integer)) or rows < 1:
         raise ValueError(f"rows must be a positive integer, got {rows!r}")
@@ -268,10 +295,10 @@ class _MemoryBackend:
         if self.cloud is not raw:
             self.keep = np.isfinite(raw.points).all(axis=1)
 
-    def raw_chunks(self, rows: int, payload: bool):
+    def raw_chunks(self, ranges, payload: bool):
         points = self.raw.points
-        for start in range(0, self.n_rows, rows):
-            yield start, np.ascontiguousarray(points[start:start + rows]), None
+        for start, stop in ranges:
+            yield start, np.ascontiguousarray(points[start:stop]), None
 
     def whole(self, drop_invalid: bool):
         return self.cloud, self.keep
@@ -281,15 +308,15 @@ class _MemoryBackend:
 
 
 class _LasBackend:
-    """LAS/LAZ through laspy's chunk iterator; the header is read once, at open."""
+    """LAS/LAZ through laspy's reader, a chunk at a time; the header is read once, at open."""
 
-    def __init__(self, path, name: str, n_rows: int) -> None:
-        self.path, self.name, self.n_rows = path, name, n_rows
+    def __init__(self, path, name: str, fmt: Optional[str], n_rows: int) -> None:
+        self.path, self.name, self.fmt, self.n_rows = path, name, fmt, n_rows
         self.source_path = Path(path)
         self.meta: dict = {}
 
     @classmethod
-    def open(cls, f, path, name: str) -> "_LasBackend":
+    def open(cls, f, path, name: str, fmt: Optional[str]) -> "_LasBackend":
         laspy = _laspy(name)
         try:
             header = laspy.LasHeader.read_from(f)
@@ -305,32 +332,36 @@ class _LasBackend:
             short = _las_truncation(laspy, f)
             if short:
                 raise InputError(f"{name}: truncated LAS/LAZ file ({short})")
-        return cls(path, name, n)
+        return cls(path, name, fmt, n)
 
-    def _reader_chunks(self, rows: int):
-        """``(start, record)`` from laspy, its errors as one-line InputErrors."""
+    def _reader_chunks(self, ranges):
+        """``(start, record, reader)`` from laspy, its errors as one-line InputErrors."""
         laspy = _laspy(self.name)
         f, _, _ = _open_input(self.path)
         try:
             try:
                 reader = laspy.open(f, closefd=False)
-                it = reader.chunk_iterator(rows)
             except Exception as err:  # noqa: BLE001
                 raise InputError(f"{self.name}: not a readable LAS/LAZ file "
                                  f"({_one_line(err)})") from None
             start = 0
-            while True:
-                try:
-                    record = next(it)
-                except StopIteration:
-                    break
+            for a, b in ranges:
+                try:       # what reader.chunk_iterator() does, in chunks of our own sizes
+                    record = reader.read_points(b - a)
                 except Exception as err:  # noqa: BLE001 - a corrupt or truncated LAZ
                     text = _one_line(err)
                     if _no_laz_backend(text):
                         raise InputError(f"{self.name}: LAZ needs a decompressor "
                                          "(pip install lazrs)") from None
+                    short = _las_truncation(laspy, f)       # as io.read words it
+                    if short:
+                        raise InputError(f"{self.name}: truncated LAS/LAZ file "
+                                         f"({short})") from None
                     raise InputError(f"{self.name}: not a readable LAS/LAZ file "
                                      f"({text})") from None
+                if len(record) < b - a:
+                    start += len(record)
+                    break
                 yield start, record, reader
                 start += len(record)
             if start != self.n_rows:
@@ -339,8 +370,8 @@ class _LasBackend:
         finally:
             f.close()
 
-    def raw_chunks(self, rows: int, payload: bool):
-        for start, record, reader in self._reader_chunks(rows):
+    def raw_chunks(self, ranges, payload: bool):
+        for start, record, reader in self._reader_chunks(ranges):
             # as io.read computes them: the scaled coordinates of the record, as float64
             xyz = np.empty((len(record), 3), dtype=np.float64)
             xyz[:, 0] = np.asarray(record.x, dtype=np.float64)
@@ -350,7 +381,7 @@ class _LasBackend:
             del xyz, record
 
     def whole(self, drop_invalid: bool):
-        return _read_whole(self.path, drop_invalid, self.name)
+        return _read_whole(self.path, self.fmt, drop_invalid, self.name)
 
     def write(self, source: Source, output, name: str, compress: bool, normals_of: NormalsOf,
               overwrite: bool, rows: int) -> None:
@@ -359,8 +390,10 @@ class _LasBackend:
         laspy = _laspy(name)
         with _atomic_file(output, name, overwrite=overwrite, source=self.source_path) as f:
             writer, template, first, ranges = None, None, None, _ExtraBytesRanges()
-            for start, xyz, keep, (record, reader) in source._checked(rows, payload=True):
-                normals = _normals_chunk(normals_of, start, start + len(record))
+            by_chunk = _NormalsByChunk(normals_of, self.n_rows, rows)
+            blocks = _ranges(self.n_rows, rows, _BLOCK)
+            for start, xyz, keep, (record, reader) in source._checked(blocks, payload=True):
+                normals = by_chunk.block(start, start + len(record))
                 if keep is not None:
                     idx = np.flatnonzero(keep)
                     record, normals = record[idx], normals[idx]
@@ -470,11 +503,11 @@ def _las_errors(name: str, compress: bool):
         raise InputError(f"{name}: cannot write LAS ({text})") from None
 
 
-def _read_whole(path, drop_invalid: bool, name: str):
+def _read_whole(path, fmt: Optional[str], drop_invalid: bool, name: str):
     """io.read of a streamable file, and the mask of the rows it kept (None: all)."""
     from . import _check_finite, _read_unchecked
 
-    raw, _ = _read_unchecked(path)
+    raw, _ = _read_unchecked(path, fmt)
     cloud = _check_finite(raw, name, drop_invalid)
     keep = None if cloud is raw else np.isfinite(raw.points).all(axis=1)
     return cloud, keep
@@ -486,8 +519,9 @@ def _read_whole(path, drop_invalid: bool, name: str):
 class _PlyBackend:
     """A binary PLY's vertex element as a memory map; the header is parsed once, at open."""
 
-    def __init__(self, path, name: str, ply, data_start: int, size: int) -> None:
-        self.path, self.name, self.ply = path, name, ply
+    def __init__(self, path, name: str, fmt: Optional[str], ply, data_start: int,
+                 size: int) -> None:
+        self.path, self.name, self.fmt, self.ply = path, name, fmt, ply
         self.source_path = Path(path)
         self.size = size
         self.order = ply.byte_order
@@ -507,7 +541,7 @@ class _PlyBackend:
                      "ply_vertex_comments": list(self.vertex.comments), "ply_text": False}
 
     @classmethod
-    def open(cls, f, path, name: str) -> Optional["_PlyBackend"]:
+    def open(cls, f, path, name: str, fmt: Optional[str]) -> Optional["_PlyBackend"]:
         """The backend, or None when the file does not stream (it is then read whole)."""
         import plyfile
 
@@ -534,35 +568,38 @@ class _PlyBackend:
         missing = [c for c in "xyz" if c not in vertex]
         if missing:
             raise InputError(f"{name}: PLY vertex element has no {'/'.join(missing)} property")
-        backend = cls(path, name, ply, data_start, size)
+        backend = cls(path, name, fmt, ply, data_start, size)
         if backend.end > size:
             rows = max(size - backend.offset, 0) // backend.dtype.itemsize
             raise InputError(f"{name}: truncated PLY data (element 'vertex': row {rows}: "
                              "early end-of-file)")
         return backend
 
-    def _memmap(self, offset: int, dtype, count: int):
-        if count == 0:
+    def _memmap(self, offset: int, dtype, start: int, stop: int):
+        """Rows ``[start, stop)`` of the rows of ``dtype`` from byte ``offset``, as a memory
+        map of those rows only: mapped per chunk and let go after it, the file's pages do not
+        pile up in the process's resident memory (which a Dask worker's memory limit
+        counts)."""
+        if stop <= start:
             return np.empty(0, dtype=dtype)
-        return np.memmap(self.path, dtype=dtype, mode="r", offset=offset, shape=(count,))
+        return np.memmap(self.path, dtype=dtype, mode="r", offset=offset + start * dtype.itemsize,
+                         shape=(stop - start,))
 
-    def raw_chunks(self, rows: int, payload: bool):
-        vertex = self._memmap(self.offset, self.dtype, self.n_rows)
-        try:
-            for start in range(0, self.n_rows, rows):
-                part = vertex[start:start + rows]
-                if payload:
-                    part = _native(part)      # as io.read holds the vertex properties
-                xyz = np.empty((len(part), 3), dtype=np.float64)
-                for i, c in enumerate("xyz"):
-                    xyz[:, i] = part[c]
-                yield start, xyz, (part if payload else None)
-                del xyz, part
-        finally:
-            del vertex
+    def raw_chunks(self, ranges, payload: bool):
+        for start, stop in ranges:
+            part = self._memmap(self.offset, self.dtype, start, stop)
+            if payload:
+                part = _native(part)      # as io.read holds the vertex properties
+            xyz = np.empty((len(part), 3), dtype=np.float64)
+            for i, c in enumerate("xyz"):
+                xyz[:, i] = part[c]
+            if not payload:
+                part = None
+            yield start, xyz, part
+            del xyz, part
 
     def whole(self, drop_invalid: bool):
-        return _read_whole(self.path, drop_invalid, self.name)
+        return _read_whole(self.path, self.fmt, drop_invalid, self.name)
 
     def plan_copy(self):
         """How to copy the elements after the vertices: ``[(element, offset, dtype)]`` with
@@ -611,9 +648,8 @@ class _PlyBackend:
         if offset + count * dtype.itemsize > self.size:
             return None
         rows = max(_COPY_BYTES // dtype.itemsize, 1)
-        data = self._memmap(offset, dtype, count)
         for start in range(0, count, rows):
-            part = data[start:start + rows]
+            part = self._memmap(offset, dtype, start, min(start + rows, count))
             if any(not (part[f] == n).all() for f, n in lens.items()):
                 return None
         return dtype
@@ -647,8 +683,10 @@ class _PlyBackend:
             for element, offset, dt in before:
                 self._copy(f, offset, dt, int(element.count))
             written = 0
-            for start, xyz, keep, props in source._checked(rows, payload=True):
-                normals = _normals_chunk(normals_of, start, start + len(props))
+            by_chunk = _NormalsByChunk(normals_of, self.n_rows, rows)
+            blocks = _ranges(self.n_rows, rows, _BLOCK)
+            for start, xyz, keep, props in source._checked(blocks, payload=True):
+                normals = by_chunk.block(start, start + len(props))
                 if keep is not None:
                     props, normals = props[keep], normals[keep]
                 chunk = PointCloud(xyz, None, props, "ply", None, {"ply_list_types": {}})
@@ -666,11 +704,11 @@ class _PlyBackend:
         if count == 0 or dtype.itemsize == 0:
             return
         little = _little_endian(dtype)
-        data = self._memmap(offset, dtype, count)
         step = max(_COPY_BYTES // dtype.itemsize, 1)
         for start in range(0, count, step):
-            f.write(np.ascontiguousarray(data[start:start + step]).astype(little).data)
-        del data
+            part = self._memmap(offset, dtype, start, min(start + step, count))
+            f.write(part.astype(little).data)
+            del part
 
 
 def _has_list(element) -> bool:

@@ -152,7 +152,7 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
                    workers: int = 1, scheduler: Optional[str] = None,
                    halo: Optional[float] = None, orient: str = "none", viewpoint=None,
                    orient_report=None, tile_done: TileDone = None,
-                   read_progress: Optional[Callable[[int], None]] = None,
+                   read_progress: Optional[Callable[[int], Optional[Callable]]] = None,
                    stats: Optional[dict] = None, rows: int = CHUNK_ROWS,
                    **estimate_kwargs) -> int:
     """Estimate the files ``inputs`` as ONE cloud in tiles (halos cross files) and write each
@@ -160,7 +160,9 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
     (:func:`pcnormal.io.write_like`). LAS/LAZ and binary PLY are read and written in chunks
     of ``rows``: no process holds the cloud; its cells, normals and signs live in a scratch
     folder in ``work_dir`` (default: beside the first output), removed at the end. Other
-    formats are read whole. Returns the number of points. Options as :func:`estimate_tiled`.
+    formats are read whole. ``read_progress(total_rows)``, if given, may return a
+    ``progress(n)`` callable for the first pass over the files. Returns the number of points.
+    Other options as :func:`estimate_tiled`.
     """
     from .. import io
 
@@ -175,11 +177,13 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
         raise PcnormalError(f"{where}: cannot create the tiles' scratch folder "
                             f"({err.strerror})") from None
     try:
+        progress = None if read_progress is None else \
+            read_progress(sum(s.n_rows for s in sources))
         cells = DiskCells(sources, os.path.join(folder, "cells"), tile_points, rows=rows,
-                          progress=read_progress)
+                          progress=progress)
         n = cells.n
         normals = np.lib.format.open_memmap(os.path.join(folder, "normals.npy"), "w+",
-                                            np.float32, (max(n, 1), 3))
+                                            np.float64, (max(n, 1), 3))
 
         def arrays():
             sign = np.lib.format.open_memmap(os.path.join(folder, "sign.npy"), "w+", np.int8,
@@ -192,7 +196,7 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
             normals[ids] = values
 
         meta = sources[0].meta if len(sources) == 1 else None
-        _pipeline(cells, cells.sample, lambda ids: normals[ids].astype(np.float64), put,
+        _pipeline(cells, cells.sample, lambda ids: normals[ids], put,
                   method=method, workers=workers, scheduler=scheduler, halo=halo,
                   orient=orient, viewpoint=viewpoint, meta=meta, orient_report=orient_report,
                   tile_done=tile_done, stats=stats, arrays=arrays,
@@ -204,7 +208,7 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
 
             def normals_of(start, stop, kept=kept, base=base):
                 a, b = np.searchsorted(kept, [start, stop])
-                block = np.zeros((stop - start, 3), dtype=np.float32)
+                block = np.zeros((stop - start, 3))
                 block[kept[a:b] - start] = normals[base + a:base + b]
                 return block
 
