@@ -137,9 +137,11 @@ def test_mambahfit_whole_cloud_runs_per_tile(tiny_weights):
     tiled = estimate_tiled(p, method="mambahfit", tile_points=300, stats=stats, **kw)
     assert stats["tiles"] >= 3 and np.allclose(np.linalg.norm(tiled, axis=1), 1.0)
     # each tile is the whole-cloud run on its points + halo, answered at its own points
+    from pcnormal.tiles.grid import FrameIndex
+
     own, args = tile_args(MemoryCells(p, tile_points=300), 0, stats["halo"], None)
     direct = estimate(args[0], method="mambahfit", query_indices=np.arange(args[1]),
-                      whole_cloud=True, **kw)
+                      index=FrameIndex(args[0], args[2]), whole_cloud=True, **kw)
     assert np.array_equal(tiled[own], direct)
 
 

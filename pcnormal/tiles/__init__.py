@@ -2,10 +2,11 @@
 (in this process, or as tasks on a Dask cluster), and put the per-tile results back.
 
 Tiles
-    A regular grid of cubic cells over the cloud's bounding box; the cell side is chosen so that
-    the occupied cells hold ``tile_points`` points on average. Every point is the *own* point of
-    exactly one tile (its cell); a tile is sent with a *halo*: the points within ``H`` of its
-    cell's box (per axis, the box grown by ``H``). Only the own points' normals come back.
+    The leaves of a k-d split of the cloud's bounding box, balanced by count on a uniform
+    sample: each holds about ``tile_points`` points (n / ceil(n / tile_points) of them). Every
+    point is the *own* point of exactly one tile (its leaf); a tile is sent with a *halo*: the
+    points within ``H`` of its box (per axis, the box grown by ``H``). Only the own points'
+    normals come back.
 
 Halo check (correctness is checked, not assumed)
     A neighbourhood of ``k`` points (PCA and jet: their ``k``; MambaH-Fit per point: the model's
@@ -46,11 +47,11 @@ Engines
 
 Stores
     :func:`estimate_tiled` takes an array; :func:`estimate_files` reads LAS/LAZ and binary PLY
-    files in chunks into a scratch folder of grid cells (:mod:`pcnormal.tiles.cells`) and
-    writes each input's output in chunks with every dimension kept, so no process holds the
+    files in chunks into a scratch folder, one pair of files per tile
+    (:mod:`pcnormal.tiles.cells`), and writes each input's output in chunks with every dimension kept, so no process holds the
     cloud: the client holds a chunk, a tile in flight per worker, and per-node numbers.
 
-Modules: :mod:`~pcnormal.tiles.grid` (cells, halos), :mod:`~pcnormal.tiles.cells` (stores),
+Modules: :mod:`~pcnormal.tiles.grid` (tiles, halos), :mod:`~pcnormal.tiles.cells` (stores),
 :mod:`~pcnormal.tiles.tasks` (what a worker does), :mod:`~pcnormal.tiles.stitch` (signs across
 tiles), :mod:`~pcnormal.tiles.engine` (Dask), :mod:`~pcnormal.tiles.run` (the pipeline).
 """

@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .grid import SAMPLE, Tile, Tiling, make_tiling, plan_grid
+from .grid import SAMPLE, Tile, make_tiling, plan_tiles
 
 #: rows per chunk when files are read or written piece by piece
 CHUNK_ROWS = 1_000_000
@@ -110,8 +110,7 @@ class DiskCells(Cells):
         self.n = int(sum(kept))
         self.offsets = np.concatenate([[0], np.cumsum(kept)]).astype(np.int64)
         self.sample = np.concatenate(sample) if sample else np.zeros((0, 3))
-        cell, counts = plan_grid(self.sample, lo, hi, self.n, tile_points)
-        self.tiling = Tiling([], cell, lo, hi, counts)
+        self.tiling = plan_tiles(self.sample, lo, hi, self.n, tile_points)
         n_cell: dict = {}
         for i, src in enumerate(self.sources):
             base = int(self.offsets[i])

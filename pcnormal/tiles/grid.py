@@ -1,5 +1,5 @@
-"""The tile grid: cubic cells over the cloud's box, the first halo guess, and the halo check's
-geometry (:mod:`pcnormal.tiles`)."""
+"""The tiles: a k-d split of the cloud's box balanced by count, the first halo guess, and the
+halo check's geometry (:mod:`pcnormal.tiles`)."""
 from __future__ import annotations
 
 import math
@@ -38,10 +38,10 @@ class FrameIndex(KNNIndex):
 
 @dataclass
 class Tile:
-    """One tile: its grid cell (code and box) and its own points' count; ``own`` holds their
-    cloud indices (ascending) when the cloud is in memory."""
+    """One tile: its box (``code``: its leaf in the tiling) and its own points' count; ``own``
+    holds their cloud indices (ascending) when the cloud is in memory."""
     code: int
-    lo: np.ndarray                # (3,) cell box
+    lo: np.ndarray                # (3,) the tile's box
     hi: np.ndarray
     n_own: int
     own: Optional[np.ndarray] = field(default=None, repr=False)
@@ -49,12 +49,23 @@ class Tile:
 
 @dataclass
 class Tiling:
-    """The tiles of a cloud (every point is own in exactly one) and the grid they come from."""
+    """The tiles of a cloud: the leaves of a k-d split of its box (every point is own in
+    exactly one), balanced by count on a sample.
+
+    Internal node i splits along ``axis[i]`` at ``split[i]`` (points below go to ``below[i]``,
+    the others to ``above[i]``); a node with ``axis == -1`` is leaf ``leaf[i]`` with the box
+    ``boxes_lo[leaf]``, ``boxes_hi[leaf]``. ``tiles``: the occupied leaves.
+    """
     tiles: list
-    cell: float                   # cell side
     lo: np.ndarray                # the cloud's box
     hi: np.ndarray
-    counts: np.ndarray            # cells per axis
+    axis: np.ndarray
+    split: np.ndarray
+    below: np.ndarray
+    above: np.ndarray
+    leaf: np.ndarray
+    boxes_lo: np.ndarray
+    boxes_hi: np.ndarray
 
     @property
     def centre(self) -> np.ndarray:
@@ -62,59 +73,79 @@ class Tiling:
         return 0.5 * (self.lo + self.hi)
 
     def codes(self, points: np.ndarray) -> np.ndarray:
-        """The cell code of each point (the cell's flat index in the grid)."""
-        ijk = np.clip(((points - self.lo) / self.cell).astype(np.int64), 0, self.counts - 1)
-        return (ijk[:, 0] * self.counts[1] + ijk[:, 1]) * self.counts[2] + ijk[:, 2]
+        """The leaf of each point."""
+        node = np.zeros(len(points), dtype=np.int64)
+        active = np.nonzero(self.axis[node] >= 0)[0]
+        while len(active):
+            nd = node[active]
+            go_above = points[active, self.axis[nd]] >= self.split[nd]
+            node[active] = np.where(go_above, self.above[nd], self.below[nd])
+            active = active[self.axis[node[active]] >= 0]
+        return self.leaf[node]
 
     def cell_box(self, code: int):
-        """(lo, hi) of the cell ``code``."""
-        c1, c2 = int(self.counts[1]), int(self.counts[2])
-        ijk = np.array([code // (c1 * c2), (code // c2) % c1, code % c2], dtype=np.float64)
-        lo = self.lo + self.cell * ijk
-        return lo, lo + self.cell
+        """(lo, hi) of the leaf ``code``."""
+        return self.boxes_lo[code].copy(), self.boxes_hi[code].copy()
 
     def cells_near(self, code: int, halo: float) -> np.ndarray:
-        """Codes of the cells that meet the cell ``code``'s box grown by ``halo`` (itself
-        included)."""
-        c1, c2 = int(self.counts[1]), int(self.counts[2])
-        ijk = np.array([code // (c1 * c2), (code // c2) % c1, code % c2])
-        r = int(min(self.counts.max(), math.ceil(halo / self.cell - 1e-12))) if halo > 0 else 0
-        ranges = [np.arange(max(0, ijk[a] - r), min(int(self.counts[a]), ijk[a] + r + 1))
-                  for a in range(3)]
-        i, j, k = np.meshgrid(*ranges, indexing="ij")
-        return ((i * c1 + j) * c2 + k).ravel()
+        """The leaves whose boxes meet leaf ``code``'s box grown by ``halo`` (itself included)."""
+        lo, hi = self.boxes_lo[code] - halo, self.boxes_hi[code] + halo
+        meet = np.all(self.boxes_lo <= hi, axis=1) & np.all(self.boxes_hi >= lo, axis=1)
+        return np.nonzero(meet)[0]
 
 
-def plan_grid(sample: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int,
-              tile_points: int = DEFAULT_TILE_POINTS):
-    """(cell side, cells per axis) of a grid over [lo, hi] with about ``tile_points`` of the
-    ``n`` points per occupied cell, judged on ``sample`` (a uniform subsample); one cell when
-    ``n <= tile_points``."""
+def plan_tiles(sample: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int,
+               tile_points: int = DEFAULT_TILE_POINTS) -> Tiling:
+    """A k-d split of the box [lo, hi] into leaves of at most about ``tile_points`` of the ``n``
+    points each, judged on ``sample`` (a uniform subsample): a box with m = ceil(count /
+    tile_points - 0.1) > 1 tiles' worth is cut across its longest side at the sample's floor(m/2)/m
+    quantile, so the leaves come out nearly equal (n / m each). No tiles are filled in."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     tile_points = max(1, int(tile_points))
-    ext = hi - lo
-    if n <= tile_points or not np.any(ext > 0):
-        side = float(max(ext.max(), 1.0)) * (1 + 1e-9)
-        return side, np.ones(3, dtype=np.int64)
-    want = n / tile_points                           # occupied cells wanted
-    a, b = float(ext.max()) * 1e-6, float(ext.max())  # cell side: bisection in log space
-    for _ in range(30):
-        mid = math.sqrt(a * b)
-        if _occupied(sample, lo, ext, mid) > want:
-            a = mid
-        else:
-            b = mid
-    counts = np.maximum(1, np.ceil(ext / b - 1e-9)).astype(np.int64)
-    return float(b), counts
+    scale = n / max(len(sample), 1)
+    axis, split, below, above, leaf, b_lo, b_hi = [], [], [], [], [], [], []
+    stack = [(0, lo, hi, np.arange(len(sample)))]
+    axis.append(-1), split.append(0.0), below.append(-1), above.append(-1), leaf.append(-1)
+    while stack:
+        i, box_lo, box_hi, idx = stack.pop()
+        # tiles' worth in this box (10 % over one tile is still one: no slivers)
+        m = math.ceil(len(idx) * scale / tile_points - 0.1) if len(idx) else 0
+        a = int(np.argmax(box_hi - box_lo))
+        cut = None
+        if m > 1 and len(idx) >= 2:
+            cut = float(np.quantile(sample[idx, a], (m // 2) / m))
+            if not box_lo[a] < cut < box_hi[a]:
+                cut = None
+        if cut is None:
+            leaf[i] = len(b_lo)
+            b_lo.append(box_lo)
+            b_hi.append(box_hi)
+            continue
+        axis[i], split[i] = a, cut
+        for side in (0, 1):
+            j = len(axis)
+            axis.append(-1), split.append(0.0), below.append(-1), above.append(-1)
+            leaf.append(-1)
+            c_lo, c_hi = box_lo.copy(), box_hi.copy()
+            if side == 0:
+                c_hi[a] = cut
+                below[i] = j
+                sel = idx[sample[idx, a] < cut]
+            else:
+                c_lo[a] = cut
+                above[i] = j
+                sel = idx[sample[idx, a] >= cut]
+            stack.append((j, c_lo, c_hi, sel))
+    return Tiling([], lo, hi, np.array(axis, np.int64), np.array(split), np.array(below),
+                  np.array(above), np.array(leaf, np.int64), np.array(b_lo), np.array(b_hi))
 
 
 def make_tiling(points: np.ndarray, tile_points: int = DEFAULT_TILE_POINTS) -> Tiling:
-    """The tiles of an in-memory cloud: a regular grid of cubic cells over the box of
-    ``points``, with about ``tile_points`` points per occupied cell (one tile when it has at
-    most ``tile_points`` points)."""
+    """The tiles of an in-memory cloud (:func:`plan_tiles` on a sample of it), each with its
+    own points (one tile when it has at most ``tile_points`` points)."""
     points = np.asarray(points, dtype=np.float64)
     lo, hi = points.min(axis=0), points.max(axis=0)
-    cell, counts = plan_grid(sample_of(points), lo, hi, len(points), tile_points)
-    tiling = Tiling([], cell, lo, hi, counts)
+    tiling = plan_tiles(sample_of(points), lo, hi, len(points), tile_points)
     code = tiling.codes(points)
     order = np.argsort(code, kind="stable")
     codes, starts = np.unique(code[order], return_index=True)
@@ -130,14 +161,6 @@ def sample_of(points: np.ndarray, size: int = SAMPLE) -> np.ndarray:
     if n <= size:
         return points
     return points[np.random.default_rng(0).choice(n, size, replace=False)]
-
-
-def _occupied(sample: np.ndarray, lo: np.ndarray, ext: np.ndarray, cell: float) -> int:
-    counts = np.maximum(1, np.ceil(ext / cell - 1e-9)).astype(np.int64)
-    if float(np.prod(counts.astype(np.float64))) > 2.0 ** 62:
-        return len(sample)
-    ijk = np.minimum(((sample - lo) / cell).astype(np.int64), counts - 1)
-    return len(np.unique((ijk[:, 0] * counts[1] + ijk[:, 1]) * counts[2] + ijk[:, 2]))
 
 
 def first_halo(sample: np.ndarray, n: int, k: int) -> float:
