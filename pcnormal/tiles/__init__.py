@@ -48,8 +48,9 @@ Engines
 Stores
     :func:`estimate_tiled` takes an array; :func:`estimate_files` reads LAS/LAZ and binary PLY
     files in chunks into a scratch folder, one pair of files per tile
-    (:mod:`pcnormal.tiles.cells`), and writes each input's output in chunks with every dimension kept, so no process holds the
-    cloud: the client holds a chunk, a tile in flight per worker, and per-node numbers.
+    (:mod:`pcnormal.tiles.cells`), and writes each input's output in chunks with every
+    dimension kept, so no process holds the cloud: the client holds a chunk, a tile in flight
+    per worker, and per-node numbers.
 
 Modules: :mod:`~pcnormal.tiles.grid` (tiles, halos), :mod:`~pcnormal.tiles.cells` (stores),
 :mod:`~pcnormal.tiles.tasks` (what a worker does), :mod:`~pcnormal.tiles.stitch` (signs across

@@ -13,14 +13,15 @@ from typing import Sequence
 
 import numpy as np
 
-from .grid import SAMPLE, Tile, make_tiling, plan_tiles
+from .grid import SAMPLE, Tile, Tiling, make_tiling, plan_tiles
 
 #: rows per chunk when files are read or written piece by piece
 CHUNK_ROWS = 1_000_000
 
 
 class Cells:
-    """The points of each grid cell, and the tiles' regions built from them."""
+    """The points of each tile (its leaf of the k-d split: a *cell* here), and the tiles'
+    regions built from them."""
 
     tiling: Tiling
     n: int
