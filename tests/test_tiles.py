@@ -199,8 +199,8 @@ def test_local_cluster_two_workers(torus):
     tiled = estimate_tiled(p, method="pca", k=30, tile_points=3000, workers=2, stats=stats,
                            tile_done=lambda what, i, n: done.append((what, i, n)))
     assert np.array_equal(tiled, untiled)
-    assert done[-1] == ("estimate", stats["tiles"], stats["tiles"])
-    assert len(done) == stats["tiles"]
+    n = stats["tiles"]
+    assert done == [("estimate", i, n) for i in range(n + 1)]      # the start, then each tile
 
 
 def test_existing_scheduler_library_and_cli(tmp_path, torus):

@@ -190,9 +190,11 @@ def _tile_lines(phase):
     def line(what, done, total):
         if what not in bars:
             bars[what] = phase(f"tiles: {what}", total)
+        if done == 0:
+            return
         if bars[what] is not None:
             bars[what](1)
-        else:
+        elif what != "write":
             click.echo(f"pcnormal: {what}: tile {done}/{total} done", err=True)
     return line
 

@@ -85,8 +85,9 @@ def estimate_tiled(points: np.ndarray, *, method: str, tile_points: int = DEFAUL
         orient, viewpoint, meta, orient_report: as :func:`pcnormal.estimate`; ``mst`` and
             ``outward`` propagate per tile and stitch the tiles' signs
             (:mod:`pcnormal.tiles.stitch`).
-        tile_done: optional ``tile_done(phase, n_done, n_tiles)``, called as each tile of a
-            phase ("estimate", "orient") comes back.
+        tile_done: optional ``tile_done(phase, n_done, n_tiles)``, called when a phase
+            ("estimate", "orient"; :func:`estimate_files` also "write", per output file) starts
+            (``n_done`` 0) and as each of its tiles comes back.
         stats: optional dict, filled with ``tiles``, ``reruns`` (tiles sent again), ``halo``
             and, when oriented across tiles, ``orient_halo``, ``nodes`` and ``parts``.
         estimate_kwargs: the other :func:`pcnormal.estimate` options (k, order, model, weights,
@@ -202,6 +203,8 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
                   tile_done=tile_done, stats=stats, arrays=arrays,
                   estimate_kwargs=estimate_kwargs)
         cells.remove()
+        if tile_done is not None:
+            tile_done("write", 0, len(outputs))
         for i, (src, out) in enumerate(zip(sources, outputs)):
             kept = cells.kept_rows(i)
             base = int(cells.offsets[i])
@@ -213,6 +216,8 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
                 return block
 
             io.write_like(src, out, output_format, normals_of, overwrite=overwrite, rows=rows)
+            if tile_done is not None:
+                tile_done("write", i + 1, len(outputs))
         return n
     finally:
         shutil.rmtree(folder, ignore_errors=True)
@@ -266,6 +271,8 @@ def _estimate_phase(engine: Engine, cells: Cells, method: str, kwargs: dict, k, 
     n_tiles = len(tiling.tiles)
     pending = {t: halo for t in range(n_tiles)}
     done = 0
+    if tile_done is not None:
+        tile_done("estimate", 0, n_tiles)
     while pending:
         def jobs(pending=pending):
             for t, h in pending.items():
@@ -307,6 +314,8 @@ def _orient_phase(engine: Engine, cells: Cells, sample, get, put, orient, viewpo
             yield (ids, n_own), (pts, get(ids), n_own, tiling.centre, pos, DEFAULT_MST_K, step,
                                  threads)
     done = 0
+    if tile_done is not None:
+        tile_done("orient", 0, n_tiles)
     for (ids, n_own), result in engine.map(orient_tile, jobs()):
         stitcher.add(ids, n_own, result)
         done += 1
