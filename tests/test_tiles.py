@@ -65,9 +65,13 @@ def test_halo_check_triggers_and_fixes_a_small_halo(torus):
     t = max(range(len(cells.tiling.tiles)), key=lambda t: cells.tiling.tiles[t].n_own)
     own, args = tile_args(cells, t, 1e-3, 30)
     normals, failing = estimate_tile(*args, "pca", {"k": 30})
-    assert normals is None and failing > 0
+    assert normals is None and failing[0] > 0 and failing[1] > 1e-3
     unchecked, _ = estimate_tile(*args[:-1], None, "pca", {"k": 30})
     assert not np.array_equal(unchecked, untiled[own])
+    # the farthest neighbour a failing point lacked is a halo that holds every neighbourhood
+    own, wide = tile_args(cells, t, 1.05 * failing[1], 30)
+    normals, again = estimate_tile(*wide, "pca", {"k": 30})
+    assert again is None and np.array_equal(normals, untiled[own])
     own, good = tile_args(cells, t, first_halo(p, len(p), 30), 30)
     normals, failing = estimate_tile(*good, "pca", {"k": 30})
     assert failing is None and np.array_equal(normals, untiled[own])

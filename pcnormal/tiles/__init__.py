@@ -14,9 +14,11 @@ Halo check (correctness is checked, not assumed)
     distance within the tile is at most its distance to the edge of the halo region (the grown box;
     a face beyond the cloud's box is no edge: nothing lies outside it). Every point outside the
     halo region is then farther than the k-th neighbour, so the tile's k nearest neighbours are the
-    whole cloud's. Each task checks this for all its own points before it estimates; a tile with a
-    failing point is sent again with a doubled halo (at the latest the halo covers the whole cloud,
-    where the check always holds).
+    whole cloud's. Each task checks this for all its own points after it estimated them, on the
+    neighbourhoods the estimator itself queried (:class:`~pcnormal.tiles.grid.FrameIndex`
+    records each point's farthest neighbour; no second kNN query); a tile with a failing point
+    is sent again with a halo at least twice as wide and wider than the farthest neighbour it
+    lacked (at the latest the halo covers the whole cloud, where the check always holds).
 
 What is guaranteed
     - ``pca``, ``jet`` and ``mambahfit`` with ``quality="exact"`` (the network at every point):

@@ -18,9 +18,13 @@ _HALO_MARGIN = 1.25               # first halo: this times the 99th percentile o
 
 class FrameIndex(KNNIndex):
     """A :class:`~pcnormal.neighbours.KNNIndex` of a tile in a given centred frame (the whole
-    cloud's), so that every coordinate the estimators see is the untiled run's, bit for bit."""
+    cloud's), so that every coordinate the estimators see is the untiled run's, bit for bit.
 
-    def __init__(self, points: np.ndarray, centre: np.ndarray):
+    With ``record``, :attr:`reach` holds for every local point the farthest neighbour any query
+    at it returned: the halo check reads it after the estimator ran, instead of a second kNN
+    query of its own."""
+
+    def __init__(self, points: np.ndarray, centre: np.ndarray, record: bool = False):
         pts = np.asarray(points, dtype=np.float64)
         self.centre = np.asarray(centre, dtype=np.float64)
         centred = pts - self.centre
@@ -34,6 +38,14 @@ class FrameIndex(KNNIndex):
 
         from ..neighbours import LEAFSIZE
         self.tree = cKDTree(self.local_points, leafsize=LEAFSIZE)
+        self.reach = np.zeros(len(self.order)) if record else None
+
+    def query_local(self, q, k, workers=-1):
+        dist, idx = super().query_local(q, k, workers)
+        q = np.asarray(q)
+        if self.reach is not None and np.issubdtype(q.dtype, np.integer) and dist.size:
+            np.maximum.at(self.reach, q.reshape(-1), dist[:, -1])
+        return dist, idx
 
 
 @dataclass

@@ -81,7 +81,7 @@ def estimate_tiled(points: np.ndarray, *, method: str, tile_points: int = DEFAUL
         scheduler: address of an existing Dask scheduler (then ``workers`` is not used).
         halo: the first halo width (default: sized from the density by
             :func:`~pcnormal.tiles.grid.first_halo`); tiles whose check fails are run again
-            with twice theirs.
+            with a halo at least twice theirs.
         orient, viewpoint, meta, orient_report: as :func:`pcnormal.estimate`; ``mst`` and
             ``outward`` propagate per tile and stitch the tiles' signs
             (:mod:`pcnormal.tiles.stitch`).
@@ -281,7 +281,10 @@ def _estimate_phase(engine: Engine, cells: Cells, method: str, kwargs: dict, k, 
         again = {}
         for (t, own), (normals, failing) in engine.map(estimate_tile, jobs()):
             if normals is None:
-                again[t] = 2.0 * pending[t]
+                # wide enough for the farthest neighbour a failing point needed (the region
+                # edge is at least the halo away from any own point), at least twice the halo
+                reach = failing[1]
+                again[t] = max(2.0 * pending[t], 1.05 * reach if np.isfinite(reach) else 0.0)
                 info["reruns"] += 1
                 continue
             put(own, normals)

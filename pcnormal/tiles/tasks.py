@@ -17,27 +17,30 @@ def estimate_tile(points: np.ndarray, n_own: int, centre: np.ndarray, region_lo,
                   open_lo, open_hi, k: Optional[int], method: str, kwargs: dict):
     """``points`` = own points (first ``n_own``) + halo, in world coordinates.
 
-    Returns ``(normals of the own points, None)``, or ``(None, n_failing)`` where the halo check
-    fails (nothing is estimated then).
+    The halo check (with ``k``, where the region has faces with points beyond them): every
+    neighbourhood the estimator queried at an own point must lie inside the region, i.e. its
+    farthest neighbour (:attr:`FrameIndex.reach`) no farther than the point's distance to an
+    open face. Returns ``(normals of the own points, None)``, or ``(None, (n_failing, reach))``
+    where the check fails (``reach``: the farthest neighbour a failing point needed; inf where
+    the region holds fewer than ``k`` points): the tile must run again with a wider halo.
     """
     from ..estimate import estimate
 
-    index = FrameIndex(points, centre)
+    checking = k is not None and bool(np.any(open_lo) or np.any(open_hi))
+    if checking and len(points) < k:
+        return None, (n_own, float("inf"))
+    index = FrameIndex(points, centre, record=checking)
     own = np.arange(n_own, dtype=np.int64)
-    if k is not None and (np.any(open_lo) or np.any(open_hi)):
-        if len(points) < k:
-            return None, n_own
-        # own points in the index's spatial order (compact queries), k-th distances only
-        local = np.sort(index.rank[own])
-        qd, _ = index.tree.query(index.local_points[local], k=[k], workers=_workers(kwargs))
-        room = edge_distance(points[index.order[local]], region_lo, region_hi, open_lo, open_hi)
-        failing = int(np.count_nonzero(~(qd[:, 0] <= room)))
-        if failing:
-            return None, failing
     kw = dict(kwargs)
     if method == "mambahfit" and kw.get("quality", "balanced") != "exact":
         kw["whole_cloud"] = True          # the whole-cloud run on tile + halo, at the own points
     normals = estimate(points, method=method, query_indices=own, index=index, **kw)
+    if checking:
+        reach = index.reach[index.rank[own]]
+        room = edge_distance(points[:n_own], region_lo, region_hi, open_lo, open_hi)
+        failing = ~(reach <= room)
+        if failing.any():
+            return None, (int(np.count_nonzero(failing)), float(reach[failing].max()))
     return normals, None
 
 
@@ -114,8 +117,3 @@ def vote_tile(points: np.ndarray, normals: np.ndarray, part: np.ndarray, centre:
         num[i] = np.bincount(part[sel], weights=nd, minlength=m)
         den[i] = np.bincount(part[sel], weights=np.abs(nd), minlength=m)
     return num, den
-
-
-def _workers(kwargs: dict) -> int:
-    threads = kwargs.get("threads")
-    return -1 if threads is None else int(threads)
