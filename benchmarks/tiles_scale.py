@@ -290,6 +290,7 @@ def generate(folder: Path, n: int, seed: int, noise: float, formats: list) -> di
 _TILE_LINE = re.compile(r"tiles?:? (?:\d+/)?(\d+)")
 _WROTE_LINE = re.compile(r"wrote \d+ normals \((.*)\).* in ([0-9.]+) s")
 _TILES_IN = re.compile(r"in (\d+) tiles")
+_PHASE_LINE = re.compile(r"^pcnormal: tiles: (\w+): ")
 
 
 def run_cli(args: list, poll: float, timeout: float | None = None) -> dict:
@@ -351,8 +352,17 @@ def run_cli(args: list, poll: float, timeout: float | None = None) -> dict:
 
 
 def _phases(lines: list) -> dict:
-    """Tiles and the CLI's own estimate seconds from its stderr (None where not printed)."""
+    """Tiles and the CLI's own estimate seconds from its stderr (None where not printed), and
+    ``phase_s``: the seconds of each tile phase (read, estimate, orient, write: from the time
+    its line appeared to the next phase's, the last one to the ``wrote`` line)."""
     tiles, estimate_s = None, None
+    starts = [(t, m.group(1)) for t, text in lines for m in [_PHASE_LINE.search(text)] if m]
+    end = next((t for t, text in lines if _WROTE_LINE.search(text)), None)
+    phase_s = {}
+    for i, (t, name) in enumerate(starts):
+        stop = starts[i + 1][0] if i + 1 < len(starts) else end
+        if stop is not None:
+            phase_s[name] = stop - t
     for _, text in lines:
         m = _WROTE_LINE.search(text)
         if m:
@@ -362,7 +372,7 @@ def _phases(lines: list) -> dict:
         m = _TILE_LINE.search(text)
         if m and tiles is None:
             tiles = int(m.group(1))
-    return {"tiles": tiles, "estimate_s": estimate_s}
+    return {"tiles": tiles, "estimate_s": estimate_s, "phase_s": phase_s or None}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -464,17 +474,16 @@ def table(runs: list) -> str:
 
 MODEL = ("Model (Amdahl): wall(n, W) = f + n * s + n / (W * r). f: the fixed cost, measured as the "
          "wall time of the same command on a {small:,}-point cloud (start-up, imports, the local "
-         "cluster's start and close); s: the serial seconds per point (the client's read, "
-         "tiling, scatter, orientation of the whole cloud, write); r: the points per second of "
-         "one worker. s and r are the least-squares fit of wall - f = n * s + (n / r) / W over "
-         "the tiled runs (workers {workers}) at n = {n:,} (with two runs: two equations, two "
-         "unknowns), no other input. Client memory: its peak on the small cloud plus the "
-         "measured peak bytes per point times n (the client holds the whole cloud and, for "
-         "orient mst, its kd-tree and graph). Assumed: s linear in n (read, tiling and write "
-         "are O(n), the kd-tree and the mst O(n log n): the serial part is, if anything, "
-         "underestimated at 100M-1B), r "
-         "independent of n and W (tiles of the same size; no network or disk contention), f as "
-         "measured at the largest W here, one client machine holding the cloud.")
+         "cluster's start and close); s: the serial seconds per point (the client's chunked "
+         "read and spill, the regions it reads for each task, the stitch, the chunked write); "
+         "r: the points per second of one worker. s and r are the least-squares fit of wall - f "
+         "= n * s + (n / r) / W over the tiled runs (workers {workers}) at n = {n:,} (with two "
+         "runs: two equations, two unknowns), no other input. Client memory: its peak on the "
+         "small cloud plus the measured peak bytes per point times n (an upper bound: the client "
+         "holds a chunk, the regions in flight and memory-mapped scratch arrays, whose resident "
+         "pages RSS counts). Assumed: s linear in n, r independent of n and W (tiles of the same "
+         "size; no network or disk contention), f as measured at the largest W here. On a "
+         "machine with as many cores as workers, the client shares them with the workers here.")
 
 
 def paper(runs: list, n: int, small: int) -> tuple:

@@ -151,7 +151,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
              threads: Optional[int] = None, index=None,
              progress: Optional[ProgressFn] = None, views: int = 1,
              quality: str = "balanced", whole_cloud: bool = False, phase=None,
-             report=None, meta: Optional[dict] = None, orient_report=None) -> np.ndarray:
+             report=None, meta: Optional[dict] = None, orient_report=None,
+             cloud_points: Optional[int] = None) -> np.ndarray:
     """Estimate unit normals for a point cloud.
 
     Args:
@@ -185,6 +186,9 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         whole_cloud: with ``query_indices`` and quality "fast"/"balanced": return what the
             whole-cloud run gives at those points, computing only what they depend on (the
             answer equals the full run's there); for benchmarks of the default.
+        cloud_points: with the whole-cloud pipeline, when ``points`` is a tile (plus halo) of a
+            larger cloud (:mod:`pcnormal.tiles`): that cloud's size, which the network's shares
+            follow, so that the tiles together spend about what the untiled run would.
         phase: optional ``phase(name, total) -> progress`` callable: the whole-cloud pipeline
             announces each phase (calibrate, network, refine, transfer) with its size; when
             given, it is used instead of ``progress`` for that pipeline.
@@ -234,7 +238,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
                                         progress=progress, **kw)
     elif (query is None or whole_cloud) and quality != "exact":
         normals = _whole_cloud(points, index, query, quality, model, weights, device,
-                               batch_size, precision, threads, progress, views, phase, report)
+                               batch_size, precision, threads, progress, views, phase, report,
+                               cloud_points)
     else:
         normals = _mambahfit(points, query, index, model, weights, device, batch_size,
                              precision, threads, progress, views)
@@ -300,7 +305,7 @@ def _mambahfit(points, query, index, variant, weights, device, batch_size, preci
 
 
 def _whole_cloud(points, index, targets, quality, model, weights, device, batch_size, precision,
-                 threads, progress, views, phase, report):
+                 threads, progress, views, phase, report, cloud_points=None):
     """MambaH-Fit by the whole-cloud pipeline: the network at the points that need it."""
     from .wholecloud import settings_for, whole_cloud_normals
 
@@ -315,4 +320,5 @@ def _whole_cloud(points, index, targets, quality, model, weights, device, batch_
             return progress if name == "transfer" else None
     workers = -1 if threads is None else int(threads)
     return whole_cloud_normals(points, network, settings, index=index, targets=targets,
-                               workers=workers, phase=phase, report=report)
+                               workers=workers, phase=phase, report=report,
+                               cloud_points=cloud_points)

@@ -215,13 +215,16 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
                         index: Optional[KNNIndex] = None,
                         targets: Optional[np.ndarray] = None, workers: int = -1,
                         phase: Optional[Callable[[str, int], Optional[ProgressFn]]] = None,
-                        report: Optional[WholeCloudReport] = None) -> np.ndarray:
+                        report: Optional[WholeCloudReport] = None,
+                        cloud_points: Optional[int] = None) -> np.ndarray:
     """Unit, unoriented normals at ``targets`` (default: every point) by the seeded pipeline.
 
     ``network(idx, progress)`` returns the network's normals at cloud indices ``idx``. With
     ``targets``, only what those points depend on is computed, and the answer there equals the
     full run's. ``phase(name, total)`` is called as each phase starts (features, calibrate,
-    network, refine, transfer) and may return a progress callable for it.
+    network, refine, transfer) and may return a progress callable for it. ``cloud_points``:
+    when ``points`` is a tile of a larger cloud, that cloud's size: the shares (and the
+    ``max_patches`` cap, in proportion) follow it instead of the tile's.
     """
     from .neighbours import build_tree
 
@@ -234,7 +237,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     tg = np.arange(n, dtype=np.int64) if full else np.asarray(targets, np.int64).reshape(-1)
     tick = phase or (lambda name, total: None)
     clock = _Clock(rep)
-    budget, seed_ratio, refine = shares(settings, n)
+    budget, seed_ratio, refine = shares(settings, max(n, int(cloud_points or 0)))
 
     # 1. statistics from a fixed sample, seeds, calibration -----------------------------------
     sample = np.sort(np.argsort(_hash01(np.arange(n)), kind="stable")[:min(SAMPLE, n)])

@@ -145,7 +145,8 @@ def test_mambahfit_whole_cloud_runs_per_tile(tiny_weights):
 
     own, args = tile_args(MemoryCells(p, tile_points=300), 0, stats["halo"], None)
     direct = estimate(args[0], method="mambahfit", query_indices=np.arange(args[1]),
-                      index=FrameIndex(args[0], args[2]), whole_cloud=True, **kw)
+                      index=FrameIndex(args[0], args[2]), whole_cloud=True,
+                      cloud_points=len(p), **kw)
     assert np.array_equal(tiled[own], direct)
 
 

@@ -148,3 +148,19 @@ def test_shares_fall_with_density_and_fast_is_capped():
     assert sum(wc.shares(fast, 10_000_000)) * 10_000_000 <= fast.max_patches + 1e-6
     assert wc.expected_share(bal, 1_000_000) < wc.expected_share(bal, 100_000)
     assert wc.settings_for("exact") is None
+
+
+def test_a_tile_spends_the_whole_clouds_share():
+    """A tile of a 10M-point cloud (cloud_points) runs the network at the whole cloud's share,
+    not at the share of a cloud its own size (100 % under REF_POINTS)."""
+    pts, nrm = box(20000, seed=2)
+    settings = wc.settings_for("balanced")
+    alone = wc.WholeCloudReport()
+    wc.whole_cloud_normals(pts, Oracle(nrm), settings, report=alone)
+    tile = wc.WholeCloudReport()
+    out = wc.whole_cloud_normals(pts, Oracle(nrm), settings, report=tile,
+                                 cloud_points=10_000_000)
+    expect = sum(wc.shares(settings, 10_000_000)) * len(pts)
+    assert tile.n_network < 0.25 * alone.n_network
+    assert tile.n_network <= expect + wc.CALIBRATION + 1
+    assert np.median(angle_errors(out, nrm)) < 2.0

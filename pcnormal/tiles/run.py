@@ -234,6 +234,8 @@ def _pipeline(cells: Cells, sample: np.ndarray, get, put, *, method, workers, sc
         # the whole-cloud MambaH-Fit: no check, a halo of one patch radius
         halo = first_halo(sample, n, k if k is not None else patch_size(kwargs))
     info = {"tiles": len(cells.tiling.tiles), "reruns": 0, "halo": float(halo)}
+    if method == "mambahfit" and kwargs.get("quality", "balanced") != "exact":
+        kwargs["cloud_points"] = n            # the tiles' shares are the whole cloud's
     with Engine(workers, scheduler) as engine:
         if engine.distributed and kwargs.get("threads") is None:
             kwargs["threads"] = 1                 # one thread per worker process
