@@ -333,21 +333,29 @@ def _propagate(index: KNNIndex, unit: np.ndarray, *, k: int, smooth, progress: P
     del w, rows, cols
     tree = minimum_spanning_tree(graph).tocoo()
     del graph
-    n_comp, labels = connected_components(tree, directed=False)
-    # 4. propagation from one root per component through a virtual node P
-    roots = np.full(n_comp, P, dtype=np.int64)
-    np.minimum.at(roots, labels, np.arange(P))  # first node of each component
-    t_rows = np.concatenate([tree.row, np.full(len(roots), P)])
-    t_cols = np.concatenate([tree.col, roots])
-    forest = csr_matrix((np.ones(t_rows.size), (t_rows, t_cols)), shape=(P + 1, P + 1))
-    _, pred = breadth_first_order(forest, P, directed=False, return_predecessors=True)
-    parent = pred[:P].astype(np.int64)
-    is_root = parent == P
-    parent[is_root] = np.nonzero(is_root)[0]
+    # 4. propagation from one root per component
+    labels, n_comp, parent = tree_parents(tree, P)
     rel = np.where(np.einsum("ij,ij->i", guide, guide[parent]) < 0, -1.0, 1.0)
     sign = _path_products(parent, rel)
     guide = guide * sign[:, None]
     return guide, labels, n_comp
+
+
+def tree_parents(tree, n: int):
+    """(component labels, number of components, parent of each node) of the spanning forest
+    ``tree`` (COO, ``n`` nodes): each component is rooted at its first node (its own parent)
+    and traversed breadth first through a virtual node ``n`` joined to every root."""
+    n_comp, labels = connected_components(tree, directed=False)
+    roots = np.full(n_comp, n, dtype=np.int64)
+    np.minimum.at(roots, labels, np.arange(n))  # first node of each component
+    t_rows = np.concatenate([tree.row, np.full(len(roots), n)])
+    t_cols = np.concatenate([tree.col, roots])
+    forest = csr_matrix((np.ones(t_rows.size), (t_rows, t_cols)), shape=(n + 1, n + 1))
+    _, pred = breadth_first_order(forest, n, directed=False, return_predecessors=True)
+    parent = pred[:n].astype(np.int64)
+    is_root = parent == n
+    parent[is_root] = np.nonzero(is_root)[0]
+    return labels, n_comp, parent
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

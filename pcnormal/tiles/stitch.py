@@ -31,10 +31,9 @@ from typing import Optional
 
 import numpy as np
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import breadth_first_order, connected_components, \
-    minimum_spanning_tree
+from scipy.sparse.csgraph import minimum_spanning_tree
 
-from ..orient import _path_products
+from ..orient import _path_products, tree_parents
 from ..parts import GRAZING_COS, PartReport, decide_rules
 
 BAND = 0.02                      # as pcnormal.orient._outward_votes: 2 % of the extent
@@ -116,16 +115,8 @@ class Stitcher:
         u, v, s = u[pair], v[pair], s[pair]
         graph = csr_matrix((1.0 / (1.0 + np.abs(s)), (u, v)), shape=(N, N))
         tree = minimum_spanning_tree(graph).tocoo()
-        n_parts, part = connected_components(tree, directed=False)
-        roots = np.full(n_parts, N, dtype=np.int64)
-        np.minimum.at(roots, part, np.arange(N))
-        t_rows = np.concatenate([tree.row, np.full(n_parts, N)])
-        t_cols = np.concatenate([tree.col, roots])
-        forest = csr_matrix((np.ones(t_rows.size), (t_rows, t_cols)), shape=(N + 1, N + 1))
-        _, pred = breadth_first_order(forest, N, directed=False, return_predecessors=True)
-        parent = pred[:N].astype(np.int64)
-        is_root = parent == N
-        parent[is_root] = np.nonzero(is_root)[0]
+        part, n_parts, parent = tree_parents(tree, N)
+        is_root = parent == np.arange(N)
         sign_of = {}
         for a, b, x in zip(u.tolist(), v.tolist(), s.tolist()):
             sign_of[(a, b)] = -1.0 if x < 0 else 1.0
