@@ -175,19 +175,28 @@ def test_bad_arguments(torus):
         estimate_tiled(p, method="pca", query_indices=[0, 1])
 
 
+def _untiled_and_tiled(tmp_path, src, ext, k, tiles):
+    """The output bytes of `pcnormal estimate SRC --method pca -k K` untiled and with ``tiles``
+    options (o0.EXT, oN.EXT), and the tiled run's result."""
+    from pcnormal.cli.main import cli
+
+    outs = []
+    for extra in ([], tiles):
+        out = tmp_path / f"o{len(extra)}.{ext}"
+        res = CliRunner().invoke(cli, ["estimate", str(src), "-o", str(out), "--method", "pca",
+                                       "-k", str(k), *extra], catch_exceptions=False)
+        assert res.exit_code == 0, res.output
+        outs.append(out.read_bytes())
+    return outs, res
+
+
 def test_cli_tile_points_equals_untiled(tmp_path, torus):
     from pcnormal.cli.main import cli
 
     p, _ = torus
     src = tmp_path / "t.xyz"
     np.savetxt(src, p[:6000])
-    outs = []
-    for extra in ([], ["--tile-points", "1500"]):
-        out = tmp_path / f"o{len(extra)}.xyz"
-        res = CliRunner().invoke(cli, ["estimate", str(src), "-o", str(out), "--method", "pca",
-                                       "-k", "20", *extra], catch_exceptions=False)
-        assert res.exit_code == 0, res.output
-        outs.append(out.read_bytes())
+    outs, res = _untiled_and_tiled(tmp_path, src, "xyz", 20, ["--tile-points", "1500"])
     assert outs[0] == outs[1]
     assert "tile 1/" in res.output and "tiles" in res.output
     res = CliRunner().invoke(cli, ["estimate", str(src), "--method", "pca", "--workers", "2",
@@ -246,7 +255,6 @@ def test_files_in_tiles_write_what_the_untiled_run_writes(tmp_path, torus, ext):
     """Streamed tiles (estimate_files): the output file is byte for byte the untiled CLI's,
     every dimension kept, and the scratch folder is gone afterwards."""
     from pcnormal import io
-    from pcnormal.cli.main import cli
     from pcnormal.io.cloud import PointCloud
 
     p, _ = torus
@@ -260,15 +268,10 @@ def test_files_in_tiles_write_what_the_untiled_run_writes(tmp_path, torus, ext):
         props["quality"] = np.arange(len(p), dtype=np.float32)
         io.write(PointCloud(p, properties=props, fmt="ply"), None, src)
     src_bytes = src.read_bytes()
-    outs = []
     work = tmp_path / "work"
     work.mkdir()
-    for extra in ([], ["--tile-points", "2000", "--work-dir", str(work)]):
-        out = tmp_path / f"o{len(extra)}.{ext}"
-        res = CliRunner().invoke(cli, ["estimate", str(src), "-o", str(out), "--method", "pca",
-                                       "-k", "30", *extra], catch_exceptions=False)
-        assert res.exit_code == 0, res.output
-        outs.append(out.read_bytes())
+    outs, res = _untiled_and_tiled(tmp_path, src, ext, 30,
+                                   ["--tile-points", "2000", "--work-dir", str(work)])
     assert outs[0] == outs[1]
     assert "tiles: read" in res.output and "estimate: tile 1/" in res.output
     assert list(work.iterdir()) == [] and src.read_bytes() == src_bytes

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import io as _io
 import os
@@ -232,17 +233,26 @@ def _las_extra_type(dt: np.dtype) -> np.dtype:
     return dt if dt in _LAS_EXTRA_TYPES else np.dtype("f8")
 
 
-def _write_las(las, f: BinaryIO, compress: bool, name: str) -> None:
+@contextlib.contextmanager
+def _las_errors(name: str, compress: bool):
+    """laspy's write errors as one-line InputErrors naming the output."""
     try:
-        if _seekable(f):
-            las.write(f, do_compress=compress)
-        else:  # laspy goes back to the header at the end: stage a pipe's output in memory
-            buf = _io.BytesIO()
-            las.write(buf, do_compress=compress)
-            f.write(buf.getvalue())
+        yield
+    except InputError:
+        raise
     except Exception as err:  # noqa: BLE001 - laspy's errors, e.g. no LAZ backend
         text = _one_line(err)
         if compress and _no_laz_backend(text):
             raise InputError(f"{name}: writing LAZ needs a compressor "
                              f"(pip install lazrs)") from None
         raise InputError(f"{name}: cannot write LAS ({text})") from None
+
+
+def _write_las(las, f: BinaryIO, compress: bool, name: str) -> None:
+    with _las_errors(name, compress):
+        if _seekable(f):
+            las.write(f, do_compress=compress)
+        else:  # laspy goes back to the header at the end: stage a pipe's output in memory
+            buf = _io.BytesIO()
+            las.write(buf, do_compress=compress)
+            f.write(buf.getvalue())

@@ -27,7 +27,6 @@ whole cloud.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import os
 from pathlib import Path
@@ -39,7 +38,7 @@ from ..errors import InputError
 from .cloud import PointCloud, _indexes_vertices, _native
 from .files import (STDIN_NAME, STDOUT_NAME, PathLike, _atomic_file, _check_target, _display,
                     _is_stdio, _one_line, _open_input)
-from .las import _las_output, _las_truncation, _laspy, _no_laz_backend
+from .las import _las_errors, _las_output, _las_truncation, _laspy, _no_laz_backend
 from .ply import _ply_vertex_array
 
 __all__ = ["Source", "open_source", "write_like"]
@@ -486,21 +485,6 @@ class _ExtraBytesRanges:
         vlr.partial_reset()
         vlr.grow(laspy.ScaleAwarePointRecord(self.rows, header.point_format, header.scales,
                                              header.offsets))
-
-
-@contextlib.contextmanager
-def _las_errors(name: str, compress: bool):
-    """laspy's write errors as io.write's one-line InputErrors."""
-    try:
-        yield
-    except InputError:
-        raise
-    except Exception as err:  # noqa: BLE001 - laspy's errors, e.g. no LAZ backend
-        text = _one_line(err)
-        if compress and _no_laz_backend(text):
-            raise InputError(f"{name}: writing LAZ needs a compressor "
-                             f"(pip install lazrs)") from None
-        raise InputError(f"{name}: cannot write LAS ({text})") from None
 
 
 def _read_whole(path, fmt: Optional[str], drop_invalid: bool, name: str):
