@@ -268,8 +268,7 @@ def test_files_in_tiles_write_what_the_untiled_run_writes(tmp_path, torus, ext):
         props["quality"] = np.arange(len(p), dtype=np.float32)
         io.write(PointCloud(p, properties=props, fmt="ply"), None, src)
     src_bytes = src.read_bytes()
-    work = tmp_path / "work"
-    work.mkdir()
+    work = tmp_path / "work"                                       # created by the run
     outs, res = _untiled_and_tiled(tmp_path, src, ext, 30,
                                    ["--tile-points", "2000", "--work-dir", str(work)])
     assert outs[0] == outs[1]

@@ -74,7 +74,8 @@ LONG_JOB_SECONDS = 60.0
                    "output. Without it each INPUT is a cloud of its own.")
 @click.option("--work-dir", type=click.Path(file_okay=False), default=None,
               help="With tiles: where the scratch files go (the cloud's cells, normals; about "
-                   "65 bytes a point, removed at the end) [default: the output's folder].")
+                   "65 bytes a point, removed at the end; created if missing) [default: the "
+                   "output's folder].")
 @options.network
 @options.threads
 @options.quiet

@@ -160,7 +160,8 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
     input's points with their normals to its ``outputs`` entry, every dimension kept
     (:func:`pcnormal.io.write_like`). LAS/LAZ and binary PLY are read and written in chunks
     of ``rows``: no process holds the cloud; its cells, normals and signs live in a scratch
-    folder in ``work_dir`` (default: beside the first output), removed at the end. Other
+    folder in ``work_dir`` (created if missing; default: beside the first output), removed at
+    the end. Other
     formats are read whole. ``read_progress(total_rows)``, if given, may return a
     ``progress(n)`` callable for the first pass over the files. Returns the number of points.
     Other options as :func:`estimate_tiled`.
@@ -173,6 +174,7 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
     sources = [io.open_source(p, input_format, drop_invalid=drop_invalid) for p in inputs]
     where = work_dir or os.path.dirname(os.path.abspath(outputs[0]))
     try:
+        os.makedirs(where, exist_ok=True)
         folder = tempfile.mkdtemp(prefix=".pcnormal-tiles-", dir=where)
     except OSError as err:
         raise PcnormalError(f"{where}: cannot create the tiles' scratch folder "
