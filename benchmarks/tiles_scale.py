@@ -53,8 +53,8 @@ measurements, by Amdahl's law ``wall(n, W) = f + n * s + n / (W * r)``: ``f`` th
 cost of the largest ``--workers`` run, ``s`` the client's serial seconds per point and ``r`` one
 worker's points per second, the least-squares fit of ``net = n * s + (n / r) / W`` over the
 tiled runs (two runs, two unknowns); the client's memory as its peak on the small cloud plus its
-measured peak bytes per point times ``n`` (the client holds the whole cloud and, for ``--orient
-mst``, its kd-tree and graph). The model and its assumptions are printed with the numbers.
+measured peak bytes per point times ``n`` (an upper bound: RSS counts the resident pages of the
+client's memory-mapped scratch arrays). The model and its assumptions are printed with the numbers.
 
 Usage::
 

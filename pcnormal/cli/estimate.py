@@ -156,8 +156,6 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
                             overwrite=overwrite, work_dir=work_dir, tiled=tiled, quiet=quiet,
                             **network)
         return
-    if one_cloud and len(inputs) > 1:
-        raise click.UsageError("--one-cloud needs files, not stdin/stdout")
     for inp, out in zip(inputs, outputs):
         _estimate_one(inp, out, method, k=k, order=order, tiled=tiled,
                       query_indices=query_indices, orient=orient, viewpoint=vp,
@@ -200,6 +198,12 @@ def _tile_lines(phase):
     return line
 
 
+def _tiles_how(method: str, n_tiles: int, quality: str) -> str:
+    """How a tiled run estimated, for the final ``wrote ...`` line."""
+    how = f"{method} in {n_tiles} tiles"
+    return how + f" ({quality})" if method == "mambahfit" else how
+
+
 def _estimate_files(inputs, outputs, method, *, k, order, orient, viewpoint, input_format,
                     output_format, drop_invalid, overwrite, work_dir, tiled, quiet,
                     **network) -> None:
@@ -221,9 +225,7 @@ def _estimate_files(inputs, outputs, method, *, k, order, orient, viewpoint, inp
     seconds = time.perf_counter() - t0
     if quiet:
         return
-    how = f"{method} in {stats['tiles']} tiles"
-    if method == "mambahfit":
-        how += f" ({network['quality']})"
+    how = _tiles_how(method, stats["tiles"], network["quality"])
     if parts.rules:
         click.echo(f"pcnormal: orient {orient}: {parts.summary()}", err=True)
     where = outputs[0] if len(outputs) == 1 else f"{len(outputs)} files"
@@ -300,9 +302,7 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
     if output != "-" and not quiet:
         how = method
         if tiled is not None:
-            how += f" in {tile_stats['tiles']} tiles"
-            if method == "mambahfit":
-                how += f" ({quality})"
+            how = _tiles_how(method, tile_stats["tiles"], quality)
         elif whole:
             how += (f" {quality}: network at {report.n_network:,} points = "
                     f"{100 * report.network_share:.1f} %")

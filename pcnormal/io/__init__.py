@@ -67,7 +67,7 @@ import numpy as np
 from ..errors import InputError
 from .cloud import PointCloud
 from .files import (STDIN_NAME, STDOUT_NAME, PathLike, _atomic_file, _display, _is_stdio,
-                    _open_input, _read_all, check_not_same)
+                    _non_finite, _open_input, _read_all, check_not_same)
 from .files import _umask  # noqa: F401 - models.weights imports it from here
 from .indices import read_indices
 from .las import _las_output, _read_las, _write_las
@@ -181,11 +181,7 @@ def _check_finite(cloud: PointCloud, name: str, drop_invalid: bool) -> PointClou
         return cloud
     first = int(np.flatnonzero(~finite)[0])
     if not drop_invalid:
-        noun = "point has" if n_bad == 1 else "points have"
-        raise InputError(
-            f"{name}: {n_bad} {noun} non-finite coordinates (first at index {first}); "
-            "--drop-invalid skips them"
-        )
+        raise _non_finite(name, n_bad, first)
     if n_bad == len(cloud):
         raise InputError(f"{name}: all {n_bad} points have non-finite coordinates")
     return cloud.take(np.flatnonzero(finite))

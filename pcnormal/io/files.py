@@ -155,3 +155,10 @@ def _umask() -> int:
 def _one_line(err: BaseException) -> str:
     text = " ".join(str(err).split())
     return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _non_finite(name: str, n_bad: int, first: int) -> InputError:
+    """The error for points with non-finite coordinates (without ``--drop-invalid``)."""
+    noun = "point has" if n_bad == 1 else "points have"
+    return InputError(f"{name}: {n_bad} {noun} non-finite coordinates (first at index "
+                      f"{first}); --drop-invalid skips them")

@@ -37,7 +37,7 @@ import numpy as np
 from ..errors import InputError
 from .cloud import PointCloud, _indexes_vertices, _native
 from .files import (STDIN_NAME, STDOUT_NAME, PathLike, _atomic_file, _check_target, _display,
-                    _is_stdio, _one_line, _open_input)
+                    _is_stdio, _non_finite, _one_line, _open_input)
 from .las import _las_errors, _las_output, _las_truncation, _laspy, _no_laz_backend
 from .ply import _ply_vertex_array
 
@@ -115,12 +115,8 @@ class Source:
             keep = None
             if not finite.all():
                 if not self.drop_invalid:
-                    n_bad = int(len(finite) - np.count_nonzero(finite))
-                    first = start + int(np.flatnonzero(~finite)[0])
-                    noun = "point has" if n_bad == 1 else "points have"
-                    raise InputError(
-                        f"{self._name}: {n_bad} {noun} non-finite coordinates (first at index "
-                        f"{first}); --drop-invalid skips them")
+                    raise _non_finite(self._name, int(len(finite) - np.count_nonzero(finite)),
+                                      start + int(np.flatnonzero(~finite)[0]))
                 keep = finite
                 xyz = np.ascontiguousarray(xyz[finite])
             kept += len(xyz)

@@ -100,18 +100,10 @@ def estimate_tiled(points: np.ndarray, *, method: str, tile_points: int = DEFAUL
 
     _checked_options(method, orient, workers, estimate_kwargs)
     points = checked_points(points)
-    cells = MemoryCells(points, tile_points)
-    out = np.empty_like(points)
-
-    def put(ids, normals):
-        out[ids] = normals
-
-    _pipeline(cells, sample_of(points), lambda ids: out[ids], put, method=method,
-              workers=workers, scheduler=scheduler, halo=halo, orient=orient,
-              viewpoint=viewpoint, meta=meta, orient_report=orient_report,
-              tile_done=tile_done, stats=stats, arrays=_memory_arrays(len(points)),
-              estimate_kwargs=estimate_kwargs)
-    return out
+    return _in_memory(points, np.empty_like(points), tile_points, method=method,
+                      workers=workers, scheduler=scheduler, halo=halo, orient=orient,
+                      viewpoint=viewpoint, meta=meta, orient_report=orient_report,
+                      tile_done=tile_done, stats=stats, estimate_kwargs=estimate_kwargs)
 
 
 def orient_tiled(points: np.ndarray, normals: np.ndarray, *, orient: str = "mst",
@@ -129,21 +121,24 @@ def orient_tiled(points: np.ndarray, normals: np.ndarray, *, orient: str = "mst"
     out = np.array(normals, dtype=np.float64, copy=True)
     if out.shape != points.shape:
         raise PcnormalError(f"normals {out.shape} and points {points.shape} must both be (P, 3)")
-    cells = MemoryCells(points, tile_points)
+    return _in_memory(points, out, tile_points, method=None, workers=workers,
+                      scheduler=scheduler, halo=0.0, orient=orient, viewpoint=viewpoint,
+                      meta=meta, orient_report=orient_report, tile_done=tile_done,
+                      stats=stats, estimate_kwargs={"threads": threads})
+
+
+def _in_memory(points: np.ndarray, out: np.ndarray, tile_points: int, **options) -> np.ndarray:
+    """:func:`_pipeline` on an array: the normals go to (and are read from) ``out``, the
+    stitch's per-point arrays are in memory too."""
+    n = len(points)
 
     def put(ids, values):
         out[ids] = values
 
-    _pipeline(cells, sample_of(points), lambda ids: out[ids], put, method=None,
-              workers=workers, scheduler=scheduler, halo=0.0, orient=orient,
-              viewpoint=viewpoint, meta=meta, orient_report=orient_report,
-              tile_done=tile_done, stats=stats, arrays=_memory_arrays(len(points)),
-              estimate_kwargs={"threads": threads})
+    _pipeline(MemoryCells(points, tile_points), sample_of(points), lambda ids: out[ids], put,
+              arrays=lambda: (np.zeros(n, dtype=np.int8), np.empty(n, dtype=np.int64)),
+              **options)
     return out
-
-
-def _memory_arrays(n: int):
-    return lambda: (np.zeros(n, dtype=np.int8), np.full(n, -1, dtype=np.int64))
 
 
 def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str,
@@ -161,8 +156,7 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
     (:func:`pcnormal.io.write_like`). LAS/LAZ and binary PLY are read and written in chunks
     of ``rows``: no process holds the cloud; its cells, normals and signs live in a scratch
     folder in ``work_dir`` (created if missing; default: beside the first output), removed at
-    the end. Other
-    formats are read whole. ``read_progress(total_rows)``, if given, may return a
+    the end. Other formats are read whole. ``read_progress(total_rows)``, if given, may return a
     ``progress(n)`` callable for the first pass over the files. Returns the number of points.
     Other options as :func:`estimate_tiled`.
     """

@@ -107,7 +107,6 @@ class Stitcher:
         """Choose each node's sign and part; returns the (26, n_parts) band thresholds of the
         parts for the vote pass (a point of part p is in p's band along direction d when its
         centred projection on d is at least ``thresholds[d, p]``)."""
-        self._edges = tuple(np.asarray(e) for e in self._edges)
         self._reduce()
         N = self.n_nodes
         u, v, s, _ = self._edges
