@@ -168,6 +168,27 @@ def multiscale_pca(index: KNNIndex, idx: np.ndarray, scales: Sequence[int] = SCA
     return normals, variation, height2
 
 
+#: a calibration seed whose PCA normal is further than this from the network's counts as wrong,
+#: however far (a truncated loss): see :func:`_choose_scale`
+CALIBRATION_CAP_DEG = 20.0
+
+
+def _choose_scale(pca: np.ndarray, net: np.ndarray) -> int:
+    """The index into :data:`SCALES` of k*: the scale whose PCA normals ``pca`` (S, C, 3) agree
+    best with the network's ``net`` (C, 3) at the C calibration seeds, by the mean of sin^2
+    truncated at :data:`CALIBRATION_CAP_DEG`.
+
+    Untruncated, the mean is decided by the few seeds at creases, where every scale is far off
+    and a wider one is a little less far off at more of them: on a clean CAD cloud of 1M points
+    it took k = 24 over 12 by 4 %, and the whole-cloud result went from the network's accuracy
+    to twice its error (docs/wholecloud.md). Truncated, such a seed counts once, however wrong;
+    under noise the small scales are wrong at most seeds, and the wide ones still win.
+    """
+    err = 1.0 - _abs_cos(pca, net[None]) ** 2                  # (S, C) sin^2
+    err = np.minimum(err, np.sin(np.radians(CALIBRATION_CAP_DEG)) ** 2)
+    return int(np.argmin(err.mean(axis=1)))
+
+
 def _abs_cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(np.einsum("...i,...i->...", a, b))
 
@@ -265,8 +286,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     clock("statistics")
     run_network(cal, "calibrate")
     c_normals, _, _ = multiscale_pca(index, cal, workers=workers)
-    err = np.mean(1.0 - _abs_cos(c_normals, netn[cal][None]) ** 2, axis=1)   # sin^2 per scale
-    ks = int(np.argmin(err))
+    ks = _choose_scale(c_normals, netn[cal])
     rep.k_star = SCALES[ks]
     sigma = float(np.sqrt(np.median(s_h2[ks])))             # noise (+ curvature) height
     s_score = _score(s_normals, s_var, ks)

@@ -164,3 +164,27 @@ def test_a_tile_spends_the_whole_clouds_share():
     assert tile.n_network < 0.25 * alone.n_network
     assert tile.n_network <= expect + wc.CALIBRATION + 1
     assert np.median(angle_errors(out, nrm)) < 2.0
+
+
+def _normals_at(angles_deg: np.ndarray) -> np.ndarray:
+    """Unit normals tilted by ``angles_deg`` (degrees) from +z about the x axis."""
+    a = np.radians(angles_deg)
+    return np.stack([np.zeros_like(a), np.sin(a), np.cos(a)], axis=-1)
+
+
+def test_calibration_counts_a_wrong_seed_once_however_wrong():
+    rng = np.random.default_rng(3)
+    c = 192
+    net = _normals_at(np.zeros(c))
+    # clean CAD: the sharp scale is far off at a few crease seeds, the wider one less far off
+    # at more of them (its neighbourhoods straddle more creases); elsewhere both agree
+    u = rng.random(c)
+    sharp = np.where(u < 0.08, rng.uniform(20, 60, c), rng.uniform(0, 1, c))
+    wide = np.where(u < 0.12, rng.uniform(15, 40, c), rng.uniform(0, 1, c))
+    pca = np.stack([_normals_at(sharp), _normals_at(wide)])
+    sin2 = 1.0 - np.abs(pca[..., 2]) ** 2
+    assert sin2[1].mean() < sin2[0].mean()          # the plain mean would take the wide scale
+    assert wc._choose_scale(pca, net) == 0
+    # noise: the sharp scale is off everywhere, the wide one is not: the wide one is chosen
+    noisy = np.stack([_normals_at(rng.uniform(5, 15, c)), _normals_at(rng.uniform(0, 3, c))])
+    assert wc._choose_scale(noisy, net) == 1
