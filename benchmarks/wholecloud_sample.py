@@ -28,8 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import pcnormal  # noqa: E402
 from pcnormal import io, wholecloud as wc  # noqa: E402
-from pcnormal.estimate import _mambahfit  # noqa: E402
 from pcnormal.evaluate import angle_errors, rmse  # noqa: E402
 from pcnormal.neighbours import build_tree  # noqa: E402
 
@@ -51,8 +51,9 @@ class CachedNetwork:
         missing = np.unique(idx[np.isnan(self.normals[idx, 0])])
         if len(missing):
             t0 = time.perf_counter()
-            self.normals[missing] = _mambahfit(self.points, missing, self.index, None, None,
-                                               "auto", None, "auto", self.threads, None)
+            self.normals[missing] = pcnormal.estimate(self.points, "mambahfit",
+                                                      query_indices=missing, index=self.index,
+                                                      threads=self.threads)
             self.seconds += time.perf_counter() - t0
             self.computed += len(missing)
             have = np.flatnonzero(~np.isnan(self.normals[:, 0]))
