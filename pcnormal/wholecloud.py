@@ -14,6 +14,9 @@ spends the network where it changes the answer and carries its accuracy to every
    multi-scale PCA (the angle between its small- and ``k*``-scale normals, and its surface
    variation at ``k*``, each relative to the cloud's typical value so that noise is not mistaken
    for geometry). The network runs at the ``budget`` share of points with the highest score.
+   With ``wide_fit`` (the ``fast`` setting) and a noise-limited k* (160 or more), the k*-scale
+   fits come from moments at a sparse cover of centres (:class:`WideFit`) instead of a
+   k*-neighbour query at every point: the same scale, about five times cheaper.
 4. **Refinement**: where the network normals around a point disagree (a crease between network
    points), the network runs there too, up to ``refine`` more of the cloud.
 5. **Transfer**: where the classical fit is sharp (small ``k*``), every other point chooses,
@@ -48,6 +51,8 @@ SCALES = (12, 24, 48, 96, 160, 320, 448)
 #: from this k* on, the classical fit is noise-limited: carry the network's corrections
 NOISE_LIMITED_K = 160
 SAMPLE = 4000          # points in the fixed statistics sample
+SCORE_TAIL = 50        # sample points above the score's threshold (at least SAMPLE points,
+SCORE_SAMPLE_MAX = 100_000   # at most this many)
 CALIBRATION = 192      # seeds whose network normals choose k*
 
 
@@ -73,10 +78,13 @@ class Settings:
     refine_angle: float = 20.0  # degrees between network normals around a point that trigger it
     neighbours: int = 16        # neighbourhood of a point's candidate network normals
     inlier_k: int = 16          # neighbours that score each candidate
+    wide_fit: bool = False      # noise-limited k*: the k*-scale fit from centre moments
+    #                             (:class:`WideFit`: several times cheaper at k* = 448)
 
 
 QUALITIES = {
-    "fast": Settings(budget=0.015, seed_ratio=0.005, refine=0.01, max_patches=4000),
+    "fast": Settings(budget=0.015, seed_ratio=0.005, refine=0.01, max_patches=4000,
+                     wide_fit=True),
     "balanced": Settings(),
     # "exact": the network at every point (no Settings)
 }
@@ -101,6 +109,7 @@ class WholeCloudReport:
     n_seeds: int = 0
     n_refined: int = 0
     k_star: int = 0
+    wide_centres: int = 0            # centres of the k*-scale fit (0: each point's own fit)
     phases: dict = field(default_factory=dict)    # phase -> seconds
     refined: Optional[np.ndarray] = None           # cloud indices the refinement added
 
@@ -261,8 +270,12 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     budget, seed_ratio, refine = shares(settings, max(n, int(cloud_points or 0)))
 
     # 1. statistics from a fixed sample, seeds, calibration -----------------------------------
-    sample = np.sort(np.argsort(_hash01(np.arange(n)), kind="stable")[:min(SAMPLE, n)])
-    s_normals, s_var, s_h2 = multiscale_pca(index, sample, workers=workers)
+    by_hash = np.argsort(_hash01(np.arange(n)), kind="stable")
+    sample = np.sort(by_hash[:min(SAMPLE, n)])
+    # the score's threshold: a sample with about SCORE_TAIL points above it (budgets are small)
+    scored = np.sort(by_hash[:min(n, SCORE_SAMPLE_MAX,
+                                  max(SAMPLE, int(np.ceil(SCORE_TAIL / max(budget, 1e-9)))))])
+    s_h2 = multiscale_pca(index, sample, workers=workers)[2]
     dk, _ = index.query(sample, min(16, n), workers=workers)
     spacing = max(float(np.median(dk[:, -1])) / 2.0, 1e-12)
     area = n * np.pi * (2 * spacing) ** 2 / 16.0           # ~ surface area of the cloud
@@ -289,7 +302,10 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     ks = _choose_scale(c_normals, netn[cal])
     rep.k_star = SCALES[ks]
     sigma = float(np.sqrt(np.median(s_h2[ks])))             # noise (+ curvature) height
-    s_score = _score(s_normals, s_var, ks)
+    wide = WideFit(index, ks, spacing, workers) \
+        if settings.wide_fit and SCALES[ks] >= NOISE_LIMITED_K else None
+    rep.wide_centres = 0 if wide is None else len(wide.centres)
+    s_score = _features(index, scored, ks, workers, wide=wide)[1]
     thr = _upper_quantile(s_score, budget)
     thr_refine = _upper_quantile(s_score, budget + refine)
 
@@ -303,7 +319,8 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         outer = np.unique(index.query(region, kr, workers=workers)[1]) \
             if refine > 0 else region
     o_idx = np.arange(n, dtype=np.int64) if outer is None else outer
-    o_nks, o_score = _features(index, o_idx, ks, workers, tick("features", len(o_idx)))
+    o_nks, o_score = _features(index, o_idx, ks, workers, tick("features", len(o_idx)),
+                               wide=wide)
     clock("features")
     is_seed = np.zeros(n, dtype=bool)
     is_seed[seeds] = True
@@ -382,19 +399,134 @@ def _estimated_network(have: np.ndarray, around: np.ndarray, n: int) -> int:
     return int(round(have[around].mean() * n)) if len(around) else 0
 
 
-def _features(index: KNNIndex, idx: np.ndarray, ks: int, workers: int, progress=None):
-    """The k*-scale PCA normal and the score at ``idx``, in batches: (Q, 3), (Q,)."""
+def _features(index: KNNIndex, idx: np.ndarray, ks: int, workers: int, progress=None,
+              wide: Optional["WideFit"] = None):
+    """The k*-scale PCA normal and the score at ``idx``, in batches: (Q, 3), (Q,); from
+    ``wide``'s centre moments where given (a noise-limited k*), else each point's own fit."""
     normals = np.empty((len(idx), 3))
     score = np.empty(len(idx))
     lo = max(ks - 1, 0)
     scales = SCALES[lo:ks + 1] if ks > 0 else SCALES[:1]
     for sl in batch_slices(len(idx), 65536):
-        nrm, var, _ = multiscale_pca(index, idx[sl], scales=scales, workers=workers)
+        if wide is not None:
+            nrm, var = wide.fit(idx[sl])
+        else:
+            nrm, var, _ = multiscale_pca(index, idx[sl], scales=scales, workers=workers)
         normals[sl] = nrm[-1]
         score[sl] = _score(nrm, var, len(scales) - 1)
         if progress is not None:
             progress(sl.stop - sl.start)
     return normals, score
+
+
+#: the wide fit's centres: a voxel cover with edge this share of the k*-neighbourhood's radius
+WIDE_EDGE = 0.5
+#: the centres whose moments a point's wide fit blends
+WIDE_CENTRES = 8
+
+
+def _centred_weights(g: np.ndarray, e: np.ndarray, normal: np.ndarray,
+                     scale: float) -> np.ndarray:
+    """Weights (Q, m) near ``g`` (which sum to one) that centre the blend on the point: the
+    least-squares change of ``g`` (relative to it) after which the offsets ``e`` (Q, m, 3) of
+    the centres' means, projected on the plane across ``normal`` (Q, 3), average to zero,
+    clipped at zero and renormalised. The point's noise along the normal is left alone;
+    negative weights would extrapolate the centres' noise instead of averaging it."""
+    e = e - np.einsum("qmi,qi->qm", e, normal)[:, :, None] * normal[:, None, :]
+    x = np.concatenate([np.ones(e.shape[:2] + (1,)), e / scale], axis=2)    # (Q, m, 4)
+    a = np.einsum("qm,qmi,qmj->qij", g, x, x)
+    a[:, 1:, 1:] += 1e-3 * np.eye(3) * g.sum(axis=1)[:, None, None]       # the normal axis
+    rhs = np.zeros(a.shape[:2])
+    rhs[:, 0] = 1.0
+    coef = np.linalg.solve(a, rhs[:, :, None])[:, :, 0]                   # (Q, 4)
+    w = np.clip(g * np.einsum("qmi,qi->qm", x, coef), 0, None)
+    return w / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+
+
+def _blend(w: np.ndarray, cov: np.ndarray):
+    """The weighted mean of covariances ``cov`` (Q, m, 3, 3) with weights ``w`` (Q, m):
+    eigenvalues and eigenvectors (ascending). Not the mixture's covariance: under noise the
+    centres' means scatter across the surface, and their spread would add to the normal's
+    variance (at 0.6 % noise on a 1M-point CAD cloud it cost 2 degrees)."""
+    return np.linalg.eigh(np.einsum("qm,qmij->qij", w, cov))
+
+
+class WideFit:
+    """PCA at a noise-limited k* (and the scale below it) from moments at a sparse set of
+    centres, instead of a k*-neighbour query at every point.
+
+    At k* = 448 the neighbourhood's radius is about ten point spacings, so the fits of points a
+    few spacings apart share most of their neighbours and differ by their noise, not their
+    geometry. The centres are a voxel cover (edge :data:`WIDE_EDGE` of that radius: about 1
+    in 30 points at k* = 448, 1 in 12 at 160); each keeps the mean and covariance of its k
+    nearest neighbours, and a point's covariance is the mean of its :data:`WIDE_CENTRES`
+    nearest centres' covariances, weighted by a Gaussian of the distance and re-weighted so
+    that the centres' means average to the point along the surface (:func:`_centred_weights`;
+    without it a curved surface's normal is that of a spot beside the point). Centres'
+    moments are computed when first needed, so a partial run (``targets``) computes those
+    around its points only, with the same answer.
+    """
+
+    def __init__(self, index: KNNIndex, ks: int, spacing: float, workers: int = -1):
+        from scipy.spatial import cKDTree
+
+        self.index, self.workers = index, workers
+        self.scales = tuple(min(k, index.n_points) for k in SCALES[max(ks - 1, 0):ks + 1])
+        radius = 2.0 * spacing * np.sqrt(self.scales[-1] / 16.0)   # 16 neighbours: 2 spacings
+        self.edge = max(WIDE_EDGE * radius, 1e-12)
+        self.centres = _voxel_seeds(index, self.edge)
+        self.tree = cKDTree(index.local_points[index.rank[self.centres]])
+        c, s = len(self.centres), len(self.scales)
+        self.mean = np.zeros((c, 3))               # of the k*-neighbourhoods
+        self.cov = np.zeros((s, c, 3, 3))
+        self.done = np.zeros(c, dtype=bool)
+
+    def _moments(self, j: np.ndarray) -> None:
+        """Covariance of each scale's neighbourhood (and the k*-one's mean) at centres ``j``."""
+        j = j[~self.done[j]]
+        index, kmax = self.index, self.scales[-1]
+        j = j[np.argsort(index.rank[self.centres[j]])]                 # compact batches
+        for sl in batch_slices(len(j), max(256, (1 << 20) // kmax)):
+            jj = j[sl]
+            _, nb = index.query_local(index.rank[self.centres[jj]], kmax, workers=self.workers)
+            loc = np.take(index.local_points, nb, axis=0)
+            origin = loc[:, :1, :].copy()
+            loc -= origin
+            s1 = np.zeros((len(jj), 3))
+            s2 = np.zeros((len(jj), 3, 3))
+            done = 0
+            for i, k in enumerate(self.scales):
+                seg = loc[:, done:k]
+                s1 += seg.sum(axis=1)
+                s2 += np.matmul(seg.transpose(0, 2, 1), seg)
+                done = k
+                mu = s1 / k
+                self.cov[i, jj] = s2 / k - mu[:, :, None] * mu[:, None, :]
+            self.mean[jj] = mu + origin[:, 0]
+        self.done[j] = True
+
+    def fit(self, idx: np.ndarray):
+        """Normals (S, Q, 3) and surface variation (S, Q) at cloud indices ``idx`` for the
+        two scales (k* and the one below it)."""
+        index = self.index
+        m = min(WIDE_CENTRES, len(self.centres))
+        at = index.local_points[index.rank[idx]]
+        dist, j = self.tree.query(at, m, workers=self.workers)
+        dist, j = dist.reshape(len(idx), m), j.reshape(len(idx), m)
+        self._moments(np.unique(j))
+        w = np.exp(-(dist / self.edge) ** 2)
+        w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+        across = _blend(w, self.cov[-1][j])[1][:, :, 0]
+        w = _centred_weights(w, self.mean[j] - at[:, None, :], across, self.edge)
+        normals = np.empty((len(self.scales), len(idx), 3))
+        variation = np.empty((len(self.scales), len(idx)))
+        for i in range(len(self.scales)):
+            val, vec = _blend(w, self.cov[i][j])
+            normals[i] = vec[:, :, 0]
+            tot = val.sum(axis=1)
+            lam = np.clip(val[:, 0], 0, None)
+            variation[i] = np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), 0.0)
+        return normals, variation
 
 
 def _disagreement(index: KNNIndex, rows: np.ndarray, k: int, have: np.ndarray,

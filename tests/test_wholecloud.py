@@ -188,3 +188,63 @@ def test_calibration_counts_a_wrong_seed_once_however_wrong():
     # noise: the sharp scale is off everywhere, the wide one is not: the wide one is chosen
     noisy = np.stack([_normals_at(rng.uniform(5, 15, c)), _normals_at(rng.uniform(0, 3, c))])
     assert wc._choose_scale(noisy, net) == 1
+
+
+def _noisy_plane(n: int, sigma: float, seed: int):
+    rng = np.random.default_rng(seed)
+    return np.c_[rng.uniform(-1, 1, (n, 2)), rng.normal(0, sigma, n)]
+
+
+def _own_and_wide(points, k=448, every=7):
+    """The k-scale (and the next smaller) PCA at every ``every``-th point: each point's own
+    fit and :class:`wholecloud.WideFit`'s, with its number of centres."""
+    index = build_tree(points)
+    ks = wc.SCALES.index(k)
+    idx = np.arange(0, len(points), every)
+    spacing = float(np.median(index.query(idx[:2000], 16)[0][:, -1])) / 2
+    fit = wc.WideFit(index, ks, spacing, workers=1)
+    wide, wide_var = fit.fit(idx)
+    own, own_var, _ = wc.multiscale_pca(index, idx, scales=wc.SCALES[ks - 1:ks + 1])
+    return idx, own, own_var, wide, wide_var, len(fit.centres)
+
+
+def _rms(a):
+    return float(np.sqrt(np.mean(a ** 2)))
+
+
+def test_wide_fit_is_as_accurate_as_each_points_own_fit_under_noise():
+    """Where k* is noise-limited the centre-moment fit averages the same noise as every
+    point's own k*-neighbour fit, from a sparse cover of centres: on a noisy plane it is as
+    accurate; on a noisy sphere nearly so (a little of the kernel's curvature bias is left;
+    without the centring of the weights it is 80 % worse); on a clean plane it is exact."""
+    rng = np.random.default_rng(12)
+    plane = _noisy_plane(30000, 0.01, seed=12)
+    idx, own, _, wide, _, n_centres = _own_and_wide(plane)
+    assert 0.01 * len(plane) < n_centres < 0.1 * len(plane)      # a sparse cover
+    assert wide.shape == own.shape == (2, len(idx), 3)
+    up = np.tile([0.0, 0.0, 1.0], (len(idx), 1))
+    assert _rms(angle_errors(wide[1], up)) <= 1.05 * _rms(angle_errors(own[1], up))
+
+    pts, nrm = sphere(30000, seed=11)
+    pts = pts + rng.normal(0, 0.01, pts.shape)
+    idx, own, _, wide, _, _ = _own_and_wide(pts)
+    assert _rms(angle_errors(wide[1], nrm[idx])) <= 1.15 * _rms(angle_errors(own[1], nrm[idx]))
+
+    flat = np.c_[rng.uniform(-1, 1, (20000, 2)), np.zeros(20000)]
+    idx, _, _, wide, wide_var, _ = _own_and_wide(flat)
+    assert np.abs(np.abs(wide[:, :, 2]) - 1).max() < 1e-9 and wide_var.max() < 1e-12
+
+
+def test_fast_uses_the_wide_fit_when_noise_limited_and_targets_match_the_full_run():
+    plane = _noisy_plane(20000, 0.01, seed=13)
+    up = np.tile([0.0, 0.0, 1.0], (len(plane), 1))
+    settings = wc.settings_for("fast")
+    assert settings.wide_fit and not wc.settings_for("balanced").wide_fit
+    full, rep, _ = run(plane, up, settings)
+    assert rep.k_star >= wc.NOISE_LIMITED_K and 0 < rep.wide_centres < 0.1 * len(plane)
+    _, bal, _ = run(plane, up, wc.settings_for("balanced"))
+    assert bal.k_star >= wc.NOISE_LIMITED_K and bal.wide_centres == 0
+    targets = np.random.default_rng(14).choice(len(plane), 50, replace=False)
+    part, _, _ = run(plane, up, settings, targets=targets)
+    assert np.array_equal(part, full[targets])
+    assert np.sqrt(np.mean(angle_errors(full, up) ** 2)) < 3.0
