@@ -70,7 +70,7 @@ class Settings:
     network's total (seeds, score and refinement together) whatever the cloud's size.
     """
 
-    budget: float = 0.15        # share of points (by score) the network runs at
+    budget: float = 0.06        # share of points (by score) the network runs at
     seed_ratio: float = 0.01    # share of points in the sparse seed cover
     refine: float = 0.05        # at most this share more (the next-highest scores), where the
     #                             network normals around a point disagree
@@ -78,13 +78,12 @@ class Settings:
     refine_angle: float = 20.0  # degrees between network normals around a point that trigger it
     neighbours: int = 16        # neighbourhood of a point's candidate network normals
     inlier_k: int = 16          # neighbours that score each candidate
-    wide_fit: bool = False      # noise-limited k*: the k*-scale fit from centre moments
+    wide_fit: bool = True       # noise-limited k*: the k*-scale fit from centre moments
     #                             (:class:`WideFit`: several times cheaper at k* = 448)
 
 
 QUALITIES = {
-    "fast": Settings(budget=0.015, seed_ratio=0.005, refine=0.01, max_patches=4000,
-                     wide_fit=True),
+    "fast": Settings(budget=0.015, seed_ratio=0.005, refine=0.01, max_patches=4000),
     "balanced": Settings(),
     # "exact": the network at every point (no Settings)
 }
@@ -363,6 +362,13 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
 
 
 REFINE_NEIGHBOURS = 8   # neighbours whose network normals decide whether a point is refined
+#: the crease choice of :func:`_transfer`: candidates scoring at least this share of the best's
+#: inlier score are the shortlist; one of them this many degrees from the best marks a crease;
+#: there the plane through the point decides, with this width (× the inlier neighbourhood's
+#: radius), where it is at least twice the cloud's noise height
+CREASE_SHORTLIST = 0.3
+CREASE_ANGLE = 20.0
+CREASE_WIDTH = 0.03
 
 
 class _Clock:
@@ -554,10 +560,13 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     """Normals (R, 3) at non-network ``rows`` from their own k*-scale normal ``own`` and the
     network normals among their ``kt`` nearest neighbours.
 
-    Where the classical fit is sharp (k* below :data:`NOISE_LIMITED_K`) the row chooses between
-    its own normal and those network normals: the one whose plane (at the neighbourhood's
-    median height) its ``ki`` nearest neighbours fit best, by a Gaussian inlier score; so a
-    point beside a crease takes its own face's normal. Where the fit is noise-limited, choosing
+    Where the classical fit is sharp (k* below :data:`NOISE_LIMITED_K`) the row chooses among
+    its own normal, those network normals and those neighbours' own k*-scale normals: the one
+    whose plane (at the neighbourhood's median height) its ``ki`` nearest neighbours fit best,
+    by a Gaussian inlier score; so a point beside a crease takes its own face's normal. Where
+    shortlisted candidates far apart fit about as well (a point on the crease) and positions
+    are precise, the plane through the point itself decides (see :data:`CREASE_SHORTLIST`).
+    Where the fit is noise-limited, choosing
     by fit would chase the noise; instead the network's correction of the k*-scale normal at
     the network neighbours (mean of net - classical there) is added to the row's own normal.
     """
@@ -575,14 +584,29 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
         nt *= np.where(np.einsum("rki,rki->rk", nt, nk) < 0, -1.0, 1.0)[:, :, None]
         delta = ((nt - nk) * mask[:, :, None]).sum(axis=1)
         return _unit(own + delta / np.maximum(mask.sum(axis=1), 1)[:, None])
-    cands = np.concatenate([own[:, None, :], netn[nbt]], axis=1)          # (R, 1 + kt, 3)
-    valid = np.concatenate([np.ones((r, 1), bool), mask], axis=1)
+    # candidates: the row's own normal, its neighbours' network normals and their own
+    # k*-scale normals (a neighbour further into the row's face has a clean one)
+    cands = np.concatenate([own[:, None, :], netn[nbt], nks_of(nbt)], axis=1)   # (R, C, 3)
+    valid = np.concatenate([np.ones((r, 1), bool), mask, np.ones((r, kt), bool)], axis=1)
     cen = index.local_points
     loc = np.take(cen, index.rank[nb[:, :ki]], axis=0)
     loc -= np.take(cen, index.rank[rows], axis=0)[:, None, :]             # (R, ki, 3)
     tau = np.maximum(np.maximum(d[:, ki - 1:ki] * 0.1, 2.0 * sigma), 1e-300)   # (R, 1)
     hgt = np.einsum("rki,rci->rck", loc, cands)                            # (R, C, ki)
-    hgt -= np.median(hgt, axis=2, keepdims=True)
-    fit = np.exp(-(hgt / tau[:, :, None]) ** 2).sum(axis=2)
-    fit = np.where(valid, fit, -np.inf)
-    return cands[np.arange(r), np.argmax(fit, axis=1)]
+    fit = np.exp(-((hgt - np.median(hgt, axis=2, keepdims=True)) / tau[:, :, None]) ** 2)
+    fit = np.where(valid, fit.sum(axis=2), -np.inf)
+    best = np.argmax(fit, axis=1)
+    out = cands[np.arange(r), best]
+    # a crease: candidates far apart fit the neighbourhood about as well (each face holds part
+    # of it). Where positions are precise (clean clouds), the face the row lies on decides: the
+    # shortlisted plane through the row itself that most neighbours lie on.
+    short = valid & (fit >= CREASE_SHORTLIST * fit[np.arange(r), best][:, None])
+    far = np.abs(np.einsum("rci,ri->rc", cands, out)) < np.cos(np.radians(CREASE_ANGLE))
+    width = d[:, ki - 1] * CREASE_WIDTH
+    a = np.flatnonzero((short & far).any(axis=1) & (width >= 2.0 * sigma))
+    if len(a):
+        own_plane = np.exp(-(hgt[a] / np.maximum(width[a], 1e-300)[:, None, None]) ** 2)
+        own_plane = np.where(short[a], own_plane.sum(axis=2) + 1e-9 * fit[a], -np.inf)  # ties:
+        #                                                                     the better fit
+        out[a] = cands[a, np.argmax(own_plane, axis=1)]
+    return out

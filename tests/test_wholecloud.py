@@ -65,10 +65,26 @@ def test_cube_edges_take_their_own_face_normal():
     assert rep.k_star == 12                      # clean: the smallest scale agrees best
 
 
+def test_at_a_small_budget_points_on_an_edge_still_take_their_own_face_normal():
+    # the network runs at few of the edge points: the others choose among their neighbours'
+    # normals (network and classical), and where two faces fit about as well, by the plane
+    # through the point itself
+    pts, nrm = box(30000, seed=1)
+    out, rep, _ = run(pts, nrm, wc.Settings(budget=0.02))
+    err = angle_errors(out, nrm)
+    near = edge_distance(pts) < 0.01
+    assert rep.network_share < 0.06
+    assert np.percentile(err[near], 95) < 5.0, np.percentile(err[near], 95)   # (was 79)
+    assert np.sqrt(np.mean(err ** 2)) < 4.0
+
+
 def test_sphere_and_noisy_plane_need_little_network_and_stay_accurate():
     pts, nrm = sphere(20000, seed=2)
     out, rep, _ = run(pts, nrm, wc.settings_for("balanced"))
-    assert angle_errors(out, nrm).max() < 2.0
+    err = angle_errors(out, nrm)
+    # the oracle makes k* wide here; the wide fit's blend of centre moments tilts a few points
+    # of a curved surface by a degree or more (each point's own fit: max 1.0)
+    assert np.percentile(err, 99) < 1.5 and err.max() < 5.0, (np.percentile(err, 99), err.max())
     rng = np.random.default_rng(3)
     plane = np.c_[rng.uniform(-1, 1, (20000, 2)), rng.normal(0, 0.01, 20000)]
     up = np.tile([0.0, 0.0, 1.0], (20000, 1))
@@ -235,15 +251,15 @@ def test_wide_fit_is_as_accurate_as_each_points_own_fit_under_noise():
     assert np.abs(np.abs(wide[:, :, 2]) - 1).max() < 1e-9 and wide_var.max() < 1e-12
 
 
-def test_fast_uses_the_wide_fit_when_noise_limited_and_targets_match_the_full_run():
+def test_both_qualities_use_the_wide_fit_when_noise_limited_and_targets_match_the_full_run():
     plane = _noisy_plane(20000, 0.01, seed=13)
     up = np.tile([0.0, 0.0, 1.0], (len(plane), 1))
     settings = wc.settings_for("fast")
-    assert settings.wide_fit and not wc.settings_for("balanced").wide_fit
+    assert settings.wide_fit and wc.settings_for("balanced").wide_fit
     full, rep, _ = run(plane, up, settings)
     assert rep.k_star >= wc.NOISE_LIMITED_K and 0 < rep.wide_centres < 0.1 * len(plane)
-    _, bal, _ = run(plane, up, wc.settings_for("balanced"))
-    assert bal.k_star >= wc.NOISE_LIMITED_K and bal.wide_centres == 0
+    _, own, _ = run(plane, up, wc.Settings(wide_fit=False))
+    assert own.k_star >= wc.NOISE_LIMITED_K and own.wide_centres == 0
     targets = np.random.default_rng(14).choice(len(plane), 50, replace=False)
     part, _, _ = run(plane, up, settings, targets=targets)
     assert np.array_equal(part, full[targets])
