@@ -14,15 +14,16 @@ spends the network where it changes the answer and carries its accuracy to every
    multi-scale PCA (the angle between its small- and ``k*``-scale normals, and its surface
    variation at ``k*``, each relative to the cloud's typical value so that noise is not mistaken
    for geometry). The network runs at the ``budget`` share of points with the highest score.
-   With ``wide_fit`` (the ``fast`` setting) and a noise-limited k* (160 or more), the k*-scale
+   With ``wide_fit`` (both shipped settings) and a noise-limited k* (160 or more), the k*-scale
    fits come from moments at a sparse cover of centres (:class:`WideFit`) instead of a
    k*-neighbour query at every point: the same scale, about five times cheaper.
 4. **Refinement**: where the network normals around a point disagree (a crease between network
    points), the network runs there too, up to ``refine`` more of the cloud.
 5. **Transfer**: where the classical fit is sharp (small ``k*``), every other point chooses,
-   among its own ``k*``-scale normal and the network normals of its nearest neighbours, the one
-   its own neighbourhood supports best (an inlier score), so that points on either side of a
-   crease take their own face's normal. Where it is noise-limited (large ``k*``), a choice by
+   among its own ``k*``-scale normal and its nearest neighbours' network and ``k*``-scale
+   normals, the one its own neighbourhood supports best (an inlier score), so that points on
+   either side of a crease take their own face's normal (on the crease itself, in a clean
+   cloud, the plane through the point decides). Where it is noise-limited (large ``k*``), a choice by
    fit would chase the noise; the point's own wide-scale normal takes the network's correction
    of that normal at its network neighbours instead.
 
@@ -136,6 +137,34 @@ def _hash01(idx: np.ndarray) -> np.ndarray:
     return (z >> np.uint64(11)).astype(np.float64) / float(1 << 53)
 
 
+def _neighbour_sums(index: KNNIndex, rows: np.ndarray, scales: Sequence[int], workers: int):
+    """One kNN query at the largest of ``scales`` (ascending) for the local ``rows``: each
+    row's own position (B, 3) and, per scale, the sums of its k nearest neighbours' offsets from
+    it, s1 (B, 3) and s2 (B, 3, 3), each neighbour entering the sums once."""
+    _, nb = index.query_local(rows, scales[-1], workers=workers)
+    loc = np.take(index.local_points, nb, axis=0)
+    origin = loc[:, :1, :].copy()
+    loc -= origin
+    s1 = np.zeros((len(loc), 3))
+    s2 = np.zeros((len(loc), 3, 3))
+    sums, done = [], 0
+    for k in scales:
+        seg = loc[:, done:k]
+        s1 = s1 + seg.sum(axis=1)
+        s2 = s2 + np.matmul(seg.transpose(0, 2, 1), seg)
+        sums.append((s1, s2))
+        done = k
+    return origin[:, 0], sums
+
+
+def _variation(val: np.ndarray) -> np.ndarray:
+    """Surface variation lambda_min / sum(lambda) from ascending eigenvalues (B, 3); 0 where
+    the sum is 0."""
+    tot = val.sum(axis=1)
+    lam = np.clip(val[:, 0], 0, None)
+    return np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), 0.0)
+
+
 def multiscale_pca(index: KNNIndex, idx: np.ndarray, scales: Sequence[int] = SCALES,
                    workers: int = -1):
     """PCA normals and surface variation at each scale for ``idx`` (cloud indices).
@@ -153,26 +182,16 @@ def multiscale_pca(index: KNNIndex, idx: np.ndarray, scales: Sequence[int] = SCA
     order = np.argsort(scales, kind="stable")
     step = max(256, (1 << 20) // kmax)
     for sl in batch_slices(q, step):
-        _, nb = index.query_local(index.rank[idx[sl]], kmax, workers=workers)
-        loc = np.take(index.local_points, nb, axis=0)
-        loc -= loc[:, :1, :].copy()
-        s1 = np.zeros((len(loc), 3))
-        s2 = np.zeros((len(loc), 3, 3))
-        done = 0
-        for i in order:                     # each neighbour enters the sums once
+        _, sums = _neighbour_sums(index, index.rank[idx[sl]], [scales[i] for i in order],
+                                  workers)
+        for i, (s1, s2) in zip(order, sums):
             k = scales[i]
-            seg = loc[:, done:k]
-            s1 += seg.sum(axis=1)
-            s2 += np.matmul(seg.transpose(0, 2, 1), seg)
-            done = k
             mean = s1 / k
             cov = s2 - k * mean[:, :, None] * mean[:, None, :]
             val, vec = np.linalg.eigh(cov)
             normals[i, sl] = vec[:, :, 0]
-            tot = val.sum(axis=1)
-            lam = np.clip(val[:, 0], 0, None)
-            height2[i, sl] = lam / k
-            variation[i, sl] = np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), 0.0)
+            height2[i, sl] = np.clip(val[:, 0], 0, None) / k
+            variation[i, sl] = _variation(val)
     return normals, variation, height2
 
 
@@ -490,25 +509,16 @@ class WideFit:
     def _moments(self, j: np.ndarray) -> None:
         """Covariance of each scale's neighbourhood (and the k*-one's mean) at centres ``j``."""
         j = j[~self.done[j]]
-        index, kmax = self.index, self.scales[-1]
+        index = self.index
         j = j[np.argsort(index.rank[self.centres[j]])]                 # compact batches
-        for sl in batch_slices(len(j), max(256, (1 << 20) // kmax)):
+        for sl in batch_slices(len(j), max(256, (1 << 20) // self.scales[-1])):
             jj = j[sl]
-            _, nb = index.query_local(index.rank[self.centres[jj]], kmax, workers=self.workers)
-            loc = np.take(index.local_points, nb, axis=0)
-            origin = loc[:, :1, :].copy()
-            loc -= origin
-            s1 = np.zeros((len(jj), 3))
-            s2 = np.zeros((len(jj), 3, 3))
-            done = 0
-            for i, k in enumerate(self.scales):
-                seg = loc[:, done:k]
-                s1 += seg.sum(axis=1)
-                s2 += np.matmul(seg.transpose(0, 2, 1), seg)
-                done = k
+            origin, sums = _neighbour_sums(index, index.rank[self.centres[jj]], self.scales,
+                                           self.workers)
+            for i, (k, (s1, s2)) in enumerate(zip(self.scales, sums)):
                 mu = s1 / k
                 self.cov[i, jj] = s2 / k - mu[:, :, None] * mu[:, None, :]
-            self.mean[jj] = mu + origin[:, 0]
+            self.mean[jj] = mu + origin
         self.done[j] = True
 
     def fit(self, idx: np.ndarray):
@@ -529,9 +539,7 @@ class WideFit:
         for i in range(len(self.scales)):
             val, vec = _blend(w, self.cov[i][j])
             normals[i] = vec[:, :, 0]
-            tot = val.sum(axis=1)
-            lam = np.clip(val[:, 0], 0, None)
-            variation[i] = np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), 0.0)
+            variation[i] = _variation(val)
         return normals, variation
 
 
@@ -600,13 +608,15 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     # a crease: candidates far apart fit the neighbourhood about as well (each face holds part
     # of it). Where positions are precise (clean clouds), the face the row lies on decides: the
     # shortlisted plane through the row itself that most neighbours lie on.
-    short = valid & (fit >= CREASE_SHORTLIST * fit[np.arange(r), best][:, None])
-    far = np.abs(np.einsum("rci,ri->rc", cands, out)) < np.cos(np.radians(CREASE_ANGLE))
     width = d[:, ki - 1] * CREASE_WIDTH
-    a = np.flatnonzero((short & far).any(axis=1) & (width >= 2.0 * sigma))
+    a = np.flatnonzero(width >= 2.0 * sigma)
     if len(a):
+        short = valid[a] & (fit[a] >= CREASE_SHORTLIST * fit[a, best[a]][:, None])
+        far = np.abs(np.einsum("aci,ai->ac", cands[a], out[a])) < np.cos(np.radians(CREASE_ANGLE))
+        crease = (short & far).any(axis=1)
+        a, short = a[crease], short[crease]
         own_plane = np.exp(-(hgt[a] / np.maximum(width[a], 1e-300)[:, None, None]) ** 2)
-        own_plane = np.where(short[a], own_plane.sum(axis=2) + 1e-9 * fit[a], -np.inf)  # ties:
-        #                                                                     the better fit
+        # among the shortlist, the plane with the most neighbours on it (ties: the better fit)
+        own_plane = np.where(short, own_plane.sum(axis=2) + 1e-9 * fit[a], -np.inf)
         out[a] = cands[a, np.argmax(own_plane, axis=1)]
     return out
