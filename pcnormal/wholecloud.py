@@ -23,9 +23,9 @@ spends the network where it changes the answer and carries its accuracy to every
    among its own ``k*``-scale normal and its nearest neighbours' network and ``k*``-scale
    normals, the one its own neighbourhood supports best (an inlier score), so that points on
    either side of a crease take their own face's normal (on the crease itself, in a clean
-   cloud, the plane through the point decides). Where it is noise-limited (large ``k*``), a choice by
-   fit would chase the noise; the point's own wide-scale normal takes the network's correction
-   of that normal at its network neighbours instead.
+   cloud, the plane through the point decides). Where it is noise-limited (large ``k*``), a
+   choice by fit would chase the noise; the point's own wide-scale normal takes the network's
+   correction of that normal at its network neighbours instead.
 
 The shares are those of a 100k-point cloud and fall as 1/sqrt(points) on denser ones (a crease
 zone is a few neighbourhoods wide, so its share of the points falls with density).

@@ -85,8 +85,7 @@ def test_sphere_and_noisy_plane_need_little_network_and_stay_accurate():
     # the oracle makes k* wide here; the wide fit's blend of centre moments tilts a few points
     # of a curved surface by a degree or more (each point's own fit: max 1.0)
     assert np.percentile(err, 99) < 1.5 and err.max() < 5.0, (np.percentile(err, 99), err.max())
-    rng = np.random.default_rng(3)
-    plane = np.c_[rng.uniform(-1, 1, (20000, 2)), rng.normal(0, 0.01, 20000)]
+    plane = _noisy_plane(20000, 0.01, seed=3)
     up = np.tile([0.0, 0.0, 1.0], (20000, 1))
     out, rep, _ = run(plane, up, wc.settings_for("balanced"))
     err = angle_errors(out, up)
