@@ -30,36 +30,32 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pcnormal  # noqa: E402
 from pcnormal import io, wholecloud as wc  # noqa: E402
+from pcnormal.estimate import network_key  # noqa: E402
 from pcnormal.evaluate import angle_errors, rmse  # noqa: E402
 from pcnormal.neighbours import build_tree  # noqa: E402
+from pcnormal.netcache import NetworkCache  # noqa: E402
 
 
 class CachedNetwork:
-    """The shipped network at cloud indices, remembered in ``path`` (an .npz) across runs."""
+    """The shipped network at cloud indices, remembered in ``path`` across runs
+    (:class:`pcnormal.netcache.NetworkCache`, as ``pcnormal benchmark --cache`` keeps it)."""
 
     def __init__(self, points: np.ndarray, index, path: Path, threads: int):
-        self.points, self.index, self.path, self.threads = points, index, path, threads
-        self.normals = np.full((len(points), 3), np.nan)
-        if path.exists():
-            z = np.load(path)
-            self.normals[z["idx"]] = z["nrm"]
         self.computed = 0
         self.seconds = 0.0
 
-    def __call__(self, idx: np.ndarray, progress=None) -> np.ndarray:
-        idx = np.asarray(idx, dtype=np.int64)
-        missing = np.unique(idx[np.isnan(self.normals[idx, 0])])
-        if len(missing):
+        def network(idx, bar=None):
             t0 = time.perf_counter()
-            self.normals[missing] = pcnormal.estimate(self.points, "mambahfit",
-                                                      query_indices=missing, index=self.index,
-                                                      threads=self.threads)
+            out = pcnormal.estimate(points, "mambahfit", query_indices=idx, index=index,
+                                    threads=threads)
             self.seconds += time.perf_counter() - t0
-            self.computed += len(missing)
-            have = np.flatnonzero(~np.isnan(self.normals[:, 0]))
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            np.savez(self.path, idx=have, nrm=self.normals[have])
-        return self.normals[idx].copy()
+            self.computed += len(idx)
+            return out
+
+        self._call = NetworkCache(path, points, network_key()).wrap(network)
+
+    def __call__(self, idx: np.ndarray, progress=None) -> np.ndarray:
+        return self._call(idx, progress)
 
 
 def measure(cloud: Path, quality: str, n_targets: int, cache: Path, threads: int,

@@ -152,7 +152,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
              progress: Optional[ProgressFn] = None, views: int = 1,
              quality: str = "balanced", whole_cloud: bool = False, phase=None,
              report=None, meta: Optional[dict] = None, orient_report=None,
-             cloud_points: Optional[int] = None) -> np.ndarray:
+             cloud_points: Optional[int] = None,
+             network_cache: Optional[str | Path] = None) -> np.ndarray:
     """Estimate unit normals for a point cloud.
 
     Args:
@@ -189,6 +190,10 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         cloud_points: with the whole-cloud pipeline, when ``points`` is a tile (plus halo) of a
             larger cloud (:mod:`pcnormal.tiles`): that cloud's size, which the network's shares
             follow, so that the tiles together spend about what the untiled run would.
+        network_cache: mambahfit only: a file (:class:`pcnormal.netcache.NetworkCache`) that
+            keeps this cloud's network normals across calls; a call with the same model,
+            weights, precision and views runs the network only at points no earlier call did
+            (any quality, any ``query_indices``). Made if absent; a stale one is replaced.
         phase: optional ``phase(name, total) -> progress`` callable: the whole-cloud pipeline
             announces each phase (calibrate, network, refine, transfer) with its size; when
             given, it is used instead of ``progress`` for that pipeline.
@@ -236,13 +241,14 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
             kw["order"] = order
         normals = classical.jet_normals(points, query_idx=query, index=index, workers=workers,
                                         progress=progress, **kw)
-    elif (query is None or whole_cloud) and quality != "exact":
-        normals = _whole_cloud(points, index, query, quality, model, weights, device,
-                               batch_size, precision, threads, progress, views, phase, report,
-                               cloud_points)
     else:
-        normals = _mambahfit(points, query, index, model, weights, device, batch_size,
-                             precision, threads, progress, views)
+        network = _network(points, index, model, weights, device, batch_size, precision,
+                           threads, views, network_cache)
+        if (query is None or whole_cloud) and quality != "exact":
+            normals = _whole_cloud(points, index, query, quality, network, threads, progress,
+                                   phase, report, cloud_points)
+        else:
+            normals = network(query, progress)
 
     if orient == "none":
         return normals
@@ -284,15 +290,19 @@ def _load_model(path: str, mtime_ns: int, size: int, variant: Optional[str]):
     return load_weights(path, variant=variant)
 
 
+def _weights_path(variant: Optional[str], weights) -> Path:
+    if variant is not None and variant not in VARIANTS:
+        raise PcnormalError(f"unknown model {variant!r}; choose one of {', '.join(VARIANTS)}")
+    return resolve_weights(variant or DEFAULT_VARIANT, weights)
+
+
 def _mambahfit(points, query, index, variant, weights, device, batch_size, precision, threads,
                progress, views=1):
     import torch
 
     from .inference import mambahfit_normals
 
-    if variant is not None and variant not in VARIANTS:
-        raise PcnormalError(f"unknown model {variant!r}; choose one of {', '.join(VARIANTS)}")
-    path = resolve_weights(variant or DEFAULT_VARIANT, weights)
+    path = _weights_path(variant, weights)
     net = _load_cached(path, variant)
     kw = {} if batch_size is None else {"batch_size": batch_size}
     before = torch.get_num_threads()
@@ -304,17 +314,43 @@ def _mambahfit(points, query, index, variant, weights, device, batch_size, preci
         torch.set_num_threads(before)                     # no lasting side effect on the caller
 
 
-def _whole_cloud(points, index, targets, quality, model, weights, device, batch_size, precision,
-                 threads, progress, views, phase, report, cloud_points=None):
+def _network(points, index, variant, weights, device, batch_size, precision, threads, views,
+             cache_path=None):
+    """``network(idx, bar=None) -> normals``: MambaH-Fit at cloud indices (None: every point),
+    answered from ``cache_path`` where an earlier call with the same network computed them."""
+
+    def network(idx, bar=None):
+        return _mambahfit(points, idx, index, variant, weights, device, batch_size, precision,
+                          threads, bar, views)
+
+    if cache_path is None:
+        return network
+    from .netcache import NetworkCache
+
+    key = network_key(variant, weights, device, precision, views)
+    return NetworkCache(cache_path, points, key).wrap(network)
+
+
+def network_key(model: Optional[str] = None, weights: Optional[str | Path] = None,
+                device: str = "auto", precision: str = "auto", views: int = 1) -> dict:
+    """What identifies MambaH-Fit's answers for :class:`pcnormal.netcache.NetworkCache`: the
+    weights file's contents, the options that change the arithmetic, and (for "auto" precision,
+    which means bf16 on bf16 hardware) whether this CPU has bf16."""
+    from .device import cpu_has_bf16, resolve_device
+    from .netcache import file_digest
+
+    dev = resolve_device(device).type
+    return {"weights": file_digest(_weights_path(model, weights)), "variant": model,
+            "precision": str(precision).lower(), "views": int(views), "device": dev,
+            "bf16_cpu": dev == "cpu" and cpu_has_bf16()}
+
+
+def _whole_cloud(points, index, targets, quality, network, threads, progress, phase, report,
+                 cloud_points=None):
     """MambaH-Fit by the whole-cloud pipeline: the network at the points that need it."""
     from .wholecloud import settings_for, whole_cloud_normals
 
     settings = settings_for(quality)
-
-    def network(idx, bar=None):
-        return _mambahfit(points, idx, index, model, weights, device, batch_size, precision,
-                          threads, bar, views)
-
     if phase is None:                       # one plain progress callable: advance on transfer
         def phase(name, total):
             return progress if name == "transfer" else None

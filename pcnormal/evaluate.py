@@ -287,12 +287,13 @@ def run_benchmark(data_dir: str | Path, names: Sequence[str],
                   method: str = "", options: Optional[dict] = None,
                   max_queries: Optional[int] = None,
                   on_shape: Optional[Callable[[ShapeResult], None]] = None,
-                  keep_errors: bool = False) -> BenchmarkResult:
+                  keep_errors: bool = False, pass_name: bool = False) -> BenchmarkResult:
     """Evaluate ``estimator(points, query_idx) -> (Q,3) normals`` on PCPNet-layout shapes.
 
     Each shape is evaluated at its ``.pidx`` points (the first ``max_queries`` of them if given).
     ``on_shape`` is called after each shape, e.g. to advance a progress bar. ``keep_errors``
     keeps each query's unoriented error (degrees, to 1e-4) in :attr:`ShapeResult.errors`.
+    ``pass_name`` calls ``estimator(points, query_idx, name)`` instead, with the shape's name.
     """
     from .datasets import load_shape
     from .errors import InputError
@@ -304,7 +305,8 @@ def run_benchmark(data_dir: str | Path, names: Sequence[str],
             raise InputError(f"{Path(data_dir) / (name + '.pidx')}: missing query index file")
         query = shape.pidx if max_queries is None else shape.pidx[:max_queries]
         t0 = time.perf_counter()
-        pred = estimator(shape.points, query)
+        args = (shape.points, query, name) if pass_name else (shape.points, query)
+        pred = estimator(*args)
         seconds = time.perf_counter() - t0
         err = angle_errors(pred, shape.normals[query])
         err_or = angle_errors(pred, shape.normals[query], oriented=True)

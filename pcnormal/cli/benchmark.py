@@ -34,12 +34,17 @@ from . import options
                    "score what `pcnormal estimate --quality Q` gives at the query points of the "
                    "whole cloud (computing only what those points depend on, which equals the "
                    "full run there) and report the network's share of each cloud.")
+@click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None,
+              help="mambahfit: keep each cloud's network normals in DIR and reuse them, so that "
+                   "later runs with the same model, weights, precision and views (any --quality, "
+                   "any --max-queries) run the network only where no earlier run did.")
 @options.network
 @options.threads
 @options.quiet
 @options.user_errors
 def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_errors, per_shape,
-                  quality, model, weights, device, batch_size, precision, views, threads, quiet):
+                  quality, cache_dir, model, weights, device, batch_size, precision, views, threads,
+                  quiet):
     """Unoriented RMSE (degrees) per shape and per category (None, Low, Med, High, Stripe, Grad,
     Avg) and PGP at 5–30°, on a PCPNet-layout DIR (NAME.xyz, NAME.normals, NAME.pidx, lists)."""
     list_path = Path(list_file) if Path(list_file).is_file() else Path(data_dir) / list_file
@@ -58,13 +63,16 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_
         options.network_heap(method)
         shares = []
 
-        def estimator(points, query, method=method, whole=whole):
+        def estimator(points, query, name, method=method, whole=whole):
             report = WholeCloudReport()
+            cache = (Path(cache_dir) / f"{name}.npz"
+                     if cache_dir is not None and method == "mambahfit" else None)
             out = estimate(points, method=method, k=k, query_indices=query,
                            model=model, weights=weights,
                            device=device, batch_size=batch_size, precision=precision,
                            threads=threads, views=views if method == "mambahfit" else 1,
-                           quality=quality, whole_cloud=whole, report=report)
+                           quality=quality, whole_cloud=whole, report=report,
+                           network_cache=cache)
             if whole:
                 shares.append(report.network_share)
             return out
@@ -74,7 +82,7 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_
             if whole:
                 label += f" {quality}"
             res = run_benchmark(data_dir, names, estimator, method=label, options=opts,
-                                max_queries=max_queries, keep_errors=keep_errors,
+                                max_queries=max_queries, keep_errors=keep_errors, pass_name=True,
                                 on_shape=(lambda _s: bar(1)) if bar else None)
         if whole:
             for shape, share in zip(res.shapes, shares):
