@@ -935,6 +935,17 @@ def test_pcd_corrupt_compressed_and_bad_header(tmp_path):
     f = make_pcd(tmp_path / "bad.pcd", arr, encoding="binary_compressed",
                  compressor=lambda raw: bytes([0x20, 0xFF]) + lzf_literals(raw))
     expect_error(lambda: pio.read(f), f, "corrupt binary_compressed")
+    # a header that claims far more points than its compressed bytes can hold: refused before
+    # the output is allocated (LZF expands at most 88-fold)
+    big = tmp_path / "big.pcd"
+    n = 100_000_000
+    head = make_pcd(tmp_path / "one.pcd", arr[:1], encoding="binary").read_bytes()
+    head = head.split(b"DATA binary\n")[0].replace(b"WIDTH 1", f"WIDTH {n}".encode())
+    head = head.replace(b"POINTS 1", f"POINTS {n}".encode())
+    raw = n * arr.dtype.itemsize
+    big.write_bytes(head + b"DATA binary_compressed\n" + struct.pack("<II", 64, raw)
+                    + bytes(64))
+    expect_error(lambda: pio.read(big), big, "corrupt binary_compressed", "cannot hold")
     g = tmp_path / "hdr.pcd"
     g.write_text("VERSION 0.7\nFIELDS x y z\nSIZE 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\n"
                  "DATA ascii\n1 2 3\n")

@@ -178,6 +178,10 @@ def _all_integral(values: np.ndarray) -> bool:
                 and (values >= 0).all() and (values < 2**32).all())
 
 
+# LZF's densest token is a 3-byte back reference that copies 264 bytes
+_LZF_MAX_RATIO = 88
+
+
 def _pcd_compressed(payload, dtype, n_points, name) -> np.ndarray:
     if len(payload) < 8:
         raise InputError(f"{name}: truncated binary_compressed data (no size header)")
@@ -187,6 +191,12 @@ def _pcd_compressed(payload, dtype, n_points, name) -> np.ndarray:
         raise InputError(
             f"{name}: binary_compressed data holds {raw_size} bytes, expected {need} for "
             f"{n_points} points"
+        )
+    if raw_size > _LZF_MAX_RATIO * compressed_size:
+        # checked before the output buffer is allocated: a corrupt header cannot ask for GBs
+        raise InputError(
+            f"{name}: corrupt binary_compressed data ({compressed_size} compressed bytes cannot "
+            f"hold {raw_size})"
         )
     body = payload[8:8 + compressed_size]
     if len(body) < compressed_size:
