@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pcnormal  # noqa: E402
 from pcnormal import io, wholecloud as wc  # noqa: E402
-from pcnormal.estimate import network_key  # noqa: E402
+from pcnormal.estimate import network_cache_key  # noqa: E402
 from pcnormal.evaluate import angle_errors, rmse  # noqa: E402
 from pcnormal.neighbours import build_tree  # noqa: E402
 from pcnormal.netcache import NetworkCache  # noqa: E402
@@ -52,7 +52,7 @@ class CachedNetwork:
             self.computed += len(idx)
             return out
 
-        self._call = NetworkCache(path, points, network_key()).wrap(network)
+        self._call = NetworkCache(path, points, network_cache_key()).wrap(network)
 
     def __call__(self, idx: np.ndarray, progress=None) -> np.ndarray:
         return self._call(idx, progress)

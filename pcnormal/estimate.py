@@ -327,11 +327,11 @@ def _network(points, index, variant, weights, device, batch_size, precision, thr
         return network
     from .netcache import NetworkCache
 
-    key = network_key(variant, weights, device, precision, views)
+    key = network_cache_key(variant, weights, device, precision, views)
     return NetworkCache(cache_path, points, key).wrap(network)
 
 
-def network_key(model: Optional[str] = None, weights: Optional[str | Path] = None,
+def network_cache_key(model: Optional[str] = None, weights: Optional[str | Path] = None,
                 device: str = "auto", precision: str = "auto", views: int = 1) -> dict:
     """What identifies MambaH-Fit's answers for :class:`pcnormal.netcache.NetworkCache`: the
     weights file's contents, the options that change the arithmetic, and (for "auto" precision,
