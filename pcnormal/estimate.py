@@ -332,7 +332,7 @@ def _network(points, index, variant, weights, device, batch_size, precision, thr
 
 
 def network_cache_key(model: Optional[str] = None, weights: Optional[str | Path] = None,
-                device: str = "auto", precision: str = "auto", views: int = 1) -> dict:
+                      device: str = "auto", precision: str = "auto", views: int = 1) -> dict:
     """What identifies MambaH-Fit's answers for :class:`pcnormal.netcache.NetworkCache`: the
     weights file's contents, the options that change the arithmetic, and (for "auto" precision,
     which means bf16 on bf16 hardware) whether this CPU has bf16."""
