@@ -304,8 +304,9 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
         if tiled is not None:
             how = _tiles_how(method, tile_stats["tiles"], quality)
         elif whole:
-            how += (f" {quality}: network at {report.n_network:,} points = "
-                    f"{100 * report.network_share:.1f} %")
+            pct = 100 * report.network_share
+            shown = f"{pct:.1f}" if pct >= 1 else f"{pct:.2g}"     # two figures below 1 %
+            how += f" {quality}: network at {report.n_network:,} points = {shown} %"
         elif method == "mambahfit":
             how += " at every point" if query is None else " at the query points"
         if parts.rules:
