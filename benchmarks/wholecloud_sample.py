@@ -41,7 +41,6 @@ class CachedNetwork:
     (:class:`pcnormal.netcache.NetworkCache`, as ``pcnormal benchmark --cache`` keeps it)."""
 
     def __init__(self, points: np.ndarray, index, path: Path, threads: int):
-        self.computed = 0
         self.seconds = 0.0
 
         def network(idx, bar=None):
@@ -49,10 +48,15 @@ class CachedNetwork:
             out = pcnormal.estimate(points, "mambahfit", query_indices=idx, index=index,
                                     threads=threads)
             self.seconds += time.perf_counter() - t0
-            self.computed += len(idx)
             return out
 
-        self._call = NetworkCache(path, points, network_cache_key()).wrap(network)
+        self.cache = NetworkCache(path, points, network_cache_key())
+        self._call = self.cache.wrap(network)
+
+    @property
+    def computed(self) -> int:
+        """Patches this run computed (the rest came from the file)."""
+        return self.cache.computed
 
     def __call__(self, idx: np.ndarray, progress=None) -> np.ndarray:
         return self._call(idx, progress)

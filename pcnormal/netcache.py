@@ -14,6 +14,7 @@ reuse, never the answer.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -37,7 +38,14 @@ def points_digest(points: np.ndarray) -> str:
 
 
 def file_digest(path: str | Path) -> str:
-    """SHA-256 of a file's bytes (a weights file: the network a cache file belongs to)."""
+    """SHA-256 of a file's bytes (a weights file: the network a cache file belongs to), read
+    once per version of the file (path, size and modification time) in this process."""
+    st = Path(path).stat()
+    return _digest(str(Path(path).resolve()), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _digest(path: str, mtime_ns: int, size: int) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
