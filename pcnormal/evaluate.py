@@ -7,6 +7,9 @@ Conventions:
 - Categories follow PCPNet's file names: clean ("None"), white noise at 0.12% / 0.6% / 1.2% of
   the bounding-box diagonal ("Low"/"Med"/"High"), striped and gradient density ("Stripe"/"Grad").
   The table's "Avg" is the mean of the six category means, as in the paper.
+- The scan benchmark (:mod:`pcnormal.scan_data`) adds its own categories, by the same rule
+  (name suffixes): "CamLow", "CamHigh", "LiDAR", "Merged"; a table shows the categories its
+  results hold ("Avg" over those).
 """
 from __future__ import annotations
 
@@ -19,12 +22,15 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 CATEGORIES = ("None", "Low", "Med", "High", "Stripe", "Grad")
+SCAN_CATEGORIES = ("CamLow", "CamHigh", "LiDAR", "Merged")
+_ALL_CATEGORIES = CATEGORIES + SCAN_CATEGORIES
 PGP_ANGLES = (5, 10, 15, 20, 25, 30)
 
 # PCPNet name suffix -> category. Order matters: "_ddist_minmax_layers" before "_ddist_minmax".
 _SUFFIXES = (("_noise_white_1.00e-02", "Low"), ("_noise_white_5.00e-02", "Med"),
              ("_noise_white_1.00e-01", "High"), ("_ddist_minmax_layers", "Stripe"),
-             ("_ddist_minmax", "Grad"))
+             ("_ddist_minmax", "Grad"), ("_scan_cam_low", "CamLow"),
+             ("_scan_cam_high", "CamHigh"), ("_scan_lidar", "LiDAR"), ("_scan_merged", "Merged"))
 
 
 def angle_errors(pred: np.ndarray, gt: np.ndarray, oriented: bool = False) -> np.ndarray:
@@ -91,7 +97,7 @@ class BenchmarkResult:
     def category_means(self) -> dict[str, float]:
         """Mean per-shape RMSE in each category present, plus "Avg" over those categories."""
         out: dict[str, float] = {}
-        for cat in CATEGORIES:
+        for cat in _ALL_CATEGORIES:
             vals = [s.rmse for s in self.shapes if s.category == cat]
             if vals:
                 out[cat] = float(np.mean(vals))
@@ -102,7 +108,7 @@ class BenchmarkResult:
     def category_shares(self) -> dict[str, float]:
         """Mean network share (whole-cloud runs) per category and "Avg"; empty otherwise."""
         out: dict[str, float] = {}
-        for cat in CATEGORIES:
+        for cat in _ALL_CATEGORIES:
             vals = [s.network_share for s in self.shapes
                     if s.category == cat and s.network_share is not None]
             if vals:
@@ -114,7 +120,7 @@ class BenchmarkResult:
     def category_pgp(self) -> dict[str, dict[str, float]]:
         """Mean per-shape PGP in each category, and "Avg" (mean of the category means)."""
         out: dict[str, dict[str, float]] = {}
-        for cat in CATEGORIES:
+        for cat in _ALL_CATEGORIES:
             rows = [s.pgp for s in self.shapes if s.category == cat]
             if rows:
                 out[cat] = {a: float(np.mean([r[a] for r in rows])) for a in rows[0]}
@@ -203,7 +209,7 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
             a[n], b[n] = first_queries(a[n], k), first_queries(b[n], k)
             truncated.append(k)
     shapes = sorted({base_name(n) for n in names})
-    cats = [c for c in CATEGORIES if any(a[n].category == c for n in names)]
+    cats = [c for c in _ALL_CATEGORIES if any(a[n].category == c for n in names)]
     row = {s: i for i, s in enumerate(shapes)}
     col = {c: j for j, c in enumerate(cats)}
     d = np.full((len(shapes), len(cats)), np.nan)
@@ -255,6 +261,22 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
         queries_differ=any(a[n].n_queries != b[n].n_queries for n in names),
         over_queries=over_queries, n_truncated=len(truncated),
         truncated_to=min(truncated) if truncated else None)
+
+
+def best_per_shape(results: Sequence[BenchmarkResult], method: str) -> BenchmarkResult:
+    """Per cloud, the shape result with the lowest RMSE among ``results`` (say one per k): the
+    "tuned" baseline a user gets by trying each setting on a cloud and keeping the best. The
+    clouds are those of the first result; ``options["chosen"]`` says which result won each."""
+    if not results:
+        raise ValueError("best_per_shape needs at least one result")
+    by_name = [{s.name: s for s in r.shapes} for r in results]
+    out = BenchmarkResult(method=method, options={"of": [r.method for r in results],
+                                                  "chosen": {}})
+    for shape in results[0].shapes:
+        pick = min(range(len(results)), key=lambda i: by_name[i][shape.name].rmse)
+        out.shapes.append(by_name[pick][shape.name])
+        out.options["chosen"][shape.name] = results[pick].method
+    return out
 
 
 def first_queries(shape: ShapeResult, k: int) -> ShapeResult:
@@ -320,21 +342,32 @@ def run_benchmark(data_dir: str | Path, names: Sequence[str],
     return result
 
 
+def table_categories(results: Sequence[BenchmarkResult]) -> tuple:
+    """The columns of a table of ``results``: the paper's six, unless the results hold scan
+    categories (then the categories they hold, in order)."""
+    held = {s.category for r in results for s in r.shapes}
+    if held <= set(CATEGORIES):
+        return CATEGORIES
+    return tuple(c for c in _ALL_CATEGORIES if c in held)
+
+
 def format_table(results: Sequence[BenchmarkResult]) -> str:
-    """The paper's RMSE table (markdown): one row per method, None..Grad and Avg in degrees."""
-    head = "| method | " + " | ".join(CATEGORIES) + " | Avg |"
-    rule = "|---" * (len(CATEGORIES) + 2) + "|"
+    """The paper's RMSE table (markdown): one row per method, None..Grad (or the scan
+    categories) and Avg in degrees."""
+    cats = table_categories(results)
+    head = "| method | " + " | ".join(cats) + " | Avg |"
+    rule = "|---" * (len(cats) + 2) + "|"
     rows = [head, rule]
     for r in results:
         means = r.category_means()
-        cells = [f"{means[c]:.2f}" if c in means else "—" for c in (*CATEGORIES, "Avg")]
+        cells = [f"{means[c]:.2f}" if c in means else "—" for c in (*cats, "Avg")]
         rows.append(f"| {r.method} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
 def format_comparison(base_label: str, other_label: str, d: PairedDifference) -> str:
     """Markdown: both tables on the paired clouds, their difference and its interval."""
-    keys = [c for c in (*CATEGORIES, "Avg") if c in d.diff]
+    keys = [c for c in (*_ALL_CATEGORIES, "Avg") if c in d.diff]
     head = "| | " + " | ".join(keys) + " |"
     rows = [head, "|---" * (len(keys) + 1) + "|"]
     rows.append(f"| {base_label} | " + " | ".join(f"{d.base[c]:.2f}" for c in keys) + " |")
@@ -352,7 +385,7 @@ def format_comparison(base_label: str, other_label: str, d: PairedDifference) ->
 def format_shares(result: BenchmarkResult) -> str:
     """A markdown row of the network's share of each cloud (%), per category."""
     shares = result.category_shares()
-    cols = [c for c in list(CATEGORIES) + ["Avg"] if c in shares]
+    cols = [c for c in (*_ALL_CATEGORIES, "Avg") if c in shares]
     head = f"| {result.method} network share | " + " | ".join(cols) + " |"
     rule = "|---|" + "---|" * len(cols)
     row = "| % of the points | " + " | ".join(f"{100 * shares[c]:.1f}" for c in cols) + " |"

@@ -8,7 +8,8 @@ import click
 from ..datasets import read_list
 from ..errors import InputError
 from ..estimate import METHODS, QUALITIES, estimate
-from ..evaluate import format_pgp, format_shapes, format_shares, format_table, run_benchmark
+from ..evaluate import (best_per_shape, format_pgp, format_shapes, format_shares, format_table,
+                        run_benchmark)
 from ..progress import progress_bar
 from ..wholecloud import WholeCloudReport
 from . import options
@@ -20,7 +21,10 @@ from . import options
               help="List of shape names, relative to DIR (or a path).")
 @click.option("--method", "methods", type=click.Choice(METHODS), multiple=True,
               help="Method(s) to evaluate; repeat for a comparison [default: pca and jet].")
-@click.option("-k", "k", type=click.IntRange(1), default=None, help="Neighbours for pca/jet.")
+@click.option("-k", "ks", type=click.IntRange(1), multiple=True,
+              help="Neighbours for pca/jet. Repeat for a row per k and a \"tuned\" row: per "
+                   "cloud the best of those k (the strongest classical baseline a user gets by "
+                   "trying k).")
 @click.option("--max-queries", type=click.IntRange(1), default=None,
               help="Use only the first K .pidx points of each shape [default: all, 5000].")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
@@ -42,11 +46,12 @@ from . import options
 @options.threads
 @options.quiet
 @options.user_errors
-def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_errors, per_shape,
+def benchmark_cmd(data_dir, list_file, methods, ks, max_queries, json_path, keep_errors, per_shape,
                   quality, cache_dir, model, weights, device, batch_size, precision, views, threads,
                   quiet):
     """Unoriented RMSE (degrees) per shape and per category (None, Low, Med, High, Stripe, Grad,
-    Avg) and PGP at 5–30°, on a PCPNet-layout DIR (NAME.xyz, NAME.normals, NAME.pidx, lists)."""
+    or the scan benchmark's CamLow, CamHigh, LiDAR, Merged; Avg) and PGP at 5–30°, on a
+    PCPNet-layout DIR (NAME.xyz, NAME.normals, NAME.pidx, lists)."""
     list_path = Path(list_file) if Path(list_file).is_file() else Path(data_dir) / list_file
     if not list_path.is_file():
         raise InputError(f"{list_path}: list file not found")
@@ -54,7 +59,19 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_
         raise click.UsageError("--errors stores the errors in the --json file; give --json too")
     names = read_list(list_path)
     results = []
+    runs = []   # (method, k, label suffix)
     for method in methods or ("pca", "jet"):
+        if method in ("pca", "jet") and len(ks) > 1:
+            runs += [(method, k, f" k={k}") for k in ks]
+            runs.append((method, None, "tuned"))
+        else:
+            runs.append((method, ks[0] if len(ks) == 1 else None, ""))
+    for method, k, suffix in runs:
+        if suffix == "tuned":
+            tried = results[-len(ks):]
+            results.append(best_per_shape(tried, f"{method} tuned (best of k = "
+                                          + ", ".join(str(k) for k in ks) + ")"))
+            continue
         opts = {"k": k, "max_queries": max_queries}
         whole = method == "mambahfit" and quality != "exact"
         if method == "mambahfit":
@@ -77,8 +94,9 @@ def benchmark_cmd(data_dir, list_file, methods, k, max_queries, json_path, keep_
                 shares.append(report.network_share)
             return out
 
-        with progress_bar(f"{method} benchmark", total=len(names), quiet=quiet) as bar:
+        with progress_bar(f"{method}{suffix} benchmark", total=len(names), quiet=quiet) as bar:
             label = f"{method} ({views} views)" if method == "mambahfit" and views > 1 else method
+            label += suffix
             if whole:
                 label += f" {quality}"
             res = run_benchmark(data_dir, names, estimator, method=label, options=opts,

@@ -27,13 +27,18 @@ from . import options
                    "`pcnormal benchmark OUT_DIR`. The same meshes, --analytic, --points and "
                    "--seed give the same files (the README's dev benchmark is --analytic "
                    "--seed 1 on the dev meshes).")
+@click.option("--scans", is_flag=True,
+              help="With --benchmark: the scan benchmark instead: per mesh four simulated scans "
+                   "(depth camera at low and high noise, a spinning LiDAR, three merged camera "
+                   "views) with exact normals and testset_scan_*.txt lists; see "
+                   "docs/scans.md.")
 @click.option("--analytic", is_flag=True,
               help="With --benchmark: add four analytic shapes with exact normals (cylinder, "
                    "wavy sheet, sphere, torus).")
 @options.quiet
 @options.user_errors
 def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretched_copies,
-                     max_stretch, benchmark, analytic, quiet):
+                     max_stretch, benchmark, scans, analytic, quiet):
     """Sample every mesh in MESHES_DIR (area-uniform, crease-aware normals) into OUT_DIR: clean
     plus white noise at 0.12%, 0.6% and 1.2% of the bounding-box diagonal, with list files.
 
@@ -48,7 +53,19 @@ def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretc
         raise click.UsageError("--analytic applies to --benchmark only")
     if benchmark and stretched_copies:
         raise click.UsageError("--stretched-copies applies to training sets, not --benchmark")
+    if scans and not benchmark:
+        raise click.UsageError("--scans applies to --benchmark only")
+    if scans and (analytic or points != 100_000):
+        raise click.UsageError("--scans takes neither --analytic nor --points (the sensors "
+                               "decide the points)")
     n_meshes = len(find_meshes(meshes_dir))
+    if scans:
+        from ..scan_data import make_scan_benchmark
+
+        with progress_bar("scanning meshes", total=n_meshes, quiet=quiet) as bar:
+            names = make_scan_benchmark(out_dir, meshes_dir, seed=seed, progress=bar)
+        stderr_console(quiet).print(f"wrote {len(names)} scans ({n_meshes} meshes) to {out_dir}")
+        return
     if benchmark:
         total = n_meshes + (len(ANALYTIC_SHAPES) if analytic else 0)
         with progress_bar("sampling shapes", total=total, quiet=quiet) as bar:
