@@ -13,7 +13,8 @@ Modes of :func:`orient`:
     consistent propagation over a neighbourhood graph (Hoppe et al. 1992), then a global sign per
     connected part by the part's kind (:mod:`pcnormal.parts`): closed parts outward, open parts
     (single-view scans) towards the sensor (:mod:`pcnormal.sensor`: ``viewpoint``, else the
-    file's, else the origin of a cloud in its sensor's frame), open terrain up.
+    file's, else the origin of a cloud in its sensor's frame, if the propagated normals confirm
+    it: seen from it at clear angles and one-sided), open terrain up.
 ``outward``
     the same propagation with every part outward (what ``mst`` did before it told parts apart).
 
@@ -43,6 +44,9 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    rule (:func:`pcnormal.parts.part_rules`): a part is closed when it has (nearly) no boundary
    points and its 26 votes agree; closed parts take the outward vote (or, around a given sensor,
    face it), open parts with a sensor the vote of facing it, open terrain-like parts that of n_z.
+   A sensor guessed from the sensor frame is checked first, over the spanning tree
+   (:func:`pcnormal.sensor.sensor_evidence`): an origin inside or just below an object is no
+   sensor, and the parts get the rules without one.
 6. **Output.** Each *input* normal keeps its direction and takes the sign that agrees with its
    oriented guide normal; in an open part with a sensor, each normal then faces the sensor
    unless it is within 2.9 degrees of perpendicular to its line of sight (``GRAZING_COS``),
@@ -77,7 +81,7 @@ from scipy.sparse.csgraph import (
 
 from .neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
-from .sensor import Sensor, find_sensor
+from .sensor import GUESSED, Sensor, find_sensor, sensor_evidence
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
            "orient_mst"]
@@ -212,29 +216,35 @@ def orient_mst(
 
 def consistent_guide(points: np.ndarray, normals: np.ndarray, *, k: int = DEFAULT_MST_K,
                      index: Optional[KNNIndex] = None, smooth: Union[int, str] = DEFAULT_SMOOTH,
-                     workers: int = -1):
+                     workers: int = -1, with_parent: bool = False):
     """Steps 1-4 of the module doc alone, with no global sign: ``(guide, labels, n_comp)``, the
     (P, 3) guide normals signed consistently within each connected component of the graph, each
-    point's component and their number, in input order. Tiles (:mod:`pcnormal.tiles.stitch`)
-    propagate this way and choose the global signs over all tiles. Exact duplicate points take
-    their representative's guide and component."""
+    point's component and their number, in input order; ``with_parent``: and each point's
+    parent in the spanning forest (input order; a root is its own). Tiles
+    (:mod:`pcnormal.tiles.stitch`) propagate this way and choose the global signs over all
+    tiles. Exact duplicate points take their representative's guide and component."""
     points = np.asarray(points, dtype=np.float64)
     P = len(points)
     if index is None or index.n_points != P:
         index = build_tree(points)
     unit = _unit(np.asarray(normals, dtype=np.float64))
     if P < 2:
-        return unit.copy(), np.zeros(P, dtype=np.int64), P
+        out = (unit.copy(), np.zeros(P, dtype=np.int64), P)
+        return out + (np.arange(P),) if with_parent else out
     kw = dict(k=k, smooth=smooth, progress=None, workers=workers)
     got = _propagate(index, unit[index.order], **kw)
     if got is not None:
-        guide, labels, n_comp = got
-        out_g, out_l = np.empty_like(guide), np.empty_like(labels)
+        guide, labels, n_comp, parent = got
+        out_g, out_l, out_p = np.empty_like(guide), np.empty_like(labels), np.empty_like(parent)
         out_g[index.order], out_l[index.order] = guide, labels
-        return out_g, out_l, n_comp
+        out_p[index.order] = index.order[parent]
+        return (out_g, out_l, n_comp, out_p) if with_parent else (out_g, out_l, n_comp)
     first, inverse = _unique_rows(index.centred_points, -np.linalg.norm(normals, axis=1))
-    g, lab, n_comp = consistent_guide(points[first], unit[first], k=k, smooth=smooth,
-                                      workers=workers)
+    got = consistent_guide(points[first], unit[first], k=k, smooth=smooth, workers=workers,
+                           with_parent=True)
+    g, lab, n_comp, par = got
+    if with_parent:
+        return g[inverse], lab[inverse], n_comp, first[par[inverse]]
     return g[inverse], lab[inverse], n_comp
 
 
@@ -267,7 +277,7 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
                      allow_duplicates=allow_duplicates)
     if got is None:
         return None
-    guide, labels, n_comp = got
+    guide, labels, n_comp, parent = got
     # 5. global sign per component, by its rule (pcnormal.parts)
     face = np.zeros(P, dtype=bool)
     votes = _outward_votes(pts, guide, labels, n_comp, per_direction=True)
@@ -277,8 +287,13 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     else:
         agreement = np.divide(np.abs(outward), np.abs(votes).sum(axis=0),
                               out=np.zeros(n_comp), where=outward != 0)
+        evidence = None
+        if sensor is not None and sensor.source in GUESSED:   # the cloud must confirm it
+            evidence = sensor_evidence(pts, guide, parent,
+                                       np.asarray(sensor.position, dtype=np.float64)
+                                       - index.centre)
         part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
-                                   report))
+                                   report, evidence))
         vote = outward.copy()
         towards = np.isin(part, ("inward", "sensor"))
         if towards.any():
@@ -302,8 +317,9 @@ def _propagate(index: KNNIndex, unit: np.ndarray, *, k: int, smooth, progress: P
                workers: int, allow_duplicates: bool = False):
     """Steps 1-4 of the module doc on ``unit`` (the input normals in the index's local order):
     ((P, 3) guide normals signed consistently within each connected component, (P,) component
-    labels, number of components), all in local order; ``None`` when the cloud holds exact
-    duplicate points (unless ``allow_duplicates``)."""
+    labels, number of components, (P,) each point's parent in the spanning forest), all in
+    local order; ``None`` when the cloud holds exact duplicate points (unless
+    ``allow_duplicates``)."""
     P = index.n_points
     # 1. kNN graph: row i lists its k nearest other points; of a mutual pair only one entry is
     #    kept, so every undirected edge appears once (CSR: indptr, cols; row of each edge: rows)
@@ -338,7 +354,7 @@ def _propagate(index: KNNIndex, unit: np.ndarray, *, k: int, smooth, progress: P
     rel = np.where(np.einsum("ij,ij->i", guide, guide[parent]) < 0, -1.0, 1.0)
     sign = _path_products(parent, rel)
     guide = guide * sign[:, None]
-    return guide, labels, n_comp
+    return guide, labels, n_comp, parent
 
 
 def tree_parents(tree, n: int):

@@ -17,7 +17,9 @@ Rules (:func:`part_rules`), for each part:
 
 - closed: ``outward``; with a given or recorded sensor that the part encloses (a room scanned
   from inside: nearly no outward normal faces it) ``inward``, i.e. towards the sensor.
-- open, with a sensor (:mod:`pcnormal.sensor`): ``sensor``: every normal faces the sensor, since
+- open, with a sensor (:mod:`pcnormal.sensor`; a guessed one only when the cloud confirms it,
+  :func:`pcnormal.sensor.confirms`, else the rules without a sensor below, and the report says
+  why): ``sensor``: every normal faces the sensor, since
   a single view sees each surface from the sensor's side; where a normal is nearly perpendicular
   to its line of sight (:data:`GRAZING_COS`), the sign comes from the consistent propagation
   instead, because the estimate's error decides the side there.
@@ -31,6 +33,8 @@ from dataclasses import dataclass, field
 from typing import List, Optional
 
 import numpy as np
+
+from .sensor import GUESSED, confirms
 
 __all__ = ["BOUNDARY_K", "BOUNDARY_GAP_DEG", "OPEN_FRACTION", "MIN_PART", "GRAZING_COS",
            "PartReport", "boundary_mask", "decide_rules", "part_rules", "RULES"]
@@ -55,11 +59,17 @@ class PartReport:
     rules: List[str] = field(default_factory=list)
     boundary_fraction: List[float] = field(default_factory=list)
     agreement: List[float] = field(default_factory=list)
+    rejected: Optional[object] = None  # a guessed sensor the cloud did not confirm
+    why: str = ""  # ... and why not (pcnormal.sensor.confirms)
 
     def summary(self) -> str:
-        """One line: how many parts (and points) got each rule."""
+        """One line: how many parts (and points) got each rule, and a guessed sensor that was
+        not taken, with the reason."""
         total = max(1, sum(self.sizes))
         bits = []
+        if self.rejected is not None:
+            bits.append(f"{self.rejected.describe(guess=True)} is not taken as the sensor: "
+                        f"{self.why}")
         for rule in RULES:
             n = [s for s, r in zip(self.sizes, self.rules) if r == rule]
             if n:
@@ -106,12 +116,14 @@ def boundary_mask(index, guide: np.ndarray, rows: np.ndarray, workers: int = -1)
 
 def part_rules(index, guide: np.ndarray, labels: np.ndarray, n_comp: int, sensor,
                agreement: np.ndarray, workers: int = -1,
-               report: Optional[PartReport] = None) -> List[str]:
+               report: Optional[PartReport] = None,
+               evidence: Optional[np.ndarray] = None) -> List[str]:
     """One rule of :data:`RULES` per part (``labels``: local order, as ``guide``), and the
     ``report`` filled in. ``guide`` must be oriented consistently within each part (for the
     sensor-inside and terrain tests; the closed/open test ignores signs). ``agreement``: per
     part, how much the outward votes of the single directions agree (|sum| / sum of |votes|,
-    1 for a closed surface)."""
+    1 for a closed surface). ``evidence``: :func:`pcnormal.sensor.sensor_evidence` for a guessed
+    ``sensor``."""
     P = len(labels)
     sizes = np.bincount(labels, minlength=n_comp)
     step = max(1, -(-P // BOUNDARY_SAMPLE))
@@ -126,23 +138,32 @@ def part_rules(index, guide: np.ndarray, labels: np.ndarray, n_comp: int, sensor
     vertical = np.bincount(labels, weights=np.abs(guide[:, 2]) > np.cos(np.radians(45)),
                            minlength=n_comp)
     facing = None
-    if sensor is not None and sensor.source != "sensor frame":
+    if sensor is not None and sensor.source not in GUESSED:
         s = np.asarray(sensor.position, dtype=np.float64) - index.centre
         facing = np.bincount(labels, weights=np.einsum("ij,ij->i", guide,
                                                        s - index.local_points) > 0,
                              minlength=n_comp)
-    return decide_rules(sizes, tested, on_edge, agreement, vertical, facing, sensor, report)
+    return decide_rules(sizes, tested, on_edge, agreement, vertical, facing, sensor, report,
+                        evidence)
 
 
 def decide_rules(sizes: np.ndarray, tested: np.ndarray, on_edge: np.ndarray,
                  agreement: np.ndarray, vertical: np.ndarray, facing: Optional[np.ndarray],
-                 sensor, report: Optional[PartReport] = None) -> List[str]:
+                 sensor, report: Optional[PartReport] = None,
+                 evidence: Optional[np.ndarray] = None) -> List[str]:
     """The rules of :func:`part_rules` from per-part counts: ``sizes`` (points), ``tested`` and
     ``on_edge`` (boundary tests and hits), ``agreement`` of the outward votes, ``vertical``
     (points whose guide is within 45 degrees of vertical), ``facing`` (points whose
     consistently signed guide faces the sensor; None without a sensor, or for a sensor known
-    only from the sensor frame). Tiles (:mod:`pcnormal.tiles.stitch`) sum these over tiles."""
+    only from the sensor frame), ``evidence`` (:func:`pcnormal.sensor.sensor_evidence`, for a
+    guessed sensor: without it, or when it does not confirm the sensor, the parts get the rules
+    without a sensor). Tiles (:mod:`pcnormal.tiles.stitch`) sum these over tiles."""
     sizes = np.asarray(sizes)
+    rejected, why = None, ""
+    if sensor is not None and sensor.source in GUESSED:
+        ok, why = confirms(evidence) if evidence is not None else (False, "no evidence")
+        if not ok:
+            rejected, sensor = sensor, None
     n_comp = len(sizes)
     small = sizes < MIN_PART
     frac = np.divide(on_edge, tested, out=np.ones(n_comp), where=tested > 0)
@@ -165,4 +186,5 @@ def decide_rules(sizes: np.ndarray, tested: np.ndarray, on_edge: np.ndarray,
         report.rules = rules
         report.boundary_fraction = [float(f) for f in frac]
         report.agreement = [float(a) for a in agreement]
+        report.rejected, report.why = rejected, why
     return rules

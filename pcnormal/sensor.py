@@ -13,20 +13,57 @@ so its normals should face the sensor. :func:`find_sensor` decides where that is
    merely centred on the origin is seen from it in every direction and does not qualify.
 
 Otherwise there is no sensor (``None``).
+
+A sensor of rule 3 is a guess (:data:`GUESSED`), and the cloud must confirm it after the
+consistent propagation (:func:`sensor_evidence`, :func:`confirms`; applied by
+:func:`pcnormal.parts.decide_rules`), since an object merely placed near the origin (a turntable
+or photogrammetry scan, a CAD export, a registered scan in the object's frame) can pass the
+empty-cone test too. A sensor sees the front of every surface it returns, from a clear angle:
+
+- it stands off the surface: at least :data:`MIN_CLEAR` of the points are seen from it at a
+  clear angle (the sign-free guide normal at least :data:`CLEAR_COS` from perpendicular to the
+  line of sight). An origin just below an object's base lies nearly in the plane of the floor
+  or turntable, and sees most of the cloud edge-on (measured: 13-18 % clear; real frames and
+  LiDAR sweeps 97-100 %);
+- it sees one side: within each smooth piece of the propagated orientation, the points seen at
+  a clear angle face it with one sign; size-weighted over the pieces, at least
+  :data:`MIN_ONE_SIDED` (measured: 98.6-100 % on real frames, LiDAR sweeps and camera views;
+  67-93 % from inside or just beside an object, whose normals split both ways). The pieces are
+  the spanning tree cut where an edge leaves either end's tangent plane by more than
+  asin(:data:`TANGENT_CUT`): there the propagation may cross between two sheets (an object
+  resting on the floor, a thin gap) and flip a whole subtree, which says nothing about the
+  sensor (the whole parts of a real frame are only 82-95 % one-sided for that reason).
+
+The decision is for the whole cloud, not per part: the origin is the sensor of all of it or of
+none. A ``given`` viewpoint is never checked (the user's word), nor a ``file`` one (a
+non-default PCD ``VIEWPOINT`` is written on purpose by whoever acquired or registered the scan).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["Sensor", "find_sensor", "file_viewpoint", "EMPTY_CONE_DEG"]
+__all__ = ["Sensor", "find_sensor", "file_viewpoint", "sensor_evidence", "confirms",
+           "EMPTY_CONE_DEG", "GUESSED", "CLEAR_COS", "MIN_CLEAR", "MIN_ONE_SIDED", "TANGENT_CUT"]
 
 #: half-angle of the cone of directions from the origin that must hold no point for the origin
 #: to count as the sensor of a cloud in its sensor frame
 EMPTY_CONE_DEG = 60.0
+#: sensors that are guesses, which the cloud must confirm (:func:`confirms`)
+GUESSED = ("sensor frame",)
+#: a point is seen at a clear angle when |cos| between its normal and its line of sight is this
+CLEAR_COS = 0.1
+#: a sensor sees at least this share of its points at a clear angle
+MIN_CLEAR = 0.5
+#: ... and at least this share (size-weighted over the smooth pieces) face it with one sign
+MIN_ONE_SIDED = 0.95
+#: the pieces: tree edges leaving either end's tangent plane by more than asin(this) are cut
+TANGENT_CUT = 0.7
+#: pieces smaller than this do not count (as pcnormal.parts.MIN_PART)
+MIN_PIECE = 64
 _SAMPLE = 20_000
 _N_DIRECTIONS = 200
 
@@ -36,11 +73,13 @@ class Sensor:
     position: np.ndarray  # (3,) world coordinates
     source: str  # "given", "file" or "sensor frame"
 
-    def describe(self) -> str:
+    def describe(self, guess: bool = False) -> str:
+        """The sensor in words; ``guess``: as a candidate (a guessed sensor not taken)."""
         xyz = ",".join(f"{v:g}" for v in self.position)
         return {"given": f"the viewpoint {xyz}",
                 "file": f"the file's viewpoint {xyz}",
-                "sensor frame": "the origin (the cloud is in its sensor's frame)"}[self.source]
+                "sensor frame": "the origin" if guess else
+                "the origin (the cloud is in its sensor's frame)"}[self.source]
 
 
 def file_viewpoint(meta: dict) -> Optional[np.ndarray]:
@@ -98,3 +137,55 @@ def find_sensor(points: np.ndarray, viewpoint: Optional[Sequence[float]] = None,
     if len(points) and in_sensor_frame(np.asarray(points, dtype=np.float64)):
         return Sensor(np.zeros(3), "sensor frame")
     return None
+
+
+def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
+                    position: np.ndarray, count: Optional[np.ndarray] = None) -> np.ndarray:
+    """What the cloud says about a sensor at ``position``: ``[points, seen at a clear angle,
+    of those in smooth pieces, of those the one-sided share of their piece]`` (counts, summable
+    over tiles; :func:`confirms` decides).
+
+    ``points``, ``guide`` (consistently signed along the spanning tree) and ``position`` in one
+    frame; ``parent``: each point's parent in the spanning forest (a root is its own parent).
+    ``count``: bool mask of the points to count (a tile's own points); the pieces are found
+    over all points.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    P = len(points)
+    if P == 0:
+        return np.zeros(4)
+    v = np.asarray(position, dtype=np.float64) - points
+    c = np.einsum("ij,ij->i", guide, v) / np.maximum(np.linalg.norm(v, axis=1), 1e-300)
+    e = points[parent] - points
+    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-300)
+    off = np.maximum(np.abs(np.einsum("ij,ij->i", guide, e)),
+                     np.abs(np.einsum("ij,ij->i", guide[parent], e)))
+    i = np.nonzero((off <= TANGENT_CUT) & (parent != np.arange(P)))[0]
+    n_piece, piece = connected_components(
+        csr_matrix((np.ones(len(i)), (i, parent[i])), shape=(P, P)), directed=False)
+    size = np.bincount(piece, minlength=n_piece)
+    mask = np.ones(P, dtype=bool) if count is None else np.asarray(count, dtype=bool)
+    clear = mask & (np.abs(c) >= CLEAR_COS)
+    inside = clear & (size[piece] >= MIN_PIECE)
+    seen = np.bincount(piece[inside], minlength=n_piece)
+    facing = np.bincount(piece[inside], weights=c[inside] > 0, minlength=n_piece)
+    return np.array([mask.sum(), clear.sum(), seen.sum(), np.maximum(facing, seen - facing).sum()],
+                    dtype=np.float64)
+
+
+def confirms(evidence: np.ndarray) -> Tuple[bool, str]:
+    """Whether ``evidence`` (:func:`sensor_evidence`, summed) confirms a guessed sensor, and
+    why not (a phrase for the report; empty when it does)."""
+    n, clear, seen, one_sided = (float(x) for x in evidence)
+    if n == 0:
+        return True, ""
+    if clear < MIN_CLEAR * n:
+        return False, (f"from it {100 * (1 - clear / n):.0f} % of the normals are seen edge-on "
+                       "(a sensor stands off what it sees)")
+    if seen > 0 and one_sided < MIN_ONE_SIDED * seen:
+        share = one_sided / seen
+        return False, (f"from it the normals split {100 * share:.0f} % / {100 * (1 - share):.0f} %"
+                       " (a sensor sees the front of every surface)")
+    return True, ""

@@ -16,7 +16,9 @@ Nodes and overlaps
 Parts and rules
     A *part* is a connected set of nodes: what the untiled run sees as one connected component.
     Its rule (closed: outward; open: towards the sensor; terrain: up) is decided from per-node
-    counts summed over the part (:func:`pcnormal.parts.decide_rules`); the outward votes need
+    counts summed over the part (:func:`pcnormal.parts.decide_rules`), a guessed sensor
+    (:data:`pcnormal.sensor.GUESSED`) only where the tiles' evidence, summed over the cloud,
+    confirms it (:func:`pcnormal.sensor.confirms`); the outward votes need
     each part's extent along the 26 directions first, then one more pass over the tiles
     (:func:`pcnormal.tiles.tasks.vote_tile`) to sum the normals in each part's hull bands.
 
@@ -35,6 +37,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 
 from ..orient import _path_products, tree_parents
 from ..parts import GRAZING_COS, PartReport, decide_rules
+from ..sensor import GUESSED
 
 BAND = 0.02                      # as pcnormal.orient._outward_votes: 2 % of the extent
 PENDING = 4_000_000              # overlap records kept before they are reduced
@@ -56,6 +59,7 @@ class Stitcher:
         self.rules = rules
         self.n_nodes = 0
         self.stats: dict = {k: [] for k in _SUMS + _SIGNED + ("facing", "proj_hi", "proj_lo")}
+        self.evidence = np.zeros(4)  # pcnormal.sensor.sensor_evidence, summed over the tiles
         self._pending: list = []
         self._n_pending = 0
         self._edges = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
@@ -73,6 +77,8 @@ class Stitcher:
                 self.stats[key].append(np.asarray(result[key], dtype=np.float64))
             else:                           # facing, facing_sum: no sensor
                 self.stats[key].append(np.zeros(result["n_comp"]))
+        if "evidence" in result:
+            self.evidence = self.evidence + np.asarray(result["evidence"], dtype=np.float64)
         halo = ids[n_own:]
         if len(halo):
             self._pending.append((halo, result["sign"][n_own:].astype(np.int8),
@@ -166,10 +172,10 @@ class Stitcher:
                                   out=np.zeros(n), where=outward != 0)
             sensor = self.sensor
             facing = (self.sums["facing"] if sensor is not None
-                      and sensor.source != "sensor frame" else None)
+                      and sensor.source not in GUESSED else None)
             part = np.array(decide_rules(self.sums["size"], self.sums["tested"],
                                          self.sums["hits"], agreement, self.sums["vertical"],
-                                         facing, sensor, report))
+                                         facing, sensor, report, self.evidence))
             vote = outward.copy()
             towards = np.isin(part, ("inward", "sensor"))
             vote[towards] = self.sums["facing_sum"][towards]

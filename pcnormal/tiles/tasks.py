@@ -54,16 +54,20 @@ def orient_tile(points: np.ndarray, normals: np.ndarray, n_own: int, centre: np.
     ``n_comp``; and per component, over the *own* points only: ``size``, ``tested`` and
     ``hits`` (the boundary test at every ``step``-th own point), ``vertical`` (guide within
     45 degrees of vertical), ``up`` (sum of the guide's z), ``facing``/``facing_sum`` (with a
-    ``sensor``: the count and the sum of the signs of guide . (sensor - point)),
+    ``sensor``: the count and the sum of the signs of guide . (sensor - point)), and for the
+    whole tile ``evidence`` (with a ``sensor``: :func:`pcnormal.sensor.sensor_evidence` over the
+    own points, on the tile's spanning tree),
     ``proj_hi``/``proj_lo`` ((26, n_comp) extremes of the centred points along the 26
     directions).
     """
     from ..orient import _directions, consistent_guide
     from ..parts import boundary_mask
+    from ..sensor import sensor_evidence
 
     workers = -1 if threads is None else int(threads)
     index = FrameIndex(points, centre)
-    guide, label, n_comp = consistent_guide(points, normals, k=k, index=index, workers=workers)
+    guide, label, n_comp, parent = consistent_guide(points, normals, k=k, index=index,
+                                                    workers=workers, with_parent=True)
     unit_dot = np.einsum("ij,ij->i", normals, guide)
     sign = np.where(unit_dot < 0, -1, 1).astype(np.int8)
     lab = label[:n_own]
@@ -88,6 +92,10 @@ def orient_tile(points: np.ndarray, normals: np.ndarray, n_own: int, centre: np.
         f = np.einsum("ij,ij->i", g, np.asarray(sensor) - centre - pts)
         out["facing"] = np.bincount(lab, weights=f > 0, minlength=n_comp)
         out["facing_sum"] = np.bincount(lab, weights=np.sign(f), minlength=n_comp)
+        own = np.zeros(len(points), dtype=bool)
+        own[:n_own] = True
+        out["evidence"] = sensor_evidence(points - centre, guide, parent,
+                                          np.asarray(sensor) - centre, count=own)
     dirs = _directions()
     hi = np.full((len(dirs), n_comp), -np.inf)
     lo = np.full((len(dirs), n_comp), np.inf)
