@@ -13,7 +13,7 @@ from pcnormal.cli.main import cli
 from pcnormal.estimate import estimate
 from pcnormal.neighbours import build_tree
 from pcnormal.orient import orient
-from pcnormal.parts import PartReport, boundary_mask
+from pcnormal.parts import GRAZING_COS, PartReport, boundary_mask
 from pcnormal.sensor import file_viewpoint, find_sensor, in_sensor_frame
 
 
@@ -63,13 +63,14 @@ def test_bowl_seen_from_above_faces_the_viewpoint_where_outward_fails():
 @pytest.mark.parametrize("centre", [(0.0, 0.0, 0.0), (2.0, 2.0, 2.0)])
 def test_closed_sphere_stays_outward(centre):
     # at the origin the origin is not a sensor (seen in every direction); in the positive octant
-    # it looks like one (an empty cone of directions), but a closed part is outward regardless
+    # it looks like one (an empty cone of directions), but the propagated normals split both
+    # ways from it, so it is not taken; and a closed part is outward regardless
     p, n = synthetic.sphere(20_000, centre=centre, seed=1)
     rep = PartReport()
     got = orient(p, _scrambled(p), "mst", report=rep)
     assert _agree(got, n) == 1.0
-    assert rep.rules == ["outward"]
-    assert (rep.sensor is not None) == (centre != (0.0, 0.0, 0.0))
+    assert rep.rules == ["outward"] and rep.sensor is None
+    assert (rep.rejected is not None) == (centre != (0.0, 0.0, 0.0))
 
 
 def test_floor_and_box_both_face_the_sensor():
@@ -158,3 +159,94 @@ def test_cli_uses_the_files_viewpoint_and_says_which_rule(tmp_path):
     assert "towards the file's viewpoint 100,46,2" in run.output
     got = io.read(out).normals
     assert _agree(got, truth) > 0.99
+
+
+# --- object-centred frames (issue 54): the origin inside or just below an object is no sensor
+
+
+def _u_block(floor):
+    """A U-shaped block (three boxes) with a ball inside the U, optionally on a floor slab."""
+    boxes = [((-1.0, -1.0, 0.0), (1.0, -0.6, 1.0)), ((-1.0, 0.6, 0.0), (1.0, 1.0, 1.0)),
+             ((0.6, -0.6, 0.0), (1.0, 0.6, 1.0))]
+    if floor:
+        boxes.append(((-4.0, -4.0, -0.2), (4.0, 4.0, 0.0)))
+    return scans.Scene(boxes=boxes, spheres=[((-0.2, 0.0, 0.35), 0.35)])
+
+
+def _object_scan(floor, frame):
+    """A single view of the U block from far above (a scanner along +z, slightly oblique), in an
+    object-centred frame: origin at the object's centre or just below its base."""
+    cam = np.array([-3.0, -2.0, 7.0])
+    dirs = scans.camera_rays(-cam + [0, 0, 0.5], pixels=(200, 150), fov_deg=(30, 24))
+    p, truth = scans.raycast(_u_block(floor), cam, dirs)
+    obj = p[:, 2] > 1e-6
+    lo, hi = p[obj].min(axis=0), p[obj].max(axis=0)
+    origin = {"centre": (lo + hi) / 2, "base": np.r_[(lo[:2] + hi[:2]) / 2, -0.02]}[frame]
+    return p - origin, truth
+
+
+@pytest.mark.parametrize("floor", [False, True])
+@pytest.mark.parametrize("frame", ["centre", "base"])
+def test_object_centred_scan_faces_the_real_scanner(floor, frame):
+    p, truth = _object_scan(floor, frame)
+    normals = _scrambled(p)
+    rep = PartReport()
+    got = orient(p, normals, "mst", report=rep)
+    assert _agree(got, truth) >= 0.99
+    assert "sensor" not in rep.rules and rep.sensor is None
+    if frame == "base":        # the origin passes the sensor-frame test, and the check rejects it
+        assert in_sensor_frame(p)
+        assert rep.rejected is not None and rep.rejected.source == "sensor frame"
+        line = rep.summary()
+        assert line.startswith("the origin is not taken as the sensor: from it ")
+        reason = "seen edge-on" if floor else "the normals split"
+        assert reason in line, line
+        # facing the origin (the rule before the check, or the origin given) turns it inside out
+        assert _agree(orient(p, normals, "mst", viewpoint=(0, 0, 0)), truth) < 0.5
+
+
+def test_a_given_viewpoint_is_obeyed_even_where_the_origin_is_rejected():
+    p, truth = _object_scan(False, "base")
+    normals = _scrambled(p)
+    for vp, want in (((0.0, 0.0, 0.0), -1), ((0.0, 0.0, 50.0), 1)):
+        rep = PartReport()
+        got = orient(p, normals, "mst", viewpoint=vp, report=rep)
+        assert rep.sensor.source == "given" and rep.rejected is None
+        assert set(rep.rules) == {"sensor"}
+        v = np.asarray(vp) - p
+        cos = np.einsum("ij,ij->i", got, v) / np.linalg.norm(v, axis=1)
+        clear = np.abs(cos) > GRAZING_COS                # each normal faces the viewpoint,
+        assert clear.mean() > 0.5 and np.all(cos[clear] > 0)   # unless seen edge-on
+        assert _agree(got, want * truth) > (0.99 if want > 0 else 0.5)
+
+
+def test_sensor_evidence_of_real_and_false_origins():
+    from pcnormal.orient import consistent_guide
+    from pcnormal.sensor import confirms, sensor_evidence
+
+    cam = np.array([0.0, -4.0, 2.0])
+    p, _ = scans.raycast(_scene_floor_box(), cam, scans.camera_rays(-cam + [0, 0, 0.4],
+                                                                    pixels=(160, 120)))
+    cases = {"camera": p - cam, "base": p - [0.0, 0.0, -0.01],
+             "u-base": _object_scan(False, "base")[0]}
+    got = {}
+    for name, q in cases.items():
+        g, _, _, parent = consistent_guide(q, _scrambled(q), with_parent=True)
+        ev = sensor_evidence(q, g, parent, np.zeros(3))
+        assert ev[0] == len(q) and ev[0] >= ev[1] >= ev[2] >= ev[3] >= ev[2] / 2
+        got[name] = confirms(ev)
+    assert got["camera"] == (True, "")
+    assert not got["base"][0] and "edge-on" in got["base"][1]
+    assert not got["u-base"][0] and "split" in got["u-base"][1]
+
+
+def test_cli_says_the_origin_was_rejected(tmp_path):
+    p, truth = _object_scan(True, "base")
+    src = tmp_path / "scan.pcd"
+    _write_pcd(src, p, "0 0 0 1 0 0 0")               # PCL's default viewpoint says nothing
+    out = tmp_path / "out.ply"
+    run = CliRunner().invoke(cli, ["estimate", str(src), "-o", str(out), "--method", "pca",
+                                   "-k", "30", "--orient", "mst"])
+    assert run.exit_code == 0, run.output
+    assert "the origin is not taken as the sensor" in run.output
+    assert _agree(io.read(out).normals, truth) >= 0.99

@@ -331,3 +331,32 @@ def test_unreachable_scheduler_is_one_line(torus, monkeypatch):
         estimate_tiled(torus[0][:2000], method="pca", scheduler="tcp://127.0.0.1:1")
     assert "cannot reach the Dask scheduler at tcp://127.0.0.1:1" in str(err.value)
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("floor", [False, True])
+def test_tiles_reject_an_object_centred_origin_as_untiled(floor):
+    """The sensor check (pcnormal.sensor.confirms) on the tiles' summed evidence: a single view
+    of an object with the origin just below its base is not in its sensor's frame, tiled or
+    not (the orientation of test_orient_parts' object-centred scans)."""
+    from pcnormal import scans
+    from pcnormal.orient import orient
+    from pcnormal.parts import PartReport
+    from pcnormal.tiles import orient_tiled
+
+    boxes = [((-1.0, -1.0, 0.0), (1.0, -0.6, 1.0)), ((-1.0, 0.6, 0.0), (1.0, 1.0, 1.0)),
+             ((0.6, -0.6, 0.0), (1.0, 0.6, 1.0))] + ([((-4, -4, -0.2), (4, 4, 0))] if floor else [])
+    cam = np.array([-3.0, -2.0, 7.0])
+    p, truth = scans.raycast(scans.Scene(boxes=boxes, spheres=[((-0.2, 0.0, 0.35), 0.35)]), cam,
+                             scans.camera_rays(-cam + [0, 0, 0.5], pixels=(200, 150),
+                                               fov_deg=(30, 24)))
+    p = p - [0.0, 0.0, -0.02]
+    n = estimate(p, method="pca", k=30)
+    rep_u, rep_t = PartReport(), PartReport()
+    untiled = orient(p, n, "mst", report=rep_u)
+    tiled = orient_tiled(p, n, orient="mst", tile_points=len(p) // 6, orient_report=rep_t)
+    assert rep_u.rejected is not None and rep_t.rejected is not None
+    assert rep_t.sensor is None and "sensor" not in rep_t.rules
+    reason = "seen edge-on" if floor else "the normals split"       # the same reason
+    assert reason in rep_u.why and reason in rep_t.why, (rep_u.why, rep_t.why)
+    assert np.mean(np.einsum("ij,ij->i", tiled, untiled) > 0) > 0.995
+    assert np.mean(np.einsum("ij,ij->i", tiled, truth) > 0) > 0.99
