@@ -7,6 +7,11 @@ Clouds, each with an exact orientation truth:
              truth: the ray-cast surface normal, facing the sensor
   MESH-vN    a depth-camera view (320 x 240, 60 x 45 degrees) of a mesh from --meshes standing on
              a floor, in the camera's frame (z-buffer of a dense surface sample); truth as above
+  MESH-vN-centre, MESH-vN-base
+             the same view in an object-centred frame (a turntable or photogrammetry scan, a CAD
+             export): the origin at the centre of the mesh's bounding box, or just below its
+             base (BELOW_BASE x its height under the floor, at the box's centre in x and y);
+             the sensor-frame rule must not take that origin for the sensor
   REAL       real depth frames (--real: PCD files with the sensor at the origin, e.g. the PCL
              sample frames); truth: a correct normal faces the sensor, n . (0 - p) > 0
 Orientations: ``outward`` (every part outward: what ``--orient mst`` did before parts) and
@@ -41,6 +46,8 @@ from pcnormal.orient import orient
 
 STREET_SENSORS = [(3.0, 0.5, 1.8), (-20.0, -2.0, 1.8), (25.0, 3.0, 1.8)]
 VIEW_AZIMUTHS = (0.3, 2.2)
+#: the object-centred frame "-base": the origin this far below the base (x the object's height)
+BELOW_BASE = 0.02
 
 
 def street_scans():
@@ -57,10 +64,14 @@ def mesh_scans(mesh: Path, rng: np.random.Generator):
     floor = np.c_[rng.uniform(-1, 1, (400_000, 2)), np.full(400_000, z0)]
     P = np.r_[pts, floor]
     N = np.r_[nrm, np.tile([0.0, 0.0, 1.0], (len(floor), 1))]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    frames = {"": None, "-centre": (lo + hi) / 2,
+              "-base": np.r_[(lo[:2] + hi[:2]) / 2, z0 - BELOW_BASE * (hi[2] - lo[2])]}
     for j, az in enumerate(VIEW_AZIMUTHS):
         cam = np.array([1.3 * np.cos(az), 1.3 * np.sin(az), z0 + 0.6])
         p, n = scans.zbuffer_scan(P, N, cam, scans.camera_rays(-cam + [0, 0, 0.3 * z0]))
-        yield f"{mesh.stem}-v{j}", p - cam, n
+        for suffix, origin in frames.items():
+            yield f"{mesh.stem}-v{j}{suffix}", p - (cam if origin is None else origin), n
 
 
 def real_frames(folder: Path):
