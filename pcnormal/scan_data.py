@@ -1,4 +1,5 @@
-"""Simulated scans of triangle meshes as PCPNet-layout clouds: the scan benchmark.
+"""Simulated scans of triangle meshes as PCPNet-layout clouds: the scan benchmark and scan
+training sets.
 
 Users' clouds are scans, not uniform samples of surfaces: a grid of rays, spacing stretched where a
 surface is seen at a grazing angle, noise along the line of sight, depth discontinuities at
@@ -29,9 +30,16 @@ exact normal at each ray's true hit (crease-aware corner normals interpolated, a
 benchmark's), facing the sensor. Each cloud gets a 5,000-point ``.pidx`` and a ``.sensors`` file
 (one sensor position per view); the lists are ``testset_scan_*.txt`` and ``testset_all.txt``.
 One random stream per (seed, mesh, kind): the same meshes and seed give the same files.
+
+:func:`make_scan_dataset` writes training clouds instead (``make-dataset --scans`` without
+``--benchmark``): per mesh, ``scans_per_mesh`` scans whose sensor and noise are drawn from ranges
+that hold the benchmark's settings and go past them (:func:`training_scan_settings`), so that
+training sees scanners in general rather than the benchmark's four. Meshes are normalised as the
+training sampler normalises them, with its crease-aware normals; never give it the dev meshes.
 """
 from __future__ import annotations
 
+import json
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,10 +49,12 @@ import numpy as np
 
 from . import scans
 from .datasets import (BenchmarkMeshSampler, PathLike, _eval_indices, _write_table,
-                       benchmark_corner_normals, find_meshes, read_mesh, write_shape)
+                       benchmark_corner_normals, corner_normals, find_meshes, normalisation,
+                       read_mesh, write_shape)
 from .errors import InputError
 
-__all__ = ["ScanKind", "SCAN_KINDS", "SCAN_LISTS", "scan_clouds", "make_scan_benchmark"]
+__all__ = ["ScanKind", "SCAN_KINDS", "SCAN_LISTS", "scan_clouds", "make_scan_benchmark",
+           "training_scan_settings", "make_scan_dataset"]
 
 
 @dataclass(frozen=True)
@@ -180,4 +190,117 @@ def make_scan_benchmark(out_dir: PathLike, meshes_dir: PathLike, seed: int = 0,
         (out_dir / list_name).write_text("".join(f"{n}\n" for n in listed))
         every += listed
     (out_dir / "testset_all.txt").write_text("".join(f"{n}\n" for n in every))
+    return written
+
+
+# --------------------------------------------------------------------------------------------------
+# Training scans
+
+
+def training_scan_settings(rng: np.random.Generator) -> dict:
+    """One training scan's sensor and noise, drawn: a depth camera (55 %; 240-480 rows, the
+    object filling 50-90 % of the frame), a spinning LiDAR (25 %; 1.5-4 diagonals away, 48-160
+    rings over the object, 2-8 times denser along a ring) or 2-4 merged camera views (20 %);
+    noise along the ray log-uniform from 0.02 % to 0.5 % of the diagonal, for cameras half the
+    time growing as range squared (sigma at the object's centre) and a third of the time with
+    range quantisation; grazing losses from 65-85 degrees to 85-89.5; up to 5 % random
+    losses; registration errors up to 0.1 % for merged views. Values in the mesh's
+    unit-diagonal frame."""
+    kind = rng.choice(["camera", "lidar", "merged"], p=[0.55, 0.25, 0.2])
+    start = float(rng.uniform(65.0, 85.0))
+    out = {"kind": str(kind), "direction": _view_direction(rng).tolist(),
+           "sigma": float(np.exp(rng.uniform(np.log(0.0002), np.log(0.005)))),
+           "sigma_grows": bool(kind != "lidar" and rng.random() < 0.5),
+           "quantum": float(rng.uniform(0.0001, 0.0008)) if rng.random() < 1 / 3 else 0.0,
+           "grazing_deg": [start, float(rng.uniform(max(start + 2.0, 85.0), 89.5))],
+           "dropout": float(rng.uniform(0.0, 0.05))}
+    if kind == "lidar":
+        out.update(distance=float(rng.uniform(1.5, 4.0)), rings=int(rng.integers(48, 161)),
+                   anisotropy=int(rng.integers(2, 9)))
+    else:
+        rows = int(rng.integers(240, 481))
+        out.update(pixels=[rows * 4 // 3, rows], fill=float(rng.uniform(0.5, 0.9)),
+                   views=int(rng.integers(2, 5)) if kind == "merged" else 1,
+                   registration=float(rng.uniform(0.0, 0.001)) if kind == "merged" else 0.0)
+    return out
+
+
+def _training_scan(vertices, faces, cn, settings: dict, rng: np.random.Generator) -> scans.Scan:
+    d = np.asarray(settings["direction"])
+    if settings["kind"] == "lidar":
+        sensor = _lidar(vertices, d, settings["distance"], settings["rings"],
+                        settings["anisotropy"])
+        noise = scans.ScanNoise(sigma=settings["sigma"], quantum=settings["quantum"],
+                                grazing_deg=tuple(settings["grazing_deg"]),
+                                dropout=settings["dropout"])
+        return scans.scan_mesh(vertices, faces, sensor, noise, rng, cn)
+    views = []
+    for j in range(settings["views"]):
+        a = 2 * np.pi * j / settings["views"]
+        rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        cam = framed_camera(vertices, faces, rot @ d, pixels=tuple(settings["pixels"]),
+                            fill=settings["fill"])
+        if settings["sigma_grows"]:
+            r2 = float(np.dot(cam.position, cam.position))
+            noise = scans.ScanNoise(sigma_r2=settings["sigma"] / r2,
+                                    quantum_r2=settings["quantum"] / r2,
+                                    grazing_deg=tuple(settings["grazing_deg"]),
+                                    dropout=settings["dropout"])
+        else:
+            noise = scans.ScanNoise(sigma=settings["sigma"], quantum=settings["quantum"],
+                                    grazing_deg=tuple(settings["grazing_deg"]),
+                                    dropout=settings["dropout"])
+        views.append(scans.scan_mesh(vertices, faces, cam, noise, rng, cn))
+    return scans.merge_scans(views, registration_sigma=settings["registration"], rng=rng)
+
+
+def make_scan_dataset(meshes_dir: PathLike, out_dir: PathLike, scans_per_mesh: int = 4,
+                      seed: int = 0, progress: Optional[Callable[[int], None]] = None,
+                      min_points: int = 2000) -> list[str]:
+    """Write ``scans_per_mesh`` training scans of every mesh in ``meshes_dir`` to ``out_dir``
+    as ``NAME_scan{j}`` (``.xyz``, ``.normals``, a 5,000-point ``.pidx``, ``.sensors``), each
+    from its own stream ``default_rng([seed, crc32(NAME), j])``, with ``trainingset_all.txt``
+    and ``make_dataset.json`` (every scan's settings). A scan that returns fewer than
+    ``min_points`` points is drawn again (its settings say which draw it is).
+    ``progress(1)`` after each mesh. Returns the names of the clouds written."""
+    if scans_per_mesh < 1:
+        raise InputError(f"--scans-per-mesh must be positive, got {scans_per_mesh}")
+    meshes = find_meshes(meshes_dir)
+    prepared = []
+    for path in meshes:
+        v, f = read_mesh(path)
+        centre, diagonal = normalisation(v, f)
+        if not diagonal > 0:
+            raise InputError(f"{path}: mesh has zero extent")
+        prepared.append((path, (v - centre) / diagonal, f))
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{out_dir}: cannot create output folder ({err})") from None
+    written, manifest = [], {"seed": seed, "scans_per_mesh": scans_per_mesh, "scans": {}}
+    for path, v, f in prepared:
+        area2, cn = corner_normals(v, f)
+        good = area2 > 0
+        faces, cn = f[good], cn[good]
+        for j in range(scans_per_mesh):
+            name = f"{path.stem}_scan{j}"
+            rng = np.random.default_rng([seed, zlib.crc32(path.stem.encode()), j])
+            for attempt in range(10):
+                settings = training_scan_settings(rng)
+                scan = _training_scan(v, faces, cn, settings, rng)
+                if len(scan.points) >= min_points:
+                    break
+            else:
+                raise InputError(f"{path}: ten scans in a row returned under {min_points} points")
+            settings["draw"], settings["points"] = attempt, int(len(scan.points))
+            write_shape(out_dir, name, scan.points, scan.normals,
+                        _eval_indices(len(scan.points), rng))
+            _write_table(out_dir / f"{name}.sensors", scan.sensors, "%.6f")
+            manifest["scans"][name] = settings
+            written.append(name)
+        if progress is not None:
+            progress(1)
+    (out_dir / "trainingset_all.txt").write_text("".join(f"{n}\n" for n in written))
+    (out_dir / "make_dataset.json").write_text(json.dumps(manifest, indent=1) + "\n")
     return written

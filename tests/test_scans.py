@@ -218,9 +218,32 @@ def test_scan_benchmark_is_a_pcpnet_layout_that_benchmark_reads(scan_meshes, tmp
         assert (again / f"{name}.xyz").read_bytes() == (out / f"{name}.xyz").read_bytes()
 
 
-def test_scan_benchmark_usage_errors(scan_meshes, tmp_path):
-    res = run("make-dataset", scan_meshes, tmp_path / "o", "--scans")
-    assert res.exit_code == 2 and "--scans applies to --benchmark only" in res.output
-    res = run("make-dataset", scan_meshes, tmp_path / "o", "--benchmark", "--scans", "--analytic")
-    assert res.exit_code == 2 and "--scans takes neither" in res.output
+def test_scan_usage_errors(scan_meshes, tmp_path):
+    for extra in (["--benchmark", "--analytic"], ["--points", "500"], ["--density-variants"]):
+        res = run("make-dataset", scan_meshes, tmp_path / "o", "--scans", *extra)
+        assert res.exit_code == 2 and "--scans takes none of" in res.output
     assert not (tmp_path / "o").exists()
+
+
+def test_training_scans_are_drawn_per_mesh_and_reproduce(scan_meshes, tmp_path):
+    import json
+
+    out = tmp_path / "train"
+    res = run("make-dataset", scan_meshes, out, "--scans", "--scans-per-mesh", 3, "--seed", 4,
+              "-q")
+    assert res.exit_code == 0, res.output
+    names = [f"{m}_scan{j}" for m in ("ball", "cube") for j in range(3)]
+    assert read_list(out / "trainingset_all.txt") == names
+    manifest = json.loads((out / "make_dataset.json").read_text())
+    assert sorted(manifest["scans"]) == sorted(names)
+    for name in names:
+        shape = load_shape(out, name)
+        settings = manifest["scans"][name]
+        assert settings["points"] == len(shape.points) >= 2000
+        assert settings["kind"] in ("camera", "lidar", "merged")
+        np.testing.assert_allclose(np.linalg.norm(shape.normals, axis=1), 1.0, atol=1e-5)
+    # each scan its own draw; the same seed, the same files
+    assert len({json.dumps(manifest["scans"][n]["direction"]) for n in names}) == len(names)
+    again = tmp_path / "again"
+    run("make-dataset", scan_meshes, again, "--scans", "--scans-per-mesh", 3, "--seed", 4, "-q")
+    assert (again / "cube_scan2.xyz").read_bytes() == (out / "cube_scan2.xyz").read_bytes()

@@ -28,17 +28,20 @@ from . import options
                    "--seed give the same files (the README's dev benchmark is --analytic "
                    "--seed 1 on the dev meshes).")
 @click.option("--scans", is_flag=True,
-              help="With --benchmark: the scan benchmark instead: per mesh four simulated scans "
-                   "(depth camera at low and high noise, a spinning LiDAR, three merged camera "
-                   "views) with exact normals and testset_scan_*.txt lists; see "
-                   "docs/scans.md.")
+              help="Simulated scans instead of uniform samples (docs/scans.md): training clouds "
+                   "from drawn sensors and noise (--scans-per-mesh per mesh), or with "
+                   "--benchmark the scan benchmark: per mesh a depth camera at low and high "
+                   "noise, a spinning LiDAR and three merged camera views, with exact normals "
+                   "and testset_scan_*.txt lists.")
+@click.option("--scans-per-mesh", type=click.IntRange(1), default=4, show_default=True,
+              help="With --scans (training): scans per mesh, each its own sensor and noise.")
 @click.option("--analytic", is_flag=True,
               help="With --benchmark: add four analytic shapes with exact normals (cylinder, "
                    "wavy sheet, sphere, torus).")
 @options.quiet
 @options.user_errors
 def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretched_copies,
-                     max_stretch, benchmark, scans, analytic, quiet):
+                     max_stretch, benchmark, scans, scans_per_mesh, analytic, quiet):
     """Sample every mesh in MESHES_DIR (area-uniform, crease-aware normals) into OUT_DIR: clean
     plus white noise at 0.12%, 0.6% and 1.2% of the bounding-box diagonal, with list files.
 
@@ -53,17 +56,19 @@ def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretc
         raise click.UsageError("--analytic applies to --benchmark only")
     if benchmark and stretched_copies:
         raise click.UsageError("--stretched-copies applies to training sets, not --benchmark")
-    if scans and not benchmark:
-        raise click.UsageError("--scans applies to --benchmark only")
-    if scans and (analytic or points != 100_000):
-        raise click.UsageError("--scans takes neither --analytic nor --points (the sensors "
-                               "decide the points)")
+    if scans and (analytic or points != 100_000 or density_variants or stretched_copies):
+        raise click.UsageError("--scans takes none of --analytic, --points, --density-variants, "
+                               "--stretched-copies (the sensors decide the points)")
     n_meshes = len(find_meshes(meshes_dir))
     if scans:
-        from ..scan_data import make_scan_benchmark
+        from ..scan_data import make_scan_benchmark, make_scan_dataset
 
         with progress_bar("scanning meshes", total=n_meshes, quiet=quiet) as bar:
-            names = make_scan_benchmark(out_dir, meshes_dir, seed=seed, progress=bar)
+            if benchmark:
+                names = make_scan_benchmark(out_dir, meshes_dir, seed=seed, progress=bar)
+            else:
+                names = make_scan_dataset(meshes_dir, out_dir, scans_per_mesh, seed=seed,
+                                          progress=bar)
         stderr_console(quiet).print(f"wrote {len(names)} scans ({n_meshes} meshes) to {out_dir}")
         return
     if benchmark:
