@@ -548,6 +548,27 @@ def write_shape(out_dir: PathLike, name: str, points: np.ndarray, normals: np.nd
         _write_table(out_dir / f"{name}.pidx", np.asarray(pidx, np.int64), "%d")
 
 
+def output_folder(out_dir: PathLike) -> Path:
+    """``out_dir``, created with its parents if missing (an :class:`InputError` if it cannot be)."""
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{out_dir}: cannot create output folder ({err})") from None
+    return out_dir
+
+
+def write_test_lists(out_dir: Path, names: Sequence[str], lists) -> None:
+    """One list file per ``(file name, suffixes)`` of ``lists`` (every name with each suffix, suffix
+    by suffix) and ``testset_all.txt`` holding them all, in that order."""
+    every = []
+    for list_name, suffixes in lists:
+        listed = [n + s for s in suffixes for n in names]
+        (out_dir / list_name).write_text("".join(f"{n}\n" for n in listed))
+        every += listed
+    (out_dir / "testset_all.txt").write_text("".join(f"{n}\n" for n in every))
+
+
 def find_meshes(meshes_dir: PathLike) -> list[Path]:
     """Mesh files (.ply, .obj, .off) directly inside ``meshes_dir``, sorted by name."""
     meshes_dir = Path(meshes_dir)
@@ -730,11 +751,7 @@ def make_dataset(meshes_dir: PathLike, out_dir: PathLike, points: int = 100_000,
     if points < 1:
         raise InputError(f"--points must be positive, got {points}")
     jobs = _mesh_jobs(find_meshes(meshes_dir), stretched_copies, max_stretch)
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{out_dir}: cannot create output folder ({err})") from None
+    out_dir = output_folder(out_dir)
     written, clean, whitenoise = [], [], []
     manifest = {"points": points, "seed": seed, "crease_angle_deg": CREASE_ANGLE_DEG,
                 "noise_sigma_fraction_of_diagonal": {s: sig for s, sig in NOISE_LEVELS},
@@ -992,11 +1009,7 @@ def make_benchmark(out_dir: PathLike, meshes_dir: Optional[PathLike] = None,
     samplers = [BenchmarkMeshSampler(*read_mesh(p, keep_degenerate=True), path=p)
                 for p in meshes]
     samplers += [_ANALYTIC[n] for n in names[len(meshes):]]
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{out_dir}: cannot create output folder ({err})") from None
+    out_dir = output_folder(out_dir)
     written = []
     for i, name in enumerate(names):
         sample, samplers[i] = samplers[i], None          # a mesh's corner normals go with it
@@ -1005,10 +1018,5 @@ def make_benchmark(out_dir: PathLike, meshes_dir: Optional[PathLike] = None,
             written.append(cloud_name)
         if progress is not None:
             progress(1)
-    every = []
-    for list_name, suffixes in BENCHMARK_LISTS:
-        listed = [n + s for s in suffixes for n in names]
-        (out_dir / list_name).write_text("".join(f"{n}\n" for n in listed))
-        every += listed
-    (out_dir / "testset_all.txt").write_text("".join(f"{n}\n" for n in every))
+    write_test_lists(out_dir, names, BENCHMARK_LISTS)
     return written

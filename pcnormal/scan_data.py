@@ -42,7 +42,6 @@ from __future__ import annotations
 import json
 import zlib
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
@@ -50,7 +49,7 @@ import numpy as np
 from . import scans
 from .datasets import (BenchmarkMeshSampler, PathLike, _eval_indices, _write_table,
                        benchmark_corner_normals, corner_normals, find_meshes, normalisation,
-                       read_mesh, write_shape)
+                       output_folder, read_mesh, write_shape, write_test_lists)
 from .errors import InputError
 
 __all__ = ["ScanKind", "SCAN_KINDS", "SCAN_LISTS", "scan_clouds", "make_scan_benchmark",
@@ -162,11 +161,7 @@ def make_scan_benchmark(out_dir: PathLike, meshes_dir: PathLike, seed: int = 0,
     meshes = find_meshes(meshes_dir)
     samplers = [BenchmarkMeshSampler(*read_mesh(p, keep_degenerate=True), path=p)
                 for p in meshes]
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{out_dir}: cannot create output folder ({err})") from None
+    out_dir = output_folder(out_dir)
     written = []
     for path, sampler in zip(meshes, samplers):
         v, f = sampler.vertices, sampler.faces
@@ -183,13 +178,7 @@ def make_scan_benchmark(out_dir: PathLike, meshes_dir: PathLike, seed: int = 0,
             written.append(cloud)
         if progress is not None:
             progress(1)
-    names = [p.stem for p in meshes]
-    every = []
-    for list_name, suffixes in SCAN_LISTS:
-        listed = [n + s for s in suffixes for n in names]
-        (out_dir / list_name).write_text("".join(f"{n}\n" for n in listed))
-        every += listed
-    (out_dir / "testset_all.txt").write_text("".join(f"{n}\n" for n in every))
+    write_test_lists(out_dir, [p.stem for p in meshes], SCAN_LISTS)
     return written
 
 
@@ -273,11 +262,7 @@ def make_scan_dataset(meshes_dir: PathLike, out_dir: PathLike, scans_per_mesh: i
         if not diagonal > 0:
             raise InputError(f"{path}: mesh has zero extent")
         prepared.append((path, (v - centre) / diagonal, f))
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{out_dir}: cannot create output folder ({err})") from None
+    out_dir = output_folder(out_dir)
     written, manifest = [], {"seed": seed, "scans_per_mesh": scans_per_mesh, "scans": {}}
     for path, v, f in prepared:
         area2, cn = corner_normals(v, f)
