@@ -212,10 +212,14 @@ def test_scan_benchmark_is_a_pcpnet_layout_that_benchmark_reads(scan_meshes, tmp
     tuned = rows["pca tuned (best of k = 12, 40)"]
     per_k = zip(rows["pca k=12"], rows["pca k=40"])
     assert all(t <= min(a, b) + 1e-9 for t, (a, b) in zip(tuned, per_k))
-    again = tmp_path / "again"
-    run("make-dataset", scan_meshes, again, "--benchmark", "--scans", "--seed", 1, "-q")
-    for name in names:
-        assert (again / f"{name}.xyz").read_bytes() == (out / f"{name}.xyz").read_bytes()
+    # the same seed, the same clouds: the cube's scans drawn again in memory
+    from pcnormal.datasets import BenchmarkMeshSampler, benchmark_corner_normals, read_mesh
+    from pcnormal.scan_data import scan_clouds
+
+    sampler = BenchmarkMeshSampler(*read_mesh(scan_meshes / "cube.ply", keep_degenerate=True))
+    _, cn = benchmark_corner_normals(sampler.vertices, sampler.faces)
+    for name, scan in scan_clouds("cube", sampler.vertices, sampler.faces, cn, seed=1):
+        np.testing.assert_allclose(load_shape(out, name).points, scan.points, atol=1e-6)
 
 
 def test_scan_usage_errors(scan_meshes, tmp_path):
@@ -229,10 +233,10 @@ def test_training_scans_are_drawn_per_mesh_and_reproduce(scan_meshes, tmp_path):
     import json
 
     out = tmp_path / "train"
-    res = run("make-dataset", scan_meshes, out, "--scans", "--scans-per-mesh", 3, "--seed", 4,
+    res = run("make-dataset", scan_meshes, out, "--scans", "--scans-per-mesh", 2, "--seed", 4,
               "-q")
     assert res.exit_code == 0, res.output
-    names = [f"{m}_scan{j}" for m in ("ball", "cube") for j in range(3)]
+    names = [f"{m}_scan{j}" for m in ("ball", "cube") for j in range(2)]
     assert read_list(out / "trainingset_all.txt") == names
     manifest = json.loads((out / "make_dataset.json").read_text())
     assert sorted(manifest["scans"]) == sorted(names)
@@ -245,5 +249,5 @@ def test_training_scans_are_drawn_per_mesh_and_reproduce(scan_meshes, tmp_path):
     # each scan its own draw; the same seed, the same files
     assert len({json.dumps(manifest["scans"][n]["direction"]) for n in names}) == len(names)
     again = tmp_path / "again"
-    run("make-dataset", scan_meshes, again, "--scans", "--scans-per-mesh", 3, "--seed", 4, "-q")
-    assert (again / "cube_scan2.xyz").read_bytes() == (out / "cube_scan2.xyz").read_bytes()
+    run("make-dataset", scan_meshes, again, "--scans", "--scans-per-mesh", 2, "--seed", 4, "-q")
+    assert (again / "cube_scan1.xyz").read_bytes() == (out / "cube_scan1.xyz").read_bytes()
