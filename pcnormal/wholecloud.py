@@ -27,6 +27,15 @@ spends the network where it changes the answer and carries its accuracy to every
    choice by fit would chase the noise; the point's own wide-scale normal takes the network's
    correction of that normal at its network neighbours instead.
 
+6. **Time budget** (``Settings.min_patches``: a time budget times the network's rate, converted
+   once before the run by :func:`budget_patches`): where it buys more patches than the plan
+   above is expected to spend (:func:`plan_patches`), the network also runs, after refinement,
+   at the points with the highest score among those the plan left out, until plan and budget
+   together hold ``min_patches`` (a threshold on the score from the same fixed sample; ties by
+   a fixed hash of the index). It only adds points to the plan, so a larger budget runs the
+   network at a superset of the points, and a budget for every point is the network at every
+   point (``exact``) without the rest of the pipeline.
+
 The shares are those of a 100k-point cloud and fall as 1/sqrt(points) on denser ones (a crease
 zone is a few neighbourhoods wide, so its share of the points falls with density).
 
@@ -37,7 +46,7 @@ there; the benchmark uses this.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Optional, Sequence
 
 import numpy as np
@@ -45,7 +54,8 @@ import numpy as np
 from .errors import PcnormalError
 from .neighbours import KNNIndex, batch_slices
 
-__all__ = ["QUALITIES", "Settings", "WholeCloudReport", "settings_for", "whole_cloud_normals"]
+__all__ = ["QUALITIES", "Settings", "WholeCloudReport", "settings_for", "whole_cloud_normals",
+           "DEFAULT_TIME_BUDGET", "budget_patches", "plan_patches", "with_budget"]
 
 #: PCA neighbourhood sizes the calibration chooses ``k*`` from
 SCALES = (12, 24, 48, 96, 160, 320, 448)
@@ -81,6 +91,10 @@ class Settings:
     inlier_k: int = 16          # neighbours that score each candidate
     wide_fit: bool = True       # noise-limited k*: the k*-scale fit from centre moments
     #                             (:class:`WideFit`: several times cheaper at k* = 448)
+    min_patches: Optional[int] = None   # at least this many network patches in all (a time
+    #                             budget x the network's rate: :func:`with_budget`); the points
+    #                             beyond the plan go by score, highest first; of the whole cloud
+    #                             when ``points`` is a tile (``cloud_points``)
 
 
 QUALITIES = {
@@ -88,6 +102,13 @@ QUALITIES = {
     "balanced": Settings(),
     # "exact": the network at every point (no Settings)
 }
+
+
+#: seconds of network time ``pcnormal estimate`` buys per cloud by default, per quality (None: the
+#: plan only). 3 minutes: the network at every point of a 5,000-point cloud on two cores (about
+#: 28-40 patches/s), while the balanced plan of a 100k-point cloud (about 12,000 patches, 5 min
+#: at 40 patches/s) is left as it is unless the measured rate is above about 65 patches/s.
+DEFAULT_TIME_BUDGET = {"balanced": 180.0, "fast": None}
 
 
 def settings_for(quality: str) -> Optional[Settings]:
@@ -108,6 +129,8 @@ class WholeCloudReport:
     n_network: int = 0               # patches the network ran (seeds + score + refinement)
     n_seeds: int = 0
     n_refined: int = 0
+    n_budget: int = 0                # patches the time budget added to the plan
+    planned: int = 0                 # patches planned for the cloud: max(plan, time budget)
     k_star: int = 0
     wide_centres: int = 0            # centres of the k*-scale fit (0: each point's own fit)
     phases: dict = field(default_factory=dict)    # phase -> seconds
@@ -253,10 +276,67 @@ def shares(settings: Settings, n_points: int) -> tuple[float, float, float]:
 
 def expected_share(settings: Settings, n_points: int) -> float:
     """The share of ``n_points`` the network is expected to run at, at most (for time
-    estimates before a run): the budget, the seeds and the refinement cap."""
+    estimates before a run): the budget, the seeds and the refinement cap, or the share
+    ``min_patches`` asks for where that is more."""
     if n_points <= 0:
         return 0.0
-    return min(1.0, sum(shares(settings, n_points)) + CALIBRATION / n_points)
+    plan = min(1.0, sum(shares(settings, n_points)) + CALIBRATION / n_points)
+    return max(plan, min(1.0, (settings.min_patches or 0) / n_points))
+
+
+def plan_patches(settings: Settings, n_points: int) -> int:
+    """The network patches the shares of ``settings`` are expected to spend on ``n_points`` at
+    most (:func:`expected_share` without ``min_patches``): what a time budget is compared with."""
+    plain = replace(settings, min_patches=None)
+    return int(expected_share(plain, n_points) * n_points)
+
+
+def budget_patches(seconds: Optional[float], patches_per_s: Optional[float],
+                   views: int = 1) -> int:
+    """Network patches that ``seconds`` of network time buy at ``patches_per_s`` patch-views
+    per second with ``views`` views per patch (0 without a budget or a rate). Loading and
+    compiling the network are not counted: the rate is the steady one (:mod:`pcnormal.rates`)."""
+    if not seconds or not patches_per_s or seconds <= 0 or patches_per_s <= 0:
+        return 0
+    return int(np.floor(float(seconds) * float(patches_per_s) / max(1, int(views)) + 1e-9))
+
+
+def with_budget(settings: Settings, seconds: Optional[float], patches_per_s: Optional[float],
+                views: int = 1) -> Settings:
+    """``settings`` with ``min_patches`` bought by a time budget (unchanged without one)."""
+    patches = budget_patches(seconds, patches_per_s, views)
+    return replace(settings, min_patches=patches) if patches > 0 else settings
+
+
+def _top_up_share(settings: Settings, n_points: int) -> Optional[float]:
+    """The share of ``n_points`` the time budget asks for, where it is more than the plan's
+    (:func:`plan_patches`); at most 1 (every point). None: the plan stands."""
+    want = int(settings.min_patches or 0)
+    if n_points <= 0 or want <= plan_patches(settings, n_points):
+        return None
+    return min(1.0, want / n_points)
+
+
+#: ties in the score are broken by a fixed hash of the point's index, this small (a plane's
+#: scores are all about 0: its points then take the time budget's network in an even spread)
+ORDER_JITTER = 1e-12
+
+
+def _order_key(score: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """The order in which the time budget gives points the network: by score, then by hash."""
+    return score + ORDER_JITTER * _hash01(np.asarray(idx, np.int64) + 11)
+
+
+def _top_up_threshold(key: np.ndarray, planned: np.ndarray, share: float) -> float:
+    """The order key above which the sample's points that the plan leaves out (``planned``
+    False) must lie so that the plan and they together hold ``share`` of the sample."""
+    need = int(round(share * len(key))) - int(np.count_nonzero(planned))
+    rest = np.sort(key[~planned])[::-1]
+    if need <= 0:
+        return np.inf
+    if need >= len(rest):
+        return -np.inf
+    return 0.5 * (rest[need - 1] + rest[need])
 
 
 def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settings,
@@ -270,9 +350,11 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     ``network(idx, progress)`` returns the network's normals at cloud indices ``idx``. With
     ``targets``, only what those points depend on is computed, and the answer there equals the
     full run's. ``phase(name, total)`` is called as each phase starts (features, calibrate,
-    network, refine, transfer) and may return a progress callable for it. ``cloud_points``:
-    when ``points`` is a tile of a larger cloud, that cloud's size: the shares (and the
-    ``max_patches`` cap, in proportion) follow it instead of the tile's.
+    network, refine, budget, transfer) and may return a progress callable for it.
+    ``cloud_points``: when ``points`` is a tile of a larger cloud, that cloud's size: the
+    shares (and the ``max_patches`` cap and ``min_patches``, in proportion) follow it instead
+    of the tile's. With ``settings.min_patches`` at least the cloud's size, the network runs
+    at every point asked for, and nothing else is computed.
     """
     from .neighbours import build_tree
 
@@ -285,7 +367,17 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     tg = np.arange(n, dtype=np.int64) if full else np.asarray(targets, np.int64).reshape(-1)
     tick = phase or (lambda name, total: None)
     clock = _Clock(rep)
-    budget, seed_ratio, refine = shares(settings, max(n, int(cloud_points or 0)))
+    n_cloud = max(n, int(cloud_points or 0))
+    budget, seed_ratio, refine = shares(settings, n_cloud)
+    top = _top_up_share(settings, n_cloud)
+    rep.planned = int(round(n * (expected_share(settings, n_cloud))))
+    if top is not None and top >= 1.0:
+        # a time budget for every point: the network at every point asked for (= exact)
+        rep.n_network = rep.n_budget = n
+        idx = np.arange(n, dtype=np.int64) if full else tg
+        out = network(idx, tick("network", len(idx)))
+        clock("network")
+        return np.asarray(out, dtype=np.float64)          # as exact returns it
 
     # 1. statistics from a fixed sample, seeds, calibration -----------------------------------
     by_hash = np.argsort(_hash01(np.arange(n)), kind="stable")
@@ -326,6 +418,23 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     s_score = _features(index, scored, ks, workers, wide=wide)[1]
     thr = _upper_quantile(s_score, budget)
     thr_refine = _upper_quantile(s_score, budget + refine)
+    is_seed = np.zeros(n, dtype=bool)
+    is_seed[seeds] = True
+    thr_top = None
+    if top is not None:
+        # the time budget: the order key above which the points beyond the plan (seeds,
+        # calibration, score) bring plan + budget to ``top`` of the cloud. Seeds and calibration
+        # are counted in the cloud (seeds prefer small hashes, as the sample does), the rest
+        # from the sample's other points
+        fixed = is_seed | have
+        n_fixed = int(np.count_nonzero(fixed))
+        rest = scored[~fixed[scored]]
+        if n_fixed >= n or not len(rest):
+            thr_top = -np.inf
+        else:
+            r_score = s_score[~fixed[scored]]
+            thr_top = _top_up_threshold(_order_key(r_score, rest), r_score > thr,
+                                        (top * n - n_fixed) / (n - n_fixed))
 
     # 2. the points the targets depend on, their features, the network at the chosen ----------
     kt = min(settings.neighbours, n)
@@ -340,8 +449,6 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     o_nks, o_score = _features(index, o_idx, ks, workers, tick("features", len(o_idx)),
                                wide=wide)
     clock("features")
-    is_seed = np.zeros(n, dtype=bool)
-    is_seed[seeds] = True
     run_network(o_idx[(o_score > thr) | is_seed[o_idx]], "network")
 
     # 3. refinement: high-scoring points whose neighbours' network normals disagree -----------
@@ -354,9 +461,22 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         trig = np.unique(cand[cos < np.cos(np.radians(settings.refine_angle))])
         rep.refined = trig
         rep.n_refined = run_network(trig, "refine")
-    rep.n_network = int(have.sum()) if full else _estimated_network(have, o_idx, n)
 
-    # 4. transfer ------------------------------------------------------------------------------
+    # 4. the time budget: after the plan (so the plan is the same with or without it), the
+    # points above the budget's threshold; with targets, those whose network the transfer reads
+    rep.n_budget = 0
+    planned = have[o_idx]
+    if thr_top is not None:
+        o_top = _order_key(o_score, o_idx) > thr_top
+        planned = planned | o_top
+        if full:
+            rep.n_budget = run_network(o_idx[o_top], "budget")
+        else:
+            pos = np.searchsorted(outer, region)
+            rep.n_budget = run_network(region[o_top[pos]], "budget")
+    rep.n_network = int(have.sum()) if full else _estimated_network(planned, None, n)
+
+    # 5. transfer ------------------------------------------------------------------------------
     out = np.empty((len(tg), 3))
     ki = min(max(settings.inlier_k, SCALES[ks]), n)
 
@@ -418,10 +538,12 @@ def _upper_quantile(score: np.ndarray, share: float) -> float:
     return max(float(np.quantile(score, 1.0 - share)), SCORE_FLOOR)
 
 
-def _estimated_network(have: np.ndarray, around: np.ndarray, n: int) -> int:
+def _estimated_network(have: np.ndarray, around: Optional[np.ndarray], n: int) -> int:
     """The network count a full run would have, estimated from the points around the
-    targets (a partial run only knows its own neighbourhood)."""
-    return int(round(have[around].mean() * n)) if len(around) else 0
+    targets (a partial run only knows its own neighbourhood): ``have`` at ``around``, or
+    ``have`` itself (a mask over those points) without ``around``."""
+    at = have if around is None else have[around]
+    return int(round(at.mean() * n)) if len(at) else 0
 
 
 def _features(index: KNNIndex, idx: np.ndarray, ks: int, workers: int, progress=None,

@@ -263,3 +263,104 @@ def test_both_qualities_use_the_wide_fit_when_noise_limited_and_targets_match_th
     part, _, _ = run(plane, up, settings, targets=targets)
     assert np.array_equal(part, full[targets])
     assert np.sqrt(np.mean(angle_errors(full, up) ** 2)) < 3.0
+
+
+# the time budget (Settings.min_patches: seconds x the network's rate, converted up front) -------
+
+def _budgeted(min_patches, quality="balanced"):
+    from dataclasses import replace
+
+    return replace(wc.settings_for(quality), min_patches=min_patches)
+
+
+def test_a_budget_for_every_point_is_the_network_everywhere_as_exact():
+    pts, nrm = box(3000, seed=3)
+    out, rep, oracle = run(pts, nrm, _budgeted(3000))
+    assert rep.n_network == 3000 and np.array_equal(np.sort(oracle.all_asked), np.arange(3000))
+    assert np.array_equal(out, nrm)               # the network's answer at every point, as is
+    q = np.array([5, 77, 2999])
+    part, _, asked = run(pts, nrm, _budgeted(10 ** 6), targets=q)
+    assert np.array_equal(part, nrm[q]) and np.array_equal(asked.all_asked, q)   # only those
+
+
+def test_below_the_plans_cost_a_budget_changes_nothing():
+    pts, nrm = box(3000, seed=3)
+    plain, rep0, o0 = run(pts, nrm, wc.settings_for("balanced"))
+    assert rep0.n_network <= wc.plan_patches(wc.settings_for("balanced"), 3000)
+    small, rep1, o1 = run(pts, nrm, _budgeted(wc.plan_patches(wc.settings_for("balanced"), 3000)))
+    assert np.array_equal(small, plain) and rep1.n_budget == 0
+    assert np.array_equal(np.sort(o0.all_asked), np.sort(o1.all_asked))
+
+
+@pytest.mark.parametrize("n, tolerance", [(3000, 0.001), (20000, 0.03)])
+def test_network_points_follow_budget_times_rate(monkeypatch, n, tolerance):
+    """Through :func:`pcnormal.estimate` with an injected rate (nothing timed): the network runs
+    at budget x rate / views points, to the sampling error of the fixed statistics sample
+    (exact where the cloud is no larger than the sample; 3 % of the points, about four standard
+    errors of a 4,000-point sample, above it)."""
+    import importlib
+
+    est = importlib.import_module("pcnormal.estimate")      # the module, not the function
+    pts, nrm = box(n, seed=5)
+    oracle = Oracle(nrm)
+    monkeypatch.setattr(est, "_network", lambda *a, **k: oracle)
+    for seconds, rate, views, share in (("1m", n * 0.4 / 60, 1, 0.4), (90, n * 0.6 / 45, 2, 0.6)):
+        oracle.asked.clear()
+        rep = wc.WholeCloudReport()
+        estimate(pts, method="mambahfit", time_budget=seconds, network_rate=rate, views=views,
+                 report=rep)
+        want = wc.budget_patches(rest_seconds := wc_seconds(seconds), rate, views)
+        assert want == pytest.approx(share * n, abs=1) and rest_seconds > 0
+        assert abs(rep.n_network - want) <= tolerance * n, (rep.n_network, want)
+        assert rep.n_network == len(np.unique(oracle.all_asked)) and rep.n_budget > 0
+
+
+def wc_seconds(value):
+    from pcnormal.rates import parse_seconds
+
+    return parse_seconds(value)
+
+
+@pytest.mark.parametrize("cloud", ["box", "noisy sphere"])
+def test_a_larger_budget_runs_a_superset_and_is_never_worse(cloud):
+    """The budget only adds network points, in the order of the score: each larger budget's
+    network points contain the smaller one's, and with a network that is right everywhere the
+    error never grows (on a clean box, k* = 12; on a noisy sphere, a noise-limited k*)."""
+    if cloud == "box":
+        pts, nrm = box(3000, seed=3)
+    else:
+        pts, nrm = sphere(3000, seed=4)
+        pts = pts + np.random.default_rng(4).normal(0, 0.03, pts.shape)
+    before, worst, ks = None, np.inf, set()
+    for patches in (None, 700, 1200, 2000, 2800, 3000):
+        out, rep, oracle = run(pts, nrm, _budgeted(patches))
+        asked = np.unique(oracle.all_asked)
+        if before is not None:
+            assert np.isin(before, asked).all()
+        rms = np.sqrt(np.mean(angle_errors(out, nrm) ** 2))
+        assert rms <= worst + 1e-9, (patches, rms, worst)
+        before, worst = asked, rms
+        ks.add(rep.k_star)
+    assert worst < 1e-5                                       # the network everywhere
+    assert (max(ks) >= wc.NOISE_LIMITED_K) == (cloud != "box")
+
+
+@pytest.mark.parametrize("quality, patches", [("balanced", 5000), ("fast", 2500)])
+def test_targets_give_exactly_the_full_runs_answer_with_a_budget(quality, patches):
+    pts, nrm = box(15000, seed=6)
+    settings = _budgeted(patches, quality)
+    full, rep_full, _ = run(pts, nrm, settings)
+    assert rep_full.n_budget > 0
+    targets = np.random.default_rng(7).choice(len(pts), 60, replace=False)
+    part, rep_part, oracle = run(pts, nrm, settings, targets=targets)
+    assert np.array_equal(part, full[targets])
+    assert len(np.unique(oracle.all_asked)) < rep_full.n_network
+    assert rep_part.n_network == pytest.approx(rep_full.n_network, rel=0.25)   # estimated
+
+
+def test_a_tile_spends_its_share_of_the_whole_clouds_budget():
+    pts, nrm = box(20000, seed=2)
+    tile = wc.WholeCloudReport()
+    wc.whole_cloud_normals(pts, Oracle(nrm), _budgeted(5_000_000), report=tile,
+                           cloud_points=10_000_000)          # half the cloud's points
+    assert tile.n_network == pytest.approx(0.5 * len(pts), rel=0.03)
