@@ -153,7 +153,9 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
              quality: str = "balanced", whole_cloud: bool = False, phase=None,
              report=None, meta: Optional[dict] = None, orient_report=None,
              cloud_points: Optional[int] = None,
-             network_cache: Optional[str | Path] = None) -> np.ndarray:
+             network_cache: Optional[str | Path] = None,
+             time_budget: Optional[float | str] = None,
+             network_rate: Optional[float] = None) -> np.ndarray:
     """Estimate unit normals for a point cloud.
 
     Args:
@@ -194,6 +196,18 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
             keeps this cloud's network normals across calls; a call with the same model,
             weights, precision and views runs the network only at points no earlier call did
             (any quality, any ``query_indices``). Made if absent; a stale one is replaced.
+        time_budget: with the whole-cloud pipeline: seconds of network time (or a duration
+            such as "90s", "2m", "1h": :func:`pcnormal.rates.parse_seconds`) the caller
+            accepts; where they buy more patches than the quality's plan spends, the network
+            also runs at the next points by score (:mod:`pcnormal.wholecloud`), at every point
+            where they buy that many (the ``exact`` answer). Default None: the plan only (the
+            answer does not depend on this machine's speed); ``pcnormal estimate`` buys
+            :data:`pcnormal.wholecloud.DEFAULT_TIME_BUDGET` by default.
+        network_rate: patch-views per second that convert ``time_budget`` into patches
+            (:func:`pcnormal.wholecloud.budget_patches`, once, before the run; the result is
+            then reproducible); default :func:`budget_rate`: the rate measured on this machine
+            (:mod:`pcnormal.rates`), else its conservative default; for a tile of a larger
+            cloud (``cloud_points``) the budget is the whole cloud's.
         phase: optional ``phase(name, total) -> progress`` callable: the whole-cloud pipeline
             announces each phase (calibrate, network, refine, transfer) with its size; when
             given, it is used instead of ``progress`` for that pipeline.
@@ -245,7 +259,15 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         network = _network(points, index, model, weights, device, batch_size, precision,
                            threads, views, network_cache)
         if (query is None or whole_cloud) and quality != "exact":
-            normals = _whole_cloud(points, index, query, quality, network, threads, progress,
+            from .wholecloud import settings_for, with_budget
+
+            settings = settings_for(quality)
+            seconds = _budget_seconds(time_budget)
+            if seconds and network_rate is None:
+                rate = budget_rate(seconds, views, model, weights, device, precision, threads)
+                network_rate = None if rate is None else rate.patches_per_s
+            settings = with_budget(settings, seconds, network_rate, views)
+            normals = _whole_cloud(points, index, query, settings, network, threads, progress,
                                    phase, report, cloud_points)
         else:
             normals = network(query, progress)
@@ -345,12 +367,43 @@ def network_cache_key(model: Optional[str] = None, weights: Optional[str | Path]
             "bf16_cpu": dev == "cpu" and cpu_has_bf16()}
 
 
-def _whole_cloud(points, index, targets, quality, network, threads, progress, phase, report,
+def _budget_seconds(time_budget) -> Optional[float]:
+    """``time_budget`` in seconds (a number or a duration string); None for none."""
+    if time_budget is None:
+        return None
+    from .rates import parse_seconds
+
+    return parse_seconds(time_budget)
+
+
+def budget_rate(seconds: Optional[float], views: int = 1, model: Optional[str] = None,
+                weights=None, device: str = "auto", precision: str = "auto",
+                threads: Optional[int] = None):
+    """The :class:`pcnormal.rates.Rate` that converts a time budget of ``seconds`` into
+    network patches for a MambaH-Fit job with these options: the rate stored for this machine
+    (:func:`pcnormal.rates.lookup`; compiled where the budget buys enough patches for the CPU
+    path to compile), else the conservative default; None where there is none (a GPU not
+    measured yet, options that do not describe a runnable job)."""
+    from .inference import COMPILE_MIN_QUERIES
+    from .rates import default_rate, lookup, network_key
+
+    key = network_key(device, precision, threads, model, weights)
+    if key is None:
+        return None
+    rate = lookup(key) or default_rate(key)
+    if rate is not None and (seconds or 0) * rate.patches_per_s / max(1, views) \
+            >= COMPILE_MIN_QUERIES and key.machine.startswith("cpu "):
+        from dataclasses import replace
+
+        rate = lookup(replace(key, compiled=True)) or rate
+    return rate
+
+
+def _whole_cloud(points, index, targets, settings, network, threads, progress, phase, report,
                  cloud_points=None):
     """MambaH-Fit by the whole-cloud pipeline: the network at the points that need it."""
-    from .wholecloud import settings_for, whole_cloud_normals
+    from .wholecloud import whole_cloud_normals
 
-    settings = settings_for(quality)
     if phase is None:                       # one plain progress callable: advance on transfer
         def phase(name, total):
             return progress if name == "transfer" else None

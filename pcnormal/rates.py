@@ -34,7 +34,7 @@ from .cache import cache_dir
 
 __all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS", "cpu_model",
            "machine", "model_fingerprint", "network_key", "rates_path", "load", "record",
-           "lookup", "predict"]
+           "lookup", "predict", "parse_seconds"]
 
 RATES_FILE = "rates.json"
 FORMAT = "pcnormal-rates"
@@ -246,6 +246,35 @@ def predict(key: RateKey, patches: float) -> tuple[Optional[float], Optional[Rat
     return patches / rate.patches_per_s + (COMPILE_SECONDS if key.compiled else 0.0), rate
 
 
+_UNITS = {"": 1.0, "s": 1.0, "sec": 1.0, "m": 60.0, "min": 60.0, "h": 3600.0}
+
+
+def parse_seconds(value) -> float:
+    """Seconds in a duration: a number of seconds (``90``, ``1.5``), a number with a unit
+    (``90s``, ``2m``, ``2min``, ``1h``) or a sum of them (``1h30m``, ``2m30s``); ``0``, ``none``
+    and ``off`` are 0. A one-line :class:`pcnormal.errors.PcnormalError` for anything else
+    (negative, not finite, no number)."""
+    import re
+
+    from .errors import PcnormalError
+
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        seconds = float(value)
+    else:
+        text = str(value).strip().lower().replace(" ", "")
+        if text in ("none", "off"):
+            return 0.0
+        parts = re.findall(r"(\d+(?:\.\d*)?|\.\d+)(h|min|m|sec|s)?", text)
+        whole = "".join(num + unit for num, unit in parts)
+        if not parts or whole != text or (len(parts) > 1 and not all(u for _, u in parts)):
+            raise PcnormalError(f"{value!r} is not a duration: give seconds (90) or a number "
+                                f"with a unit s, m or h (90s, 2m, 1h, 1h30m)")
+        seconds = sum(float(num) * _UNITS[unit] for num, unit in parts)
+    if not math.isfinite(seconds) or seconds < 0:
+        raise PcnormalError(f"{value!r} is not a duration: it must be 0 or more seconds")
+    return seconds
+
+
 ProgressFn = Callable[[int], None]
 
 
@@ -257,7 +286,7 @@ class RateMeter:
     the model and checks its precision). The wrapped callables pass every call on.
     """
 
-    NETWORK_PHASES = ("network", "refine")
+    NETWORK_PHASES = ("network", "refine", "budget")
 
     def __init__(self, views: int = 1, device_type: str = "cpu",
                  clock: Callable[[], float] = time.perf_counter):

@@ -181,7 +181,7 @@ def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_
     args = ["--method", "mambahfit", "--weights", tiny_weights, "--device", "cpu", "--threads", 1]
     key = rates.network_key("cpu", "auto", 1, None, tiny_weights)
     assert rates.record(key, 40, 20.0)                    # 2 patches/s: minutes for 300 points
-    res = run("estimate", path, "-o", tmp_path / "a.xyz", *args)
+    res = run("estimate", path, "-o", tmp_path / "a.xyz", *args, "--time-budget", "0")
     assert res.exit_code == 0, res.output
     from pcnormal.wholecloud import expected_share, settings_for
 
@@ -193,13 +193,77 @@ def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_
                        "takes a fraction of that"]
     after = rates.load()[key.text()]                      # this run's rate merged in
     assert after["patches"] > 20 and after["seconds"] != 10.0
-    res = run("estimate", path, "-o", tmp_path / "q.xyz", *args, "--quiet")
+    res = run("estimate", path, "-o", tmp_path / "q.xyz", *args, "--quiet", "--time-budget", 0)
     assert res.exit_code == 0 and res.output == ""        # no warning with --quiet
     rates.record(key, 10 ** 6, 1.0)                       # now fast: nothing to warn about
     res = run("estimate", path, "-o", tmp_path / "f.xyz", *args, "--quality", "exact")
     assert res.exit_code == 0 and "take about" not in res.output
     res = run("estimate", path, "-o", tmp_path / "b.xyz", "--method", "pca")
     assert res.exit_code == 0 and "take about" not in res.output
+
+
+def test_time_budget_buys_network_points_at_the_stored_rate(tmp_path, rate_cache,
+                                                            tiny_weights):
+    """The plan line says how many points get the network and why; the budget converts at the
+    stored rate (2 patches/s here: nothing is timed to decide); a budget for every point is the
+    --quality exact answer; --quality fast takes no budget unless given one."""
+    from pcnormal import rates
+    from pcnormal.wholecloud import plan_patches, settings_for
+
+    path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
+    args = ["--method", "mambahfit", "--weights", tiny_weights, "--device", "cpu", "--threads", 1,
+            "--precision", "fp32"]
+    key = rates.network_key("cpu", "fp32", 1, None, tiny_weights)
+    assert rates.record(key, 40, 20.0)
+    plan = plan_patches(settings_for("balanced"), 300)
+    assert 120 < plan < 240
+    res = run("estimate", path, "-o", tmp_path / "b.xyz", *args, "--time-budget", "2m")
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    assert lines[0] == (f"pcnormal: {path}: MambaH-Fit balanced: the network at about 240 of 300 "
+                        f"points (80.0 %): the time budget 2.0 min buys 240 patches at 2.0 "
+                        f"patches/s (measured on this machine, 1 thread, eager), more than the "
+                        f"balanced plan's {plan}")
+    assert "network at 240 points = 80.0 %" in lines[-1]       # as planned (a 300-point sample)
+    assert not any("take about" in line for line in lines)     # the plan line said the time
+    res = run("estimate", path, "-o", tmp_path / "s.xyz", *args, "--time-budget", "60")
+    assert res.exit_code == 0 and "the balanced plan; the time budget 60 s buys 120 patches" \
+        in res.output.splitlines()[0]
+    res = run("estimate", path, "-o", tmp_path / "d.xyz", *args)             # default: 3m
+    assert "(every point: the --quality exact answer): the time budget 3.0 min buys 360" \
+        in res.output.splitlines()[0]
+    assert "network at 300 points = 100.0 %" in res.output
+    res = run("estimate", path, "-o", tmp_path / "e.xyz", *args, "--quality", "exact")
+    assert np.allclose(io.read(tmp_path / "d.xyz").normals, io.read(tmp_path / "e.xyz").normals,
+                       atol=1e-6)
+    res = run("estimate", path, "-o", tmp_path / "f.xyz", *args, "--quality", "fast")
+    assert res.output.splitlines()[0].endswith("the fast plan (no time budget)")
+    res = run("estimate", path, "-o", tmp_path / "p.xyz", "--method", "pca", "--time-budget", "1m")
+    assert res.exit_code == 0 and "--time-budget applies to --method mambahfit" in res.output
+
+
+@pytest.mark.parametrize("value", ["2x", "-5", "1h30", "soon"])
+def test_a_bad_time_budget_is_a_one_line_usage_error(tmp_path, value):
+    path = write_xyz(tmp_path / "small.xyz", sphere(50)[0])
+    res = run("estimate", path, "--method", "pca", "--time-budget", value)
+    assert res.exit_code == 2
+    errors = [line for line in res.output.splitlines() if line.startswith("Error:")]
+    assert errors == [f"Error: Invalid value for '--time-budget': {value!r} is not a duration: "
+                      "give seconds (90) or a number with a unit s, m or h (90s, 2m, 1h, 1h30m)"]
+    assert not (tmp_path / "small_normals.xyz").exists()
+
+
+def test_durations_in_seconds():
+    from pcnormal.errors import PcnormalError
+    from pcnormal.rates import parse_seconds
+
+    for text, seconds in (("90s", 90), ("2m", 120), ("2min", 120), ("1h", 3600), ("150", 150),
+                          ("1.5m", 90), ("1h30m", 5400), ("2m30s", 150), ("0", 0), ("off", 0),
+                          (45, 45), (2.5, 2.5)):
+        assert parse_seconds(text) == seconds, text
+    for bad in ("", "m", "2x", "1h30", "-1", "inf", "nan", -3):
+        with pytest.raises(PcnormalError, match="is not a duration"):
+            parse_seconds(bad)
 
 
 def test_long_job_warning_threshold_and_text():
@@ -255,14 +319,15 @@ def test_an_unwritable_rate_cache_never_stops_a_run(tmp_path, monkeypatch, tiny_
                     reason="shipped weights missing")
 def test_default_whole_cloud_run_reports_phases_and_network_share_off_a_terminal(tmp_path):
     path = write_xyz(tmp_path / "ball.xyz", sphere(2000, seed=9)[0])
-    res = run("estimate", path, "-o", tmp_path / "out.xyz")
+    # without a time budget: the default's budget buys every point of so small a cloud
+    res = run("estimate", path, "-o", tmp_path / "out.xyz", "--time-budget", "0")
     assert res.exit_code == 0, res.output
     lines = res.output.splitlines()              # CliRunner's stderr is not a terminal
     for name in ("calibrate", "features", "network", "transfer"):
         assert any(line.startswith(f"pcnormal: {name}: ") for line in lines), res.output
     assert "mambahfit balanced: network at" in lines[-1] and lines[-1].startswith("wrote 2000")
     assert io.read(tmp_path / "out.xyz").normals.shape == (2000, 3)
-    res = run("estimate", path, "-o", tmp_path / "q.xyz", "--quiet")
+    res = run("estimate", path, "-o", tmp_path / "q.xyz", "--quiet", "--time-budget", "0")
     assert res.exit_code == 0 and res.output == ""
     res = run("estimate", path, "-o", tmp_path / "bad.xyz", "--quality", "best")
     assert res.exit_code == 2 and "--quality" in res.output
@@ -311,9 +376,9 @@ def test_mambahfit_needs_weights_and_runs_with_saved_ones(tmp_path, heap_calls):
     assert not (tmp_path / "x.ply").exists()
     # --views: the library's flip averaging, through the CLI; classical methods refuse it
     res = run("estimate", path, "-o", tmp_path / "v.xyz", "--method", "mambahfit", "--weights",
-              wfile, "--precision", "fp32", "--views", "4", "--quiet")
+              wfile, "--precision", "fp32", "--views", "4", "--quiet", "--time-budget", "0")
     assert res.exit_code == 0, res.output
-    from pcnormal.estimate import estimate
+    from pcnormal.estimate import estimate      # the library's default: no time budget
     want = estimate(io.read(path).points, method="mambahfit", weights=wfile, precision="fp32",
                     views=4)
     got = io.read(tmp_path / "v.xyz").normals
@@ -386,7 +451,7 @@ def test_benchmark_quality_scores_the_whole_cloud_pipeline(tmp_path):
                          tmp_path / "t.safetensors")
     res = run("benchmark", data, "--method", "mambahfit", "--weights", wfile, "--quality",
               "balanced", "--max-queries", "8", "--precision", "fp32", "--quiet",
-              "--json", tmp_path / "r.json")
+              "--json", tmp_path / "r.json", "--time-budget", "0")
     assert res.exit_code == 0, res.output
     assert "| mambahfit balanced | " in res.output
     assert "| mambahfit balanced network share | None | Low | Avg |" in res.output

@@ -38,6 +38,9 @@ from . import options
                    "score what `pcnormal estimate --quality Q` gives at the query points of the "
                    "whole cloud (computing only what those points depend on, which equals the "
                    "full run there) and report the network's share of each cloud.")
+@click.option("--time-budget", type=options.Duration(), default=None,
+              help=options.time_budget_help("as `pcnormal estimate`: 3m with balanced, none "
+                                            "with fast") + " Per cloud, as estimate spends it.")
 @click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None,
               help="mambahfit: keep each cloud's network normals in DIR and reuse them, so that "
                    "later runs with the same model, weights, precision and views (any --quality, "
@@ -47,8 +50,8 @@ from . import options
 @options.quiet
 @options.user_errors
 def benchmark_cmd(data_dir, list_file, methods, ks, max_queries, json_path, keep_errors, per_shape,
-                  quality, cache_dir, model, weights, device, batch_size, precision, views, threads,
-                  quiet):
+                  quality, time_budget, cache_dir, model, weights, device, batch_size, precision,
+                  views, threads, quiet):
     """Unoriented RMSE (degrees) per shape and per category (None, Low, Med, High, Stripe, Grad,
     or the scan benchmark's CamLow, CamHigh, LiDAR, Merged; Avg) and PGP at 5–30°, on a
     PCPNet-layout DIR (NAME.xyz, NAME.normals, NAME.pidx, lists)."""
@@ -58,6 +61,25 @@ def benchmark_cmd(data_dir, list_file, methods, ks, max_queries, json_path, keep
     if keep_errors and not json_path:
         raise click.UsageError("--errors stores the errors in the --json file; give --json too")
     names = read_list(list_path)
+    budget = {}
+    if "mambahfit" in (methods or ()) and quality != "exact":
+        from ..wholecloud import DEFAULT_TIME_BUDGET
+        from .estimate import _budget_rate, _budget_words
+
+        seconds = time_budget if time_budget is not None else DEFAULT_TIME_BUDGET[quality]
+        rate = None
+        if seconds:                     # one rate for every cloud: reproducible given it
+            rate = _budget_rate(seconds, dict(model=model, weights=weights, device=device,
+                                              precision=precision, threads=threads,
+                                              views=views))
+            if not quiet:
+                click.echo(f"pcnormal: {_budget_words(seconds, rate, views)} per cloud, where "
+                           f"it is more than the {quality} plan", err=True)
+        budget = dict(time_budget=seconds or None,
+                      network_rate=None if rate is None else rate.patches_per_s)
+    elif time_budget is not None:
+        options.warn("--time-budget applies to --method mambahfit with --quality balanced or "
+                     "fast", quiet)
     results = []
     runs = []   # (method, k, label suffix)
     for method in methods or ("pca", "jet"):
@@ -76,7 +98,7 @@ def benchmark_cmd(data_dir, list_file, methods, ks, max_queries, json_path, keep
         whole = method == "mambahfit" and quality != "exact"
         if method == "mambahfit":
             opts.update(model=model, weights=weights, precision=precision, views=views,
-                        quality=quality)
+                        quality=quality, **budget)
         options.network_heap(method)
         shares = []
 
@@ -89,7 +111,7 @@ def benchmark_cmd(data_dir, list_file, methods, ks, max_queries, json_path, keep
                            device=device, batch_size=batch_size, precision=precision,
                            threads=threads, views=views if method == "mambahfit" else 1,
                            quality=quality, whole_cloud=whole, report=report,
-                           network_cache=cache)
+                           network_cache=cache, **(budget if whole else {}))
             if whole:
                 shares.append(report.network_share)
             return out

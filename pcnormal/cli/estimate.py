@@ -12,6 +12,7 @@ from ..errors import InputError
 from ..estimate import METHODS, ORIENTATIONS, QUALITIES, default_method, estimate, \
     fallback_notice
 from ..progress import phase_progress, progress_bar
+from ..wholecloud import DEFAULT_TIME_BUDGET
 from . import options
 
 FORMATS = ["ply", "xyz", "pcd", "las", "laz"]
@@ -56,10 +57,14 @@ LONG_JOB_SECONDS = 60.0
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--quality", type=click.Choice(QUALITIES), default=None,
               help="MambaH-Fit on a whole cloud: balanced runs the network at the points where "
-                   "it changes the answer (creases, fine detail; about 15 %% of a 100k-point "
-                   "scan, fewer on denser ones) and carries its accuracy to the rest; fast at "
-                   "about 2 %%; exact at every point (hours per million points on a CPU). With "
-                   "--query-indices the network runs at exactly those points.")
+                   "it changes the answer (creases, fine detail; about 15 % of a 100k-point "
+                   "scan, fewer on denser ones) and carries its accuracy to the rest, plus what "
+                   "--time-budget buys (3 min: every point of a small cloud); fast at about 2 % "
+                   "and no budget unless --time-budget is given; exact at every point (hours per "
+                   "million points on a CPU). With --query-indices the network runs at exactly "
+                   "those points.")
+@click.option("--time-budget", type=options.Duration(), default=None,
+              help=options.time_budget_help("3m with balanced, none with fast"))
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
               help="Estimate in spatial tiles with halos on a local Dask cluster of this many "
                    "processes (needs the dask extra); 1: in this process.")
@@ -81,9 +86,9 @@ LONG_JOB_SECONDS = 60.0
 @options.quiet
 @options.user_errors
 def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpoint,
-                 input_format, output_format, drop_invalid, overwrite, quality, workers,
-                 scheduler, tile_points, one_cloud, work_dir, model, weights, device, batch_size,
-                 precision, views, threads, quiet):
+                 input_format, output_format, drop_invalid, overwrite, quality, time_budget,
+                 workers, scheduler, tile_points, one_cloud, work_dir, model, weights, device,
+                 batch_size, precision, views, threads, quiet):
     """Estimate normals for the point cloud INPUT (PLY, XYZ/TXT, PCD, LAS/LAZ, or - for stdin).
 
     Several INPUTs are done one after the other in one process (the network is loaded, and on
@@ -134,6 +139,12 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
         options.warn("--quality applies to whole clouds; with --query-indices the network runs "
                      "at exactly those points", quiet)
     quality = quality or "balanced"
+    if time_budget is not None and (method != "mambahfit" or quality == "exact"
+                                    or query_indices is not None):
+        options.warn("--time-budget applies to --method mambahfit on whole clouds with "
+                     "--quality balanced or fast", quiet)
+    if time_budget is None and method == "mambahfit" and quality in DEFAULT_TIME_BUDGET:
+        time_budget = DEFAULT_TIME_BUDGET[quality]
     tiled = None
     if workers > 1 or scheduler is not None or tile_points is not None or one_cloud:
         if query_indices is not None:
@@ -145,7 +156,8 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
     elif work_dir is not None:
         options.warn("--work-dir applies to tiles (--workers, --scheduler, --tile-points)", quiet)
     network = dict(model=model, weights=weights, device=device, batch_size=batch_size,
-                   precision=precision, views=views, threads=threads, quality=quality)
+                   precision=precision, views=views, threads=threads, quality=quality,
+                   time_budget=time_budget)
     if tiled is not None and "-" not in inputs and "-" not in outputs:
         groups = [(list(inputs), outputs)] if one_cloud else \
             [([i], [o]) for i, o in zip(inputs, outputs)]
@@ -162,7 +174,8 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
                       input_format=input_format, output_format=output_format,
                       drop_invalid=drop_invalid, overwrite=overwrite, quality=quality,
                       model=model, weights=weights, device=device, batch_size=batch_size,
-                      precision=precision, views=views, threads=threads, quiet=quiet)
+                      precision=precision, views=views, threads=threads, quiet=quiet,
+                      time_budget=time_budget)
 
 
 def _output_paths(inputs, output, output_format) -> list:
@@ -211,6 +224,14 @@ def _estimate_files(inputs, outputs, method, *, k, order, orient, viewpoint, inp
     from ..parts import PartReport
     from ..tiles import estimate_files
 
+    network = dict(network)
+    if method == "mambahfit" and network["quality"] != "exact" and network["time_budget"]:
+        rate = _budget_rate(network["time_budget"], network)
+        network["network_rate"] = None if rate is None else rate.patches_per_s
+        if not quiet:
+            click.echo(f"pcnormal: {_budget_words(network['time_budget'], rate, network['views'])}"
+                       f" for the whole job, split over the tiles by their points, where it is "
+                       f"more than the {network['quality']} plan", err=True)
     t0 = time.perf_counter()
     parts = PartReport()
     stats = {}
@@ -236,9 +257,9 @@ def _estimate_files(inputs, outputs, method, *, k, order, orient, viewpoint, inp
 def _estimate_one(input_path, output, method, *, k, order, query_indices, orient,
                   viewpoint, input_format, output_format, drop_invalid, overwrite, quality, model,
                   weights, device, batch_size, precision, views, threads, quiet,
-                  tiled=None) -> None:
+                  tiled=None, time_budget=None) -> None:
     from ..parts import PartReport
-    from ..wholecloud import WholeCloudReport, expected_share, settings_for
+    from ..wholecloud import WholeCloudReport, budget_patches, plan_patches, settings_for
 
     cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
     query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
@@ -249,8 +270,21 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
 
     whole = method == "mambahfit" and query is None and quality != "exact"
     n_patches = n_query
+    rate_per_s = None
+    by_budget = False
     if whole:
-        n_patches = int(expected_share(settings_for(quality), n_query) * n_query)
+        # the plan, and what the time budget buys at the rate used (once, up front)
+        plan = plan_patches(settings_for(quality), n_query)
+        rate = _budget_rate(time_budget, dict(model=model, weights=weights, device=device,
+                                              precision=precision, threads=threads,
+                                              views=views)) if time_budget else None
+        rate_per_s = None if rate is None else rate.patches_per_s
+        bought = budget_patches(time_budget, rate_per_s, views)
+        n_patches = min(n_query, max(plan, bought))
+        by_budget = bought > plan
+        if not quiet:
+            click.echo("pcnormal: " + plan_message(input_path, quality, n_query, plan, bought,
+                                                   time_budget, rate, views), err=True)
     key = None
     if method == "mambahfit":
         from ..inference import COMPILE_MIN_QUERIES
@@ -258,7 +292,10 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
 
         key = network_key(device, precision, threads, model, weights,
                           compiled=n_patches >= COMPILE_MIN_QUERIES)
-        _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query, quiet)
+        if not by_budget:                   # the budget's time is in the plan line
+            _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query,
+                          quiet)
+    budget = dict(time_budget=time_budget, network_rate=rate_per_s) if whole else {}
     meter = _rate_meter(key, views) if tiled is None else None
 
     t0 = time.perf_counter()
@@ -275,7 +312,7 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
                                      device=device, batch_size=batch_size, precision=precision,
                                      views=views, threads=threads, quality=quality,
                                      tile_done=None if quiet else _tile_lines(phase),
-                                     stats=tile_stats, **tiled)
+                                     stats=tile_stats, **budget, **tiled)
     elif whole:
         with phase_progress(quiet=quiet) as phase:
             normals = estimate(cloud.points, method=method, orient=orient, viewpoint=viewpoint,
@@ -283,7 +320,8 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
                                meta=cloud.meta, orient_report=parts,
                                batch_size=batch_size, precision=precision, views=views,
                                threads=threads, quality=quality, report=report,
-                               phase=phase if meter is None else meter.phase(phase))
+                               phase=phase if meter is None else meter.phase(phase),
+                               **budget)
     else:
         with progress_bar(f"{method} normals", total=n_query, quiet=quiet) as progress:
             normals = estimate(cloud.points, method=method, k=k, order=order,
@@ -313,6 +351,59 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
             click.echo(f"pcnormal: orient {orient}: {parts.summary()}", err=True)
         click.echo(f"wrote {n_query} normals ({how}, orient {orient}) to {output} in "
                    f"{seconds:.1f} s", err=True)
+
+
+def _budget_rate(seconds, network: dict):
+    """The rate a time budget of ``seconds`` is converted at (:func:`pcnormal.budget_rate`)."""
+    from ..estimate import budget_rate
+
+    return budget_rate(seconds, network.get("views", 1), network.get("model"),
+                       network.get("weights"), network.get("device", "auto"),
+                       network.get("precision", "auto"), network.get("threads"))
+
+
+def _rate_source(rate) -> str:
+    """Where a :class:`pcnormal.rates.Rate` comes from, in words."""
+    if rate.measured:
+        k = rate.key
+        return (f"measured on this machine, {k.threads} thread{'s' if k.threads != 1 else ''}"
+                f", {'compiled' if k.compiled else 'eager'}")
+    return "an estimate: no rate measured on this machine yet; `pcnormal info` measures one"
+
+
+def _budget_words(seconds, rate, views) -> str:
+    """``time budget 3.0 min buys 7,200 patches at 40.0 patches/s (source)``."""
+    from ..wholecloud import budget_patches
+
+    if rate is None:
+        return (f"time budget {_seconds(seconds)} not used: no network rate is known for "
+                f"this device yet (`pcnormal info` measures one)")
+    per = f" ({views} views each)" if views > 1 else ""
+    return (f"time budget {_seconds(seconds)} buys "
+            f"{budget_patches(seconds, rate.patches_per_s, views):,} patches{per} at "
+            f"{_rate(rate.patches_per_s)} patches/s ({_rate_source(rate)})")
+
+
+def plan_message(input_path, quality, n_points, plan, bought, seconds, rate, views) -> str:
+    """The plan line of a whole-cloud run: how many points get the network, and why (the
+    quality's plan of ``plan`` patches, or the ``bought`` patches of a time budget of
+    ``seconds`` at ``rate``, where more)."""
+    n = min(n_points, max(plan, bought))
+    if n >= n_points:
+        where = "every point: the --quality exact answer"
+    else:
+        pct = 100 * n / max(1, n_points)
+        where = f"{pct:.1f} %" if pct >= 1 else f"{pct:.2g} %"
+    head = (f"{input_path}: MambaH-Fit {quality}: the network at about {n:,} of {n_points:,} "
+            f"points ({where})")
+    if not seconds:
+        return f"{head}: the {quality} plan (no time budget)"
+    words = _budget_words(seconds, rate, views)
+    if bought > plan:
+        return f"{head}: the {words}, more than the {quality} plan's {plan:,}"
+    if rate is None:
+        return f"{head}: the {quality} plan; {words}"
+    return f"{head}: the {quality} plan; the {words}, fewer"
 
 
 def _rate_meter(key, views):
@@ -348,17 +439,17 @@ def long_job_message(input_path, seconds, rate, n_patches, n_query, views, whole
             if whole else f"{n_patches:,} network patches")
     if views > 1:
         what += f" x {views} views"
-    if rate.measured:
-        k = rate.key
-        source = (f"measured on this machine, {k.threads} thread{'s' if k.threads != 1 else ''}"
-                  f", {'compiled' if k.compiled else 'eager'}")
-    else:
-        source = "an estimate: no rate measured on this machine yet; `pcnormal info` measures one"
+    source = _rate_source(rate)
     hint = ("; --quality fast takes a fraction of that" if whole and quality != "fast"
             else "; --quality balanced runs the network where it matters"
             if not whole and not has_query else "")
     return (f"{input_path}: MambaH-Fit: {what} take about {_duration(seconds / 60)} at "
             f"{_rate(rate.patches_per_s)} patches/s ({source}){hint}")
+
+
+def _seconds(seconds: float) -> str:
+    """A time budget in words: seconds below 90 s, else as :func:`_duration`."""
+    return f"{seconds:.0f} s" if seconds < 90 else _duration(seconds / 60)
 
 
 def _duration(minutes: float) -> str:

@@ -67,6 +67,33 @@ views = click.option("--views", type=click.IntRange(1, 4), default=1, show_defau
                           "card).")
 
 
+class Duration(click.ParamType):
+    """A duration for ``--time-budget``: seconds, or a number with a unit (90s, 2m, 1h, 1h30m;
+    :func:`pcnormal.rates.parse_seconds`), as seconds; a bad one is click's one-line usage
+    error."""
+
+    name = "DURATION"
+
+    def convert(self, value, param, ctx):
+        from ..rates import parse_seconds
+
+        try:
+            return parse_seconds(value)
+        except PcnormalError as err:
+            self.fail(str(err), param, ctx)
+
+
+def time_budget_help(default: str) -> str:
+    """The ``--time-budget`` help text, shared by estimate and benchmark."""
+    return ("MambaH-Fit on a whole cloud (--quality balanced or fast): network time you accept, "
+            "e.g. 90s, 2m, 1h, or seconds (0: none). Where it buys more patches than the "
+            "quality's plan, the network also runs at the next points by score (at every point "
+            "where it buys that many: the exact answer). Converted into patches once, before "
+            "the run, at the rate measured on this machine (else a conservative guess; "
+            "`pcnormal info` measures one); loading and compiling come on top "
+            f"[default: {default}].")
+
+
 def network(fn):
     """All MambaH-Fit options at once: --model, --weights, --device, --batch-size, --precision,
     --views."""

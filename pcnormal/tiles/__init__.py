@@ -31,7 +31,10 @@ What is guaranteed
     - ``mambahfit`` with the whole-cloud default (``quality="balanced"`` or ``"fast"``): nothing
       exact. Its global statistics, seeds and calibration are per tile: each tile is a whole-cloud
       run on its points plus halo (:mod:`pcnormal.wholecloud`, answered at the own points); no
-      halo check applies.
+      halo check applies. A ``time_budget`` is the whole job's: converted into patches once
+      (one rate, on the client), each tile spends the share of them its own points hold (plus
+      the network its halo's neighbours need); a budget for every point is the network at every
+      own point, as ``exact``.
     - Orientation: ``viewpoint`` and ``up`` are per point: equal to the untiled run's.
       ``mst``/``outward`` propagate over each tile's region (own points + an orientation halo
       of about :data:`~pcnormal.tiles.run.ORIENT_HALO_K` neighbours' radius), then choose one

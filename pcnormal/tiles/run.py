@@ -219,6 +219,22 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
         shutil.rmtree(folder, ignore_errors=True)
 
 
+def _resolve_budget(kwargs: dict) -> None:
+    """A time budget is the whole job's: turned into seconds and given the rate that converts it
+    into patches here, once (:func:`pcnormal.estimate.budget_rate`), so that every tile (on any
+    worker) converts it the same way; with ``cloud_points`` each tile then spends the share of
+    the whole cloud's patches that its own points hold (its halo's network comes on top)."""
+    from ..estimate import _budget_seconds, budget_rate
+
+    seconds = _budget_seconds(kwargs.get("time_budget"))
+    kwargs["time_budget"] = seconds
+    if seconds and kwargs.get("network_rate") is None:
+        rate = budget_rate(seconds, kwargs.get("views", 1), kwargs.get("model"),
+                           kwargs.get("weights"), kwargs.get("device", "auto"),
+                           kwargs.get("precision", "auto"), kwargs.get("threads"))
+        kwargs["network_rate"] = None if rate is None else rate.patches_per_s
+
+
 def _pipeline(cells: Cells, sample: np.ndarray, get, put, *, method, workers, scheduler, halo,
               orient, viewpoint, meta, orient_report, tile_done, stats, arrays,
               estimate_kwargs) -> None:
@@ -232,6 +248,7 @@ def _pipeline(cells: Cells, sample: np.ndarray, get, put, *, method, workers, sc
     info = {"tiles": len(cells.tiling.tiles), "reruns": 0, "halo": float(halo)}
     if method == "mambahfit" and kwargs.get("quality", "balanced") != "exact":
         kwargs["cloud_points"] = n            # the tiles' shares are the whole cloud's
+        _resolve_budget(kwargs)
     with Engine(workers, scheduler) as engine:
         if engine.distributed and kwargs.get("threads") is None:
             kwargs["threads"] = 1                 # one thread per worker process
