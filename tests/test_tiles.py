@@ -360,3 +360,40 @@ def test_tiles_reject_an_object_centred_origin_as_untiled(floor):
     assert reason in rep_u.why and reason in rep_t.why, (rep_u.why, rep_t.why)
     assert np.mean(np.einsum("ij,ij->i", tiled, untiled) > 0) > 0.995
     assert np.mean(np.einsum("ij,ij->i", tiled, truth) > 0) > 0.99
+
+
+def _box_network(size=(1.0, 0.8, 0.6)):
+    """A stand-in network for synthetic.box: each point's face normal from its own position
+    (tiles hand the network their own points, so it cannot look normals up by index); counts
+    the patches asked for."""
+    import importlib
+
+    half = np.asarray(size) / 2
+    asked = []
+
+    def make(points, *args, **kwargs):
+        def network(idx, progress=None):
+            idx = np.arange(len(points)) if idx is None else np.asarray(idx)
+            asked.append(len(idx))
+            p = points[idx]
+            axis = np.argmax(np.abs(p) / half, axis=1)
+            out = np.zeros((len(idx), 3))
+            out[np.arange(len(idx)), axis] = np.sign(p[np.arange(len(idx)), axis])
+            return out
+        return network
+    return make, asked, importlib.import_module("pcnormal.estimate")
+
+
+def test_a_time_budget_is_the_whole_jobs_split_over_the_tiles(box, monkeypatch):
+    """The budget's patches are the whole cloud's: tiles together spend about them (their halos'
+    neighbours on top), and a budget for every point runs the network once at every point."""
+    p, n = box
+    make, asked, est = _box_network()
+    monkeypatch.setattr(est, "_network", make)
+    kw = dict(method="mambahfit", tile_points=3000, time_budget="1m")
+    half = estimate_tiled(p, network_rate=len(p) * 0.5 / 60, **kw)
+    assert 0.45 * len(p) < sum(asked) < 0.65 * len(p)
+    assert np.median(_angle_deg(half, n)) < 1.0
+    asked.clear()
+    every = estimate_tiled(p, network_rate=len(p) / 60, **kw)
+    assert sum(asked) == len(p) and _angle_deg(every, n).max() < 1e-6
