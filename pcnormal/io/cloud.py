@@ -5,12 +5,17 @@ to put every other property back (``properties``, ``meta``). The helpers here ar
 one format agrees on: where normals live in a record (``nx ny nz`` or ``normal_x normal_y
 normal_z``), how PLY's ``red green blue [alpha]`` and PCD's packed ``rgb``/``rgba`` convert into
 each other, and which PLY elements index vertices (dropped by a subset).
+
+The contract imports no format. A format that keeps its own per-point record in ``meta`` (LAS:
+the laspy record, so that a tile can be written back exactly) registers a :class:`SourceRecord`
+for its ``fmt``: how to build ``properties`` from it on first access and how a subset carries it.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -18,6 +23,27 @@ _NORMAL_NAMES = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"))
 _ALL_NORMAL_NAMES = frozenset(n for names in _NORMAL_NAMES for n in names)
 # PLY elements whose data refers to vertex indices; they are dropped when a cloud is subset.
 _VERTEX_INDEXING_ELEMENTS = frozenset({"face", "edge", "tristrips", "tristrip"})
+
+
+@dataclass(frozen=True)
+class SourceRecord:
+    """What a format that keeps its own per-point record in ``PointCloud.meta`` tells the cloud.
+
+    ``properties(cloud)`` builds the cloud's ``properties`` from that record (called on first
+    access, when none were given); ``take(meta, idx)`` returns the metadata of the subset at
+    ``idx`` (a copy of ``meta`` whose record holds just those points).
+    """
+
+    properties: Callable[["PointCloud"], Optional[np.ndarray]]
+    take: Callable[[dict, np.ndarray], dict]
+
+
+_SOURCE_RECORDS: dict[str, SourceRecord] = {}
+
+
+def register_source_record(fmt: str, record: SourceRecord) -> None:
+    """Let clouds of format ``fmt`` build their properties and subsets from their own record."""
+    _SOURCE_RECORDS[fmt] = record
 
 
 class PointCloud:
@@ -64,11 +90,9 @@ class PointCloud:
 
     @property
     def properties(self) -> Optional[np.ndarray]:
-        if self._properties is None and self.fmt == "las" and "las" in self.meta:
-            from .las import _las_normal_dims, _las_properties
-
-            las = self.meta["las"]
-            self._properties = _las_properties(las, self.points, _las_normal_dims(las))
+        record = _SOURCE_RECORDS.get(self.fmt) if self._properties is None else None
+        if record is not None:
+            self._properties = record.properties(self)
         return self._properties
 
     @properties.setter
@@ -106,10 +130,9 @@ class PointCloud:
                     e for e in meta["ply_elements"] if e is None or not _indexes_vertices(e)
                 ]
             meta.pop("pcd_organised", None)
-            if "las" in meta:
-                from .las import _las_take
-
-                meta["las"] = _las_take(meta["las"], idx)
+            record = _SOURCE_RECORDS.get(self.fmt)
+            if record is not None:
+                meta = record.take(meta, idx)
         return PointCloud(
             points=self.points[idx],
             normals=None if self.normals is None else self.normals[idx],

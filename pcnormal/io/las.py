@@ -12,7 +12,8 @@ from typing import BinaryIO, Optional
 import numpy as np
 
 from ..errors import InputError
-from .cloud import _ALL_NORMAL_NAMES, PointCloud, _unpack_pcd_colour
+from .cloud import (_ALL_NORMAL_NAMES, PointCloud, SourceRecord, _unpack_pcd_colour,
+                    register_source_record)
 from .files import _one_line, _seekable
 
 #: Extra-bytes names read as normals (compared case-insensitively), and the names written.
@@ -122,6 +123,21 @@ def _las_take(las, idx: np.ndarray):
     import laspy
 
     return laspy.LasData(copy.deepcopy(las.header), points=las.points[idx])
+
+
+def _record_properties(cloud: PointCloud) -> Optional[np.ndarray]:
+    las = cloud.meta.get("las")
+    return None if las is None else _las_properties(las, cloud.points, _las_normal_dims(las))
+
+
+def _record_take(meta: dict, idx: np.ndarray) -> dict:
+    if "las" in meta:
+        meta = dict(meta, las=_las_take(meta["las"], idx))
+    return meta
+
+
+# A LAS/LAZ cloud keeps its laspy record in meta["las"]: properties and subsets come from it.
+register_source_record("las", SourceRecord(properties=_record_properties, take=_record_take))
 
 
 def _las_scale(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
