@@ -537,6 +537,11 @@ def test_several_inputs_into_a_folder_or_beside_each(tmp_path):
     pb = write_xyz(tmp_path / "b.xyz", 2.0 * b)
     res = run("estimate", pa, pb, "--method", "pca", "-k", "20", "--orient", "mst",
               "-o", tmp_path / "out", "--quiet")
+    assert res.exit_code == 1 and "out: output folder does not exist" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+    (tmp_path / "out").mkdir()
+    res = run("estimate", pa, pb, "--method", "pca", "-k", "20", "--orient", "mst",
+              "-o", tmp_path / "out", "--quiet")
     assert res.exit_code == 0, res.output
     for name, gt in (("a_normals.xyz", gt_a), ("b_normals.xyz", gt_b)):
         n = io.read(tmp_path / "out" / name).normals
@@ -556,6 +561,8 @@ def test_several_inputs_are_checked_before_any_work(tmp_path):
     assert (tmp_path / "b_normals.xyz").read_text() == "keep me\n"
     (tmp_path / "sub").mkdir()
     same = write_xyz(tmp_path / "sub" / "a.xyz", sphere(500, seed=6)[0])
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o2").mkdir()
     res = run("estimate", pa, same, "--method", "pca", "-o", tmp_path / "o", "--quiet")
     assert res.exit_code == 1 and "same output" in res.stderr
     res = run("estimate", pa, pb, "--method", "pca", "-o", pb, "--quiet")

@@ -291,6 +291,8 @@ def test_one_cloud_halos_cross_files(tmp_path, torus):
     _las_with_intensity(paths[1], p[~left])
     q = np.concatenate([io.read(x).points for x in paths])        # as the files store them
     whole = estimate(q, method="pca", k=30, orient="outward").astype(np.float32)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "sep").mkdir()
     res = CliRunner().invoke(cli, ["estimate", *map(str, paths), "-o", str(tmp_path / "out"),
                                    "--method", "pca", "-k", "30", "--orient", "outward",
                                    "--one-cloud", "--tile-points", "3000"],
@@ -320,6 +322,24 @@ def test_files_in_tiles_bad_input_is_one_line_and_writes_nothing(tmp_path):
                                    "--tile-points", "1000"])
     assert res.exit_code != 0 and "bad.las" in res.output
     assert not out.exists() and sorted(x.name for x in tmp_path.iterdir()) == ["bad.las"]
+
+
+@pytest.mark.parametrize("extra", [[], ["--tile-points", "1000"]], ids=["untiled", "tiled"])
+def test_a_missing_output_folder_is_one_line_and_creates_nothing(tmp_path, torus, extra):
+    from pcnormal.cli.main import cli
+
+    src = tmp_path / "t.xyz"
+    np.savetxt(src, torus[0][:3000])
+    other = tmp_path / "u.xyz"
+    np.savetxt(other, torus[0][3000:6000])
+    for args, message in (([str(src), "-o", str(tmp_path / "missing" / "dir" / "o.ply")],
+                           "does not exist"),
+                          ([str(src), str(other), "-o", str(tmp_path / "missing")],
+                           "missing: output folder does not exist")):
+        res = CliRunner().invoke(cli, ["estimate", *args, "--method", "pca", *extra])
+        assert res.exit_code == 1 and message in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1
+        assert sorted(x.name for x in tmp_path.iterdir()) == ["t.xyz", "u.xyz"]
 
 
 def test_unreachable_scheduler_is_one_line(torus, monkeypatch):

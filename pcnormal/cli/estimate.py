@@ -26,7 +26,7 @@ LONG_JOB_SECONDS = 60.0
 @click.option("-o", "--output", type=str, default=None,
               help="Output file, or - for stdout [default: INPUT's folder, NAME_normals.EXT]. "
                    "The format follows the extension unless --format is given. With several "
-                   "INPUTs, a folder (created if missing) that receives NAME_normals.EXT for each.")
+                   "INPUTs, an existing folder that receives NAME_normals.EXT for each.")
 @click.option("--method", type=click.Choice(METHODS), default=None,
               help="Estimator [default: mambahfit with the shipped Ours-L weights, or with "
                    "--model/--weights; pca, with a warning, where those weights are not found].")
@@ -117,11 +117,7 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
             raise InputError(f"{out}: already exists (use --overwrite to replace it)")
     if len(set(outputs)) < len(outputs):
         raise InputError(f"{output}: two INPUTs would write the same output file (same name)")
-    if len(inputs) > 1 and output is not None:
-        try:
-            Path(output).mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise InputError(f"{output}: cannot create output folder ({err.strerror})") from None
+    _check_output_folders(inputs, output, outputs)
 
     if method is None:
         method = default_method(model, weights)
@@ -176,6 +172,17 @@ def estimate_cmd(inputs, output, method, k, order, query_indices, orient, viewpo
                       model=model, weights=weights, device=device, batch_size=batch_size,
                       precision=precision, views=views, threads=threads, quiet=quiet,
                       time_budget=time_budget)
+
+
+def _check_output_folders(inputs, output, outputs) -> None:
+    """One rule for every kind of run (one INPUT or several, untiled or tiled): every output's
+    folder must exist; a missing one is a one-line error before any work, and nothing is
+    created."""
+    if len(inputs) > 1 and output is not None and not Path(output).is_dir():
+        raise InputError(f"{output}: output folder does not exist")
+    for out in outputs:
+        if out != "-" and not Path(out).parent.is_dir():
+            raise InputError(f"{out}: folder {str(Path(out).parent)!r} does not exist")
 
 
 def _output_paths(inputs, output, output_format) -> list:

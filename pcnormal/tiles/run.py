@@ -11,7 +11,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from ..errors import PcnormalError
+from ..errors import InputError, PcnormalError
 from .cells import CHUNK_ROWS, Cells, DiskCells, MemoryCells
 from .engine import Engine
 from .grid import DEFAULT_TILE_POINTS, first_halo, sample_of
@@ -156,8 +156,9 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
     (:func:`pcnormal.io.write_like`). LAS/LAZ and binary PLY are read and written in chunks
     of ``rows``: no process holds the cloud; its cells, normals and signs live in a scratch
     folder in ``work_dir`` (created if missing; default: beside the first output), removed at
-    the end. Other formats are read whole. ``read_progress(total_rows)``, if given, may return a
-    ``progress(n)`` callable for the first pass over the files. Returns the number of points.
+    the end. Every output's folder must exist (nothing else is created). Other formats are read
+    whole. ``read_progress(total_rows)``, if given, may return a ``progress(n)`` callable for
+    the first pass over the files. Returns the number of points.
     Other options as :func:`estimate_tiled`.
     """
     from .. import io
@@ -165,10 +166,14 @@ def estimate_files(inputs: Sequence[str], outputs: Sequence[str], *, method: str
     _checked_options(method, orient, workers, estimate_kwargs)
     if len(outputs) != len(inputs):
         raise PcnormalError("estimate_files needs one output per input")
+    for out in outputs:               # the one output-folder rule: nothing is created
+        if not os.path.isdir(os.path.dirname(os.path.abspath(out))):
+            raise InputError(f"{out}: folder {os.path.dirname(out) or '.'!r} does not exist")
     sources = [io.open_source(p, input_format, drop_invalid=drop_invalid) for p in inputs]
     where = work_dir or os.path.dirname(os.path.abspath(outputs[0]))
     try:
-        os.makedirs(where, exist_ok=True)
+        if work_dir:                  # scratch only: a given work_dir is made if missing
+            os.makedirs(work_dir, exist_ok=True)
         folder = tempfile.mkdtemp(prefix=".pcnormal-tiles-", dir=where)
     except OSError as err:
         raise PcnormalError(f"{where}: cannot create the tiles' scratch folder "
