@@ -45,8 +45,10 @@ PhaseFn = Callable[[str, int], Optional[ProgressFn]]
 def phase_progress(quiet: bool = False) -> Iterator[PhaseFn]:
     """Yield ``phase(name, total) -> progress`` for work that runs in named phases.
 
-    On a terminal each phase gets its own bar (with its ETA); elsewhere one line per phase goes
-    to stderr as it starts, with the time the previous one took; nothing with ``quiet``.
+    On a terminal each phase gets its own bar (with its ETA); elsewhere two lines per phase go to
+    stderr, each naming its phase: ``pcnormal: NAME: TOTAL`` as it starts and ``pcnormal: NAME:
+    done in T s`` when it ends (the next phase starts, or the work is over); nothing with
+    ``quiet``.
     """
     import time
 
@@ -54,18 +56,24 @@ def phase_progress(quiet: bool = False) -> Iterator[PhaseFn]:
         yield lambda name, total: None
         return
     console = stderr_console(quiet)
-    if console.quiet:                        # stderr is not a terminal: one line per phase
+    if console.quiet:                        # stderr is not a terminal: lines per phase
         state = {"t": time.perf_counter(), "name": None}
 
+        def end():
+            if state["name"] is not None:
+                took = time.perf_counter() - state["t"]
+                print(f"pcnormal: {state['name']}: done in {took:.1f} s", file=sys.stderr,
+                      flush=True)
+                state["name"] = None
+
         def line(name, total):
-            now = time.perf_counter()
-            took = "" if state["name"] is None else \
-                f" ({state['name']} took {now - state['t']:.1f} s)"
-            print(f"pcnormal: {name}: {total:,}{took}", file=sys.stderr, flush=True)
-            state.update(t=now, name=name)
+            end()
+            print(f"pcnormal: {name}: {total:,}", file=sys.stderr, flush=True)
+            state.update(t=time.perf_counter(), name=name)
             return None
 
         yield line
+        end()                                # not after an error: that phase did not end
         return
     columns = (TextColumn("[bold]{task.description:>10}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())

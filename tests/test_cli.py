@@ -325,6 +325,10 @@ def test_default_whole_cloud_run_reports_phases_and_network_share_off_a_terminal
     lines = res.output.splitlines()              # CliRunner's stderr is not a terminal
     for name in ("calibrate", "features", "network", "transfer"):
         assert any(line.startswith(f"pcnormal: {name}: ") for line in lines), res.output
+        # each phase's own line says when it ended and how long it took
+        done = [line for line in lines if line.startswith(f"pcnormal: {name}: done in ")]
+        assert len(done) == 1 and done[0].endswith(" s"), res.output
+    assert not any("took" in line for line in lines), res.output
     assert "mambahfit balanced: network at" in lines[-1] and lines[-1].startswith("wrote 2000")
     assert io.read(tmp_path / "out.xyz").normals.shape == (2000, 3)
     res = run("estimate", path, "-o", tmp_path / "q.xyz", "--quiet", "--time-budget", "0")
