@@ -1,5 +1,7 @@
-"""Tiled estimation: split a cloud into spatial tiles with halos, estimate each tile on its own
-(in this process, or as tasks on a Dask cluster), and put the per-tile results back.
+"""Tiled estimation: a cloud cut into tiles with halos, each estimated alone, the results joined.
+
+Split a cloud into spatial tiles with halos, estimate each tile on its own (in this process, or as
+tasks on a Dask cluster), and put the per-tile results back.
 
 Tiles
     The leaves of a k-d split of the cloud's bounding box, balanced by count on a uniform
