@@ -1,13 +1,13 @@
 """The interleaved heap-policy A/B shared by train_heap_ab.py and infer_heap_ab.py: one piece of
-work runs under glibc's default heap and under pcnormal.heap.keep_freed_memory in turns (A B,
-B A, ...), in one process, so that the drift of a shared machine hits both alike."""
+work runs under glibc's default heap and under pcnormal.runtime.heap.keep_freed_memory in turns (A
+B, B A, ...), in one process, so that the drift of a shared machine hits both alike."""
 import resource
 import statistics
 import sys
 import time
 from typing import Callable
 
-from pcnormal.heap import keep_freed_memory, restore_default_heap
+from pcnormal.runtime.heap import keep_freed_memory, restore_default_heap
 
 
 def heap_ab(work: Callable[[], object], rounds: int, units: int, unit: str) -> None:

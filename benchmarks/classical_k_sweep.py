@@ -2,7 +2,8 @@
 
 Prints, per method and k, the paper's table row (unoriented RMSE in degrees per category, Avg = mean
 of the six category means) measured on the first ``--max-queries`` .pidx points of every shape.
-This is how ``DEFAULT_PCA_K`` and ``DEFAULT_JET_K`` in ``pcnormal/classical.py`` were chosen::
+This is how ``DEFAULT_PCA_K`` and ``DEFAULT_JET_K`` in ``pcnormal/estimators/classical.py`` were
+chosen::
 
     python benchmarks/classical_k_sweep.py /work/data/devbench --max-queries 1000
 """
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pcnormal.classical import jet_normals, pca_normals
+from pcnormal.estimators.classical import jet_normals, pca_normals
 from pcnormal.neighbours import build_tree
 
 CATEGORIES = [

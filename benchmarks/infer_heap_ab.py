@@ -1,4 +1,5 @@
-"""glibc's default heap against pcnormal.heap.keep_freed_memory for inference: an interleaved A/B.
+"""glibc's default heap against pcnormal.runtime.heap.keep_freed_memory for inference: an
+interleaved A/B.
 
 The shipped Ours-L file estimates normals at the same queries of a synthetic torus under the two
 heap policies in turn (A B, B A, ...), in one process, so that the drift of a shared machine hits
@@ -18,10 +19,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _heap_ab import heap_ab  # noqa: E402
 
 from pcnormal.estimate import resolve_weights  # noqa: E402
-from pcnormal.inference import mambahfit_normals  # noqa: E402
+from pcnormal.estimators.inference import mambahfit_normals  # noqa: E402
 from pcnormal.models import load_weights  # noqa: E402
-from pcnormal.patches import build_index  # noqa: E402
-from pcnormal.synthetic import torus  # noqa: E402
+from pcnormal.estimators.patches import build_index  # noqa: E402
+from pcnormal.data.synthetic import torus  # noqa: E402
 
 
 def main() -> None:

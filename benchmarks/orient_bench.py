@@ -32,10 +32,10 @@ import time
 
 import numpy as np
 
-from pcnormal.classical import DEFAULT_PCA_K, pca_normals
+from pcnormal.estimators.classical import DEFAULT_PCA_K, pca_normals
 from pcnormal.neighbours import build_tree
-from pcnormal.orient import DEFAULT_MST_K, orient
-from pcnormal.synthetic import box, torus
+from pcnormal.orientation.orient import DEFAULT_MST_K, orient
+from pcnormal.data.synthetic import box, torus
 
 SHAPES = {"torus": torus, "box": box}
 

@@ -2,7 +2,8 @@
 per-part rule of ``--orient mst``.
 
 Clouds, each with an exact orientation truth:
-  street-N   a synthetic 64-ring LiDAR sweep (pcnormal.scans.street_scene: ground, house fronts,
+  street-N   a synthetic 64-ring LiDAR sweep (pcnormal.data.scans.street_scene: ground, house
+  fronts,
              cars, posts, bushes) from sensor position N, in the sensor's frame (60 m range);
              truth: the ray-cast surface normal, facing the sensor
   MESH-vN    a depth-camera view (320 x 240, 60 x 45 degrees) of a mesh from --meshes standing on
@@ -40,9 +41,9 @@ from pathlib import Path
 import numpy as np
 
 from pcnormal import io, scans
-from pcnormal.datasets import MeshSampler, read_mesh
+from pcnormal.data.meshes import MeshSampler, read_mesh
 from pcnormal.estimate import estimate
-from pcnormal.orient import orient
+from pcnormal.orientation.orient import orient
 
 STREET_SENSORS = [(3.0, 0.5, 1.8), (-20.0, -2.0, 1.8), (25.0, 3.0, 1.8)]
 VIEW_AZIMUTHS = (0.3, 2.2)

@@ -24,8 +24,8 @@ import json
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcnormal.datasets import load_shape
-from pcnormal.evaluate import category_of
+from pcnormal.data.meshes import load_shape
+from pcnormal.data.evaluate import category_of
 
 
 def bins(data_dir, name, query):

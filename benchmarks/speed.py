@@ -46,7 +46,7 @@ if __package__ in (None, ""):
 sys.path.insert(0, str(Path(__file__).resolve().parent))          # benchmarks/_patches.py
 
 from pcnormal import fastpath  # noqa: E402
-from pcnormal.evaluate import angle_errors  # noqa: E402
+from pcnormal.data.evaluate import angle_errors  # noqa: E402
 from pcnormal.models import build_model, kernels, load_weights  # noqa: E402
 from pcnormal.models.mambahfit import knn_indices  # noqa: E402
 
@@ -115,7 +115,7 @@ def _cloud_patches(cloud: Optional[str], q: int, n: int, seed: int = 0):
     if not cloud or not Path(cloud).exists():
         return None, None
     from pcnormal.io import read
-    from pcnormal.patches import build_index, extract_patches
+    from pcnormal.estimators.patches import build_index, extract_patches
 
     pts = read(cloud).points
     index = build_index(pts)

@@ -6,7 +6,7 @@ Cloud (``--points``, default 10M; fixed seed)
     4000 km N, 100 m up): a ground plane, and on a 4 x 4 grid of slots per block buildings
     (boxes standing on the ground: walls and roof, no floor; the ground under them is left out),
     tree crowns (spheres floating 1-4 m above it) and rings (tori lying flat above it), from
-    :mod:`pcnormal.synthetic`. One point density over every surface (about 40 points/m2 at
+    :mod:`pcnormal.data.synthetic`. One point density over every surface (about 40 points/m2 at
     100k points per block), isotropic Gaussian noise ``--noise`` (5 mm). The exact normals are
     outward (ground: up) and kept in ``truth.npy`` beside the clouds. Generated block by block
     (memory of one block, about 100 MB, plus the writers' buffers): ``cloud.las`` (point format
@@ -87,7 +87,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pcnormal import io, synthetic  # noqa: E402
-from pcnormal.evaluate import angle_errors, rmse  # noqa: E402
+from pcnormal.data.evaluate import angle_errors, rmse  # noqa: E402
 
 BLOCK = 50.0                          # block side, metres
 SLOTS = 4                             # objects on a SLOTS x SLOTS grid of slots per block

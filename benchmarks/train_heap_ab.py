@@ -1,4 +1,4 @@
-"""glibc's default heap against pcnormal.heap.keep_freed_memory: an interleaved A/B per \
+"""glibc's default heap against pcnormal.runtime.heap.keep_freed_memory: an interleaved A/B per \
 training step.
 
 One compiled training step takes turns under the two heap policies (A B, B A, ...) on the same

@@ -24,7 +24,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pcnormal import synthetic  # noqa: E402
+from pcnormal.data import synthetic  # noqa: E402
 from pcnormal.train import TrainConfig, read_log, train  # noqa: E402
 
 

@@ -31,14 +31,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pcnormal  # noqa: E402
 from pcnormal import io, wholecloud as wc  # noqa: E402
 from pcnormal.estimate import network_cache_key  # noqa: E402
-from pcnormal.evaluate import angle_errors, rmse  # noqa: E402
+from pcnormal.data.evaluate import angle_errors, rmse  # noqa: E402
 from pcnormal.neighbours import build_tree  # noqa: E402
-from pcnormal.netcache import NetworkCache  # noqa: E402
+from pcnormal.estimators.netcache import NetworkCache  # noqa: E402
 
 
 class CachedNetwork:
     """The shipped network at cloud indices, remembered in ``path`` across runs
-    (:class:`pcnormal.netcache.NetworkCache`, as ``pcnormal benchmark --cache`` keeps it)."""
+    (:class:`pcnormal.estimators.netcache.NetworkCache`, as ``pcnormal benchmark --cache`` keeps
+    it)."""
 
     def __init__(self, points: np.ndarray, index, path: Path, threads: int):
         self.seconds = 0.0

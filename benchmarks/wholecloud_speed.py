@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pcnormal import io  # noqa: E402
-from pcnormal.evaluate import angle_errors, rmse  # noqa: E402
+from pcnormal.data.evaluate import angle_errors, rmse  # noqa: E402
 
 
 def run_estimate(args: list[str]) -> dict:

@@ -6,7 +6,7 @@ import numpy as np
 
 import pcnormal
 from pcnormal import io
-from pcnormal.evaluate import angle_errors, rmse
+from pcnormal.data.evaluate import angle_errors, rmse
 
 cloud = io.read("examples/torus.ply")                 # points (P, 3) float64; colours kept
 truth = np.loadtxt("examples/torus_gt.xyz")[:, 3:]    # exact outward normals

@@ -14,9 +14,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .errors import PcnormalError, WeightsError
-from .progress import ProgressFn
-from .threads import network_threads
-from .wholecloud import QUALITIES as _WHOLE_CLOUD_QUALITIES
+from .runtime.progress import ProgressFn
+from .runtime.threads import network_threads
+from .estimators.wholecloud import QUALITIES as _WHOLE_CLOUD_QUALITIES
 
 METHODS = ("pca", "jet", "mambahfit")
 QUALITIES = (*_WHOLE_CLOUD_QUALITIES, "exact")
@@ -169,10 +169,10 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         query_indices: estimate only at these point indices, in this order (default: all).
         orient: "none" (signs as estimated), "viewpoint" (towards ``viewpoint``, default the
             origin), "up" (towards +z), "mst" (consistent propagation; closed parts outward,
-            open ones towards the sensor: :mod:`pcnormal.parts`) or "outward" (consistent
-            propagation, every part outward). With ``query_indices``, "mst" and "outward"
-            propagate over the whole cloud and return the query points' signs: pca and jet run
-            at every point for it (the signs are then exactly the whole-cloud run's), MambaH-Fit
+            open ones towards the sensor: :mod:`pcnormal.orientation.parts`) or "outward"
+            (consistent propagation, every part outward). With ``query_indices``, "mst" and
+            "outward" propagate over the whole cloud and return the query points' signs: pca and jet
+            run at every point for it (the signs are then exactly the whole-cloud run's), MambaH-Fit
             at the query points only, with PCA normals elsewhere.
         model, weights, device, batch_size, precision: MambaH-Fit options; without ``weights``
             the shipped weights for ``model`` (default "ours-l") are used; with ``weights`` and
@@ -181,10 +181,10 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         index: a prebuilt :func:`pcnormal.neighbours.build_tree` index of ``points`` to reuse.
         progress: optional ``progress(n_done)`` callable, advanced per batch of queries.
         views: mambahfit only: average over this many flips of each patch's frame (1-4; see
-            :func:`pcnormal.inference.mambahfit_normals`), at that many times the cost.
+            :func:`pcnormal.estimators.inference.mambahfit_normals`), at that many times the cost.
         quality: mambahfit on a whole cloud (no ``query_indices``) only: "balanced" (default)
             and "fast" run the network at a share of the points and carry its accuracy to the
-            rest (:mod:`pcnormal.wholecloud`); "exact" runs it at every point. With
+            rest (:mod:`pcnormal.estimators.wholecloud`); "exact" runs it at every point. With
             ``query_indices`` the network runs at exactly those points, unless ``whole_cloud``.
         whole_cloud: with ``query_indices`` and quality "fast"/"balanced": return what the
             whole-cloud run gives at those points, computing only what they depend on (the
@@ -192,37 +192,39 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         cloud_points: with the whole-cloud pipeline, when ``points`` is a tile (plus halo) of a
             larger cloud (:mod:`pcnormal.tiles`): that cloud's size, which the network's shares
             follow, so that the tiles together spend about what the untiled run would.
-        network_cache: mambahfit only: a file (:class:`pcnormal.netcache.NetworkCache`) that
-            keeps this cloud's network normals across calls; a call with the same model,
-            weights, precision and views runs the network only at points no earlier call did
-            (any quality, any ``query_indices``). Made if absent; a stale one is replaced.
+        network_cache: mambahfit only: a file
+            (:class:`pcnormal.estimators.netcache.NetworkCache`) that keeps this cloud's network
+            normals across calls; a call with the same model, weights, precision and views runs
+            the network only at points no earlier call did (any quality, any ``query_indices``).
+            Made if absent; a stale one is replaced.
         time_budget: with the whole-cloud pipeline: seconds of network time (or a duration
-            such as "90s", "2m", "1h": :func:`pcnormal.rates.parse_seconds`) the caller
+            such as "90s", "2m", "1h": :func:`pcnormal.estimators.rates.parse_seconds`) the caller
             accepts; where they buy more patches than the quality's plan spends, the network
-            also runs at the next points by score (:mod:`pcnormal.wholecloud`), at every point
-            where they buy that many (the ``exact`` answer). Default None: the plan only (the
+            also runs at the next points by score (:mod:`pcnormal.estimators.wholecloud`), at every
+            point where they buy that many (the ``exact`` answer). Default None: the plan only (the
             answer does not depend on this machine's speed); ``pcnormal estimate`` buys
-            :data:`pcnormal.wholecloud.DEFAULT_TIME_BUDGET` by default.
+            :data:`pcnormal.estimators.wholecloud.DEFAULT_TIME_BUDGET` by default.
         network_rate: patch-views per second that convert ``time_budget`` into patches
-            (:func:`pcnormal.wholecloud.budget_patches`, once, before the run; the result is
-            then reproducible); default :func:`budget_rate`: the rate measured on this machine
-            (:mod:`pcnormal.rates`), else its conservative default; for a tile of a larger
-            cloud (``cloud_points``) the budget is the whole cloud's.
+            (:func:`pcnormal.estimators.wholecloud.budget_patches`, once, before the run; the result
+            is then reproducible); default :func:`budget_rate`: the rate measured on this machine
+            (:mod:`pcnormal.estimators.rates`), else its conservative default; for a tile of a
+            larger cloud (``cloud_points``) the budget is the whole cloud's.
         phase: optional ``phase(name, total) -> progress`` callable: the whole-cloud pipeline
             announces each phase (calibrate, network, refine, transfer) with its size; when
             given, it is used instead of ``progress`` for that pipeline.
-        report: optional :class:`pcnormal.wholecloud.WholeCloudReport`, filled in by the
+        report: optional :class:`pcnormal.estimators.wholecloud.WholeCloudReport`, filled in by the
             whole-cloud pipeline (network share, phases).
         meta: the file's format data (:attr:`pcnormal.io.PointCloud.meta`): a recorded
             acquisition viewpoint is the sensor for "mst" when ``viewpoint`` is not given.
-        orient_report: optional :class:`pcnormal.parts.PartReport`, filled in by "mst" with each
-            part's rule (closed/open, outward/sensor/up).
+        orient_report: optional :class:`pcnormal.orientation.parts.PartReport`, filled in by
+            "mst" with each part's rule (closed/open, outward/sensor/up).
 
     Returns:
         (Q, 3) float64 unit normals in world coordinates, one per query point.
     """
-    from . import classical, neighbours
-    from .orient import orient as orient_normals
+    from . import neighbours
+    from .estimators import classical
+    from .orientation.orient import orient as orient_normals
 
     if method is None:
         method = default_method(model, weights)
@@ -259,7 +261,7 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
         network = _network(points, index, model, weights, device, batch_size, precision,
                            threads, views, network_cache)
         if (query is None or whole_cloud) and quality != "exact":
-            from .wholecloud import settings_for, with_budget
+            from .estimators.wholecloud import settings_for, with_budget
 
             settings = settings_for(quality)
             seconds = _budget_seconds(time_budget)
@@ -322,7 +324,7 @@ def _mambahfit(points, query, index, variant, weights, device, batch_size, preci
                progress, views=1):
     import torch
 
-    from .inference import mambahfit_normals
+    from .estimators.inference import mambahfit_normals
 
     path = _weights_path(variant, weights)
     net = _load_cached(path, variant)
@@ -347,7 +349,7 @@ def _network(points, index, variant, weights, device, batch_size, precision, thr
 
     if cache_path is None:
         return network
-    from .netcache import NetworkCache
+    from .estimators.netcache import NetworkCache
 
     key = network_cache_key(variant, weights, device, precision, views)
     return NetworkCache(cache_path, points, key).wrap(network)
@@ -355,11 +357,11 @@ def _network(points, index, variant, weights, device, batch_size, precision, thr
 
 def network_cache_key(model: Optional[str] = None, weights: Optional[str | Path] = None,
                       device: str = "auto", precision: str = "auto", views: int = 1) -> dict:
-    """What identifies MambaH-Fit's answers for :class:`pcnormal.netcache.NetworkCache`: the
-    weights file's contents, the options that change the arithmetic, and (for "auto" precision,
+    """What identifies MambaH-Fit's answers for :class:`pcnormal.estimators.netcache.NetworkCache`:
+    the weights file's contents, the options that change the arithmetic, and (for "auto" precision,
     which means bf16 on bf16 hardware) whether this CPU has bf16."""
-    from .device import cpu_has_bf16, resolve_device
-    from .netcache import file_digest
+    from .runtime.device import cpu_has_bf16, resolve_device
+    from .estimators.netcache import file_digest
 
     dev = resolve_device(device).type
     return {"weights": file_digest(_weights_path(model, weights)), "variant": model,
@@ -371,7 +373,7 @@ def _budget_seconds(time_budget) -> Optional[float]:
     """``time_budget`` in seconds (a number or a duration string); None for none."""
     if time_budget is None:
         return None
-    from .rates import parse_seconds
+    from .estimators.rates import parse_seconds
 
     return parse_seconds(time_budget)
 
@@ -379,13 +381,13 @@ def _budget_seconds(time_budget) -> Optional[float]:
 def budget_rate(seconds: Optional[float], views: int = 1, model: Optional[str] = None,
                 weights=None, device: str = "auto", precision: str = "auto",
                 threads: Optional[int] = None):
-    """The :class:`pcnormal.rates.Rate` that converts a time budget of ``seconds`` into
+    """The :class:`pcnormal.estimators.rates.Rate` that converts a time budget of ``seconds`` into
     network patches for a MambaH-Fit job with these options: the rate stored for this machine
-    (:func:`pcnormal.rates.lookup`; compiled where the budget buys enough patches for the CPU
-    path to compile), else the conservative default; None where there is none (a GPU not
+    (:func:`pcnormal.estimators.rates.lookup`; compiled where the budget buys enough patches for the
+    CPU path to compile), else the conservative default; None where there is none (a GPU not
     measured yet, options that do not describe a runnable job)."""
-    from .inference import COMPILE_MIN_QUERIES
-    from .rates import default_rate, lookup, network_key
+    from .estimators.inference import COMPILE_MIN_QUERIES
+    from .estimators.rates import default_rate, lookup, network_key
 
     key = network_key(device, precision, threads, model, weights)
     if key is None:
@@ -402,7 +404,7 @@ def budget_rate(seconds: Optional[float], views: int = 1, model: Optional[str] =
 def _whole_cloud(points, index, targets, settings, network, threads, progress, phase, report,
                  cloud_points=None):
     """MambaH-Fit by the whole-cloud pipeline: the network at the points that need it."""
-    from .wholecloud import whole_cloud_normals
+    from .estimators.wholecloud import whole_cloud_normals
 
     if phase is None:                       # one plain progress callable: advance on transfer
         def phase(name, total):

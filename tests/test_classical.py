@@ -4,7 +4,7 @@ input."""
 import numpy as np
 import pytest
 
-from pcnormal.classical import (
+from pcnormal.estimators.classical import (
     DEFAULT_JET_K,
     DEFAULT_JET_ORDER,
     DEFAULT_PCA_K,
@@ -13,7 +13,7 @@ from pcnormal.classical import (
     pca_normals,
 )
 from pcnormal.neighbours import build_tree
-from pcnormal.synthetic import sphere
+from pcnormal.data.synthetic import sphere
 
 
 def angle_deg(pred, gt):

@@ -12,8 +12,8 @@ from click.testing import CliRunner
 
 from pcnormal import io
 from pcnormal.cli.main import cli
-from pcnormal.evaluate import angle_errors
-from pcnormal.synthetic import sphere
+from pcnormal.data.evaluate import angle_errors
+from pcnormal.data.synthetic import sphere
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -163,7 +163,7 @@ def test_fewer_points_than_k_warns_and_works(tmp_path):
 def rate_cache(tmp_path, monkeypatch):
     """The rates cache in a fresh folder (PCNORMAL_CACHE_DIR), any size of sample recorded. The
     C++ kernels are loaded first, from the real cache, so that they are not rebuilt there."""
-    from pcnormal import rates
+    from pcnormal.estimators import rates
     from pcnormal.models import kernels
 
     kernels.load()
@@ -175,7 +175,7 @@ def rate_cache(tmp_path, monkeypatch):
 
 def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_cache,
                                                                  tiny_weights):
-    from pcnormal import rates
+    from pcnormal.estimators import rates
 
     path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
     args = ["--method", "mambahfit", "--weights", tiny_weights, "--device", "cpu", "--threads", 1]
@@ -183,7 +183,7 @@ def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_
     assert rates.record(key, 40, 20.0)                    # 2 patches/s: minutes for 300 points
     res = run("estimate", path, "-o", tmp_path / "a.xyz", *args, "--time-budget", "0")
     assert res.exit_code == 0, res.output
-    from pcnormal.wholecloud import expected_share, settings_for
+    from pcnormal.estimators.wholecloud import expected_share, settings_for
 
     n = int(expected_share(settings_for("balanced"), 300) * 300)   # the network's share
     warning = [line for line in res.output.splitlines() if "take about" in line]
@@ -207,8 +207,8 @@ def test_time_budget_buys_network_points_at_the_stored_rate(tmp_path, rate_cache
     """The plan line says how many points get the network and why; the budget converts at the
     stored rate (2 patches/s here: nothing is timed to decide); a budget for every point is the
     --quality exact answer; --quality fast takes no budget unless given one."""
-    from pcnormal import rates
-    from pcnormal.wholecloud import plan_patches, settings_for
+    from pcnormal.estimators import rates
+    from pcnormal.estimators.wholecloud import plan_patches, settings_for
 
     path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
     args = ["--method", "mambahfit", "--weights", tiny_weights, "--device", "cpu", "--threads", 1,
@@ -255,7 +255,7 @@ def test_a_bad_time_budget_is_a_one_line_usage_error(tmp_path, value):
 
 def test_durations_in_seconds():
     from pcnormal.errors import PcnormalError
-    from pcnormal.rates import parse_seconds
+    from pcnormal.estimators.rates import parse_seconds
 
     for text, seconds in (("90s", 90), ("2m", 120), ("2min", 120), ("1h", 3600), ("150", 150),
                           ("1.5m", 90), ("1h30m", 5400), ("2m30s", 150), ("0", 0), ("off", 0),
@@ -268,7 +268,7 @@ def test_durations_in_seconds():
 
 def test_long_job_warning_threshold_and_text():
     from pcnormal.cli.estimate import LONG_JOB_SECONDS, long_job_message
-    from pcnormal.rates import DEFAULT_CPU_RATE, Rate, RateKey
+    from pcnormal.estimators.rates import DEFAULT_CPU_RATE, Rate, RateKey
 
     measured = Rate(10.0, True, RateKey("cpu x", "ours-l", "auto", 2, True))
     args = ("in.ply", 6000, 100_000, 1, False, "exact", False)
@@ -288,7 +288,7 @@ def test_long_job_warning_threshold_and_text():
 
 @pytest.mark.parametrize("content", [b"{broken", b'{"format": "pcnormal-rates", "rates": 5}'])
 def test_a_corrupt_rate_cache_never_stops_a_run(tmp_path, rate_cache, tiny_weights, content):
-    from pcnormal import rates
+    from pcnormal.estimators import rates
 
     rate_cache.mkdir()
     (rate_cache / "rates.json").write_bytes(content)
@@ -463,7 +463,7 @@ def test_benchmark_quality_scores_the_whole_cloud_pipeline(tmp_path):
     shares = [s["network_share"] for s in payload[0]["shapes"]]
     assert all(0 < x < 1 for x in shares) and payload[0]["options"]["quality"] == "balanced"
     # the same run at the query points equals a whole-cloud run read at those points
-    from pcnormal.datasets import load_shape
+    from pcnormal.data.meshes import load_shape
     from pcnormal.estimate import estimate
     shape = load_shape(data, "ball")
     whole = estimate(shape.points, method="mambahfit", weights=wfile, precision="fp32")
@@ -597,7 +597,7 @@ def test_cli_choices_match_the_library():
     agree."""
     import click
 
-    from pcnormal.inference import MAX_VIEWS
+    from pcnormal.estimators.inference import MAX_VIEWS
     from pcnormal.models.config import VARIANTS
     from pcnormal.train import AUGMENTS
 

@@ -11,7 +11,7 @@ import torch
 from click.testing import CliRunner
 
 import pcnormal
-from pcnormal import rates
+from pcnormal.estimators import rates
 from pcnormal.cli.main import cli
 
 
@@ -32,7 +32,7 @@ def cache(tmp_path, monkeypatch):
 def test_json_fields_match_the_library(cache):
     from pcnormal.estimate import VARIANTS, default_method, resolve_weights, shipped_weights
     from pcnormal.fastpath import resolve_fast_precision
-    from pcnormal.inference import resolve_device, resolve_precision
+    from pcnormal.estimators.inference import resolve_device, resolve_precision
 
     res = run("--json", "--no-bench", "--no-build", "--threads", 3)
     assert res.exit_code == 0, res.output

@@ -1,4 +1,4 @@
-"""PCPNet-layout reading and mesh sampling (pcnormal.datasets)."""
+"""PCPNet-layout reading and mesh sampling (pcnormal.data.meshes)."""
 from __future__ import annotations
 
 import os
@@ -7,9 +7,9 @@ import stat
 import numpy as np
 import pytest
 
-from pcnormal import datasets as ds
+from pcnormal.data import meshes as ds
 from pcnormal.errors import InputError
-from pcnormal.synthetic import sphere
+from pcnormal.data.synthetic import sphere
 
 
 def write_cloud(folder, name, points, normals, pidx=None):

@@ -1,4 +1,5 @@
-"""pcnormal.device: the one device and precision resolver (inference, fast path, training)."""
+"""pcnormal.runtime.device: the one device and precision resolver (inference, fast path,
+training)."""
 
 import ast
 import subprocess
@@ -8,13 +9,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from pcnormal import device as dv
+from pcnormal.runtime import device as dv
 from pcnormal.errors import InputError, PcnormalError
 
 CPU, CUDA = torch.device("cpu"), torch.device("cuda")
 PKG = Path(__file__).resolve().parents[1] / "pcnormal"
 
-# The callers, by the keywords each passes (see pcnormal.device's docstring).
+# The callers, by the keywords each passes (see pcnormal.runtime.device's docstring).
 MODEL = {}                                            # inference.py, the plain model
 FAST = {"fast": "inference"}                          # fastpath.InferenceFn
 STEP = {"fast": "training"}                           # fastpath.TrainStep
@@ -146,13 +147,13 @@ def test_imports_run_one_way():
     and device imports neither."""
     for path in sorted((PKG / "fastpath").glob("*.py")) + [PKG / "device.py"]:
         mods = set(_imports(path))
-        assert not any(m.startswith("pcnormal.inference") for m in mods), (path, mods)
+        assert not any(m.startswith("pcnormal.estimators.inference") for m in mods), (path, mods)
         if path.name == "device.py":
             assert not any(m.startswith("pcnormal.fastpath") for m in mods), mods
     assert "pcnormal.fastpath" in set(_imports(PKG / "inference.py"))
 
 
-@pytest.mark.parametrize("module", ["pcnormal.fastpath.runner", "pcnormal.inference"])
+@pytest.mark.parametrize("module", ["pcnormal.fastpath.runner", "pcnormal.estimators.inference"])
 def test_each_side_imports_alone_in_a_fresh_interpreter(module):
     run = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True,
                          text=True, timeout=120)

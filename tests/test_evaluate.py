@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from pcnormal.errors import InputError
-from pcnormal.evaluate import (BenchmarkResult, ShapeResult, angle_errors, base_name, category_of,
-                               first_queries, format_comparison, format_table, load_results,
-                               paired_difference, pgp, rmse)
+from pcnormal.data.evaluate import (BenchmarkResult, ShapeResult, angle_errors, base_name,
+                                    category_of, first_queries, format_comparison, format_table,
+                                    load_results, paired_difference, pgp, rmse)
 
 SUFFIXES = ("", "_noise_white_1.00e-02", "_noise_white_5.00e-02", "_noise_white_1.00e-01",
             "_ddist_minmax_layers", "_ddist_minmax")

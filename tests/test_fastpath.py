@@ -13,13 +13,13 @@ import torch
 import torch.nn.functional as F
 
 from pcnormal import fastpath
-from pcnormal.evaluate import angle_errors
-from pcnormal.inference import cpu_has_bf16
+from pcnormal.data.evaluate import angle_errors
+from pcnormal.estimators.inference import cpu_has_bf16
 from pcnormal.models import build_model, kernels, load_weights
 from pcnormal.models.mamba import selective_scan_cpp, selective_scan_ref
 from pcnormal.models.mambahfit import knn_indices
 from pcnormal.neighbours import build_tree
-from pcnormal.patches import extract_patches
+from pcnormal.estimators.patches import extract_patches
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "mambahfit-ours-l.safetensors"
 needs_kernels = pytest.mark.skipif(not kernels.available(),
@@ -335,7 +335,7 @@ def test_inference_fn_shared_across_threads_gives_the_serial_results():
 
 def test_precision_resolution():
     cpu = torch.device("cpu")
-    from pcnormal.inference import cpu_has_bf16
+    from pcnormal.estimators.inference import cpu_has_bf16
 
     hw = cpu_has_bf16()
     assert fastpath.resolve_fast_precision("auto", cpu) == ("fast" if hw else "fp32")  # checked

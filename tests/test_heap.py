@@ -1,6 +1,6 @@
-"""pcnormal.heap: with keep_freed_memory, a large buffer freed and allocated again reuses its
-pages instead of faulting in new ones (glibc only). Each case runs in a fresh interpreter,
-since the policy is process-wide."""
+"""pcnormal.runtime.heap: with keep_freed_memory, a large buffer freed and allocated again reuses
+its pages instead of faulting in new ones (glibc only). Each case runs in a fresh interpreter, since
+the policy is process-wide."""
 import json
 import os
 import platform
@@ -14,7 +14,7 @@ pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc
 # Allocate, touch and free a 64 MiB tensor 20 times; report the page faults of the last 10.
 PROBE = """
 import json, resource, sys, torch
-from pcnormal.heap import keep_freed_memory
+from pcnormal.runtime.heap import keep_freed_memory
 applied = keep_freed_memory() if sys.argv[1] == "keep" else None
 def once():
     t = torch.empty(16 * 2**20, dtype=torch.float32)

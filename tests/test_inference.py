@@ -7,11 +7,12 @@ import torch
 import importlib
 
 from pcnormal.errors import PcnormalError
-from pcnormal.inference import cpu_has_bf16, mambahfit_normals, resolve_device, resolve_precision
+from pcnormal.estimators.inference import (cpu_has_bf16, mambahfit_normals, resolve_device,
+                                           resolve_precision)
 from pcnormal.models import build_model, load_weights, save_weights
 from pcnormal.neighbours import build_tree
-from pcnormal.patches import extract_patches, to_world
-from pcnormal.synthetic import sphere
+from pcnormal.estimators.patches import extract_patches, to_world
+from pcnormal.data.synthetic import sphere
 
 est = importlib.import_module("pcnormal.estimate")   # the module (the package exports the function)
 
@@ -59,8 +60,8 @@ def test_query_subset_and_patch_size_override(model):
 
 
 def test_views_average_flipped_frames(model):
-    from pcnormal.inference import average_views
-    from pcnormal.patches import FRAME_FLIPS, flip_frames
+    from pcnormal.estimators.inference import average_views
+    from pcnormal.estimators.patches import FRAME_FLIPS, flip_frames
 
     pts = sphere(300, seed=2)[0]
     q = np.arange(0, 300, 7)
@@ -136,7 +137,7 @@ def test_device_and_precision_resolution():
 def test_network_threads_leave_busy_cores_alone(monkeypatch):
     import os
 
-    from pcnormal.threads import network_threads
+    from pcnormal.runtime.threads import network_threads
 
     cpus = len(os.sched_getaffinity(0))
     monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.1, 0.1))

@@ -11,8 +11,8 @@ from click.testing import CliRunner
 from pcnormal import io as pio
 from pcnormal.cli.main import cli
 from pcnormal.errors import InputError
-from pcnormal.evaluate import angle_errors
-from pcnormal.synthetic import sphere
+from pcnormal.data.evaluate import angle_errors
+from pcnormal.data.synthetic import sphere
 
 laspy = pytest.importorskip("laspy")
 

@@ -9,8 +9,8 @@ from click.testing import CliRunner
 
 from pcnormal.cli.main import cli
 from pcnormal.estimate import estimate
-from pcnormal.netcache import NetworkCache
-from pcnormal.synthetic import sphere
+from pcnormal.estimators.netcache import NetworkCache
+from pcnormal.data.synthetic import sphere
 
 
 class Counting:

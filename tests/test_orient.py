@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from pcnormal.classical import pca_normals
+from pcnormal.estimators.classical import pca_normals
 from pcnormal.neighbours import build_tree
-from pcnormal.orient import _path_products, _path_products_reference, orient
-from pcnormal.synthetic import box, sphere, torus
+from pcnormal.orientation.orient import _path_products, _path_products_reference, orient
+from pcnormal.data.synthetic import box, sphere, torus
 
 
 def scramble(n, seed=1):

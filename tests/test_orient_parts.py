@@ -1,20 +1,20 @@
 """Orientation per part: closed parts outward, open ones (single-view scans) towards the sensor.
 
-Scenes come from :mod:`pcnormal.scans` (exact ray casts, so the truth is exact: a visible surface
-faces the sensor) and :mod:`pcnormal.synthetic`; normals are PCA's, signs scrambled.
+Scenes come from :mod:`pcnormal.data.scans` (exact ray casts, so the truth is exact: a visible
+surface faces the sensor) and :mod:`pcnormal.data.synthetic`; normals are PCA's, signs scrambled.
 """
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from pcnormal import io, scans, synthetic
-from pcnormal.classical import pca_normals
+from pcnormal.estimators.classical import pca_normals
 from pcnormal.cli.main import cli
 from pcnormal.estimate import estimate
 from pcnormal.neighbours import build_tree
-from pcnormal.orient import orient
-from pcnormal.parts import GRAZING_COS, PartReport, boundary_mask
-from pcnormal.sensor import file_viewpoint, find_sensor, in_sensor_frame
+from pcnormal.orientation.orient import orient
+from pcnormal.orientation.parts import GRAZING_COS, PartReport, boundary_mask
+from pcnormal.orientation.sensor import file_viewpoint, find_sensor, in_sensor_frame
 
 
 def _scrambled(points, k=30, seed=0):
@@ -221,8 +221,8 @@ def test_a_given_viewpoint_is_obeyed_even_where_the_origin_is_rejected():
 
 
 def test_sensor_evidence_of_real_and_false_origins():
-    from pcnormal.orient import consistent_guide
-    from pcnormal.sensor import confirms, sensor_evidence
+    from pcnormal.orientation.orient import consistent_guide
+    from pcnormal.orientation.sensor import confirms, sensor_evidence
 
     cam = np.array([0.0, -4.0, 2.0])
     p, _ = scans.raycast(_scene_floor_box(), cam, scans.camera_rays(-cam + [0, 0, 0.4],

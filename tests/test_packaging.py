@@ -26,7 +26,7 @@ from click.testing import CliRunner
 from pcnormal.cli import options
 from pcnormal.cli.main import cli
 from pcnormal.models import kernels
-from pcnormal.synthetic import sphere
+from pcnormal.data.synthetic import sphere
 
 est = importlib.import_module("pcnormal.estimate")   # the module, not the function
 

@@ -1,4 +1,5 @@
-"""Data-parallel training (pcnormal.parallel, ``TrainConfig.processes``): forked ranks over gloo.
+"""Data-parallel training (pcnormal.runtime.parallel, ``TrainConfig.processes``): forked ranks over
+gloo.
 
 The maths is checked on a model without BatchNorm, where P processes on shards must give exactly
 the update of one process on the whole batch; the training loop is checked end to end on the
@@ -15,7 +16,7 @@ import torch
 
 from pcnormal import train as tr
 from pcnormal.errors import InputError
-from pcnormal.parallel import apply_step, fork_group
+from pcnormal.runtime.parallel import apply_step, fork_group
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_train import (assert_same_params, config, cube_meshes, redraw_config,  # noqa: E402

@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from pcnormal.neighbours import build_tree
-from pcnormal.patches import extract_patches, pca_frames, to_world
+from pcnormal.estimators.patches import extract_patches, pca_frames, to_world
 
 
 def _surface(n=3000, seed=0):
@@ -129,7 +129,7 @@ def test_rotation_invariance_through_the_model():
 
 
 def test_frame_flips_are_valid_frames_and_their_own_inverse():
-    from pcnormal.patches import FRAME_FLIPS, flip_frames
+    from pcnormal.estimators.patches import FRAME_FLIPS, flip_frames
 
     np.testing.assert_array_equal(FRAME_FLIPS[0], [1, 1, 1])
     assert len(np.unique(FRAME_FLIPS, axis=0)) == 4 and (FRAME_FLIPS[:, 2] == 1).all()

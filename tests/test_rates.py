@@ -1,4 +1,5 @@
-"""The cache folder rule and the measured network rates (pcnormal.cache, pcnormal.rates)."""
+"""The cache folder rule and the measured network rates (pcnormal.runtime.cache,
+pcnormal.estimators.rates)."""
 from __future__ import annotations
 
 import json
@@ -6,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from pcnormal import rates
-from pcnormal.cache import cache_dir
+from pcnormal.estimators import rates
+from pcnormal.runtime.cache import cache_dir
 
 
 @pytest.fixture()
@@ -57,14 +58,14 @@ def test_prediction_from_a_stored_rate(cache):
 
 
 def test_default_rate_without_a_measurement(cache, monkeypatch):
-    monkeypatch.setattr("pcnormal.inference.cpu_has_bf16", lambda: True)
+    monkeypatch.setattr("pcnormal.estimators.inference.cpu_has_bf16", lambda: True)
     seconds, rate = rates.predict(key(), 400)
     assert not rate.measured and rate.key is None
     assert rate.patches_per_s == rates.DEFAULT_CPU_RATE["bf16"]
     assert seconds == pytest.approx(400 / rates.DEFAULT_CPU_RATE["bf16"])
     assert rates.predict(key(precision="fp32"), 400)[1].patches_per_s == \
         rates.DEFAULT_CPU_RATE["fp32"]
-    monkeypatch.setattr("pcnormal.inference.cpu_has_bf16", lambda: False)
+    monkeypatch.setattr("pcnormal.estimators.inference.cpu_has_bf16", lambda: False)
     assert rates.predict(key(), 400)[1].patches_per_s == rates.DEFAULT_CPU_RATE["fp32"]
     assert rates.predict(key(machine="cuda NVIDIA H100"), 10 ** 6) == (None, None)
 
@@ -108,7 +109,7 @@ def test_too_small_a_sample_is_not_recorded(cache):
 
 
 def test_rate_meter_times_from_the_second_batch(cache, monkeypatch):
-    from pcnormal.inference import COMPILE_MIN_QUERIES
+    from pcnormal.estimators.inference import COMPILE_MIN_QUERIES
 
     now = [0.0]
     meter = rates.RateMeter(views=2, clock=lambda: now[0])

@@ -1,10 +1,10 @@
-"""pcnormal.synthetic: the analytic clouds lie on their surfaces, with exact outward unit
+"""pcnormal.data.synthetic: the analytic clouds lie on their surfaces, with exact outward unit
 normals."""
 
 import numpy as np
 import pytest
 
-from pcnormal.synthetic import box, sphere, torus
+from pcnormal.data.synthetic import box, sphere, torus
 
 SHAPES = {"sphere": sphere, "torus": torus, "box": box}
 

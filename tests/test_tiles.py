@@ -355,12 +355,12 @@ def test_unreachable_scheduler_is_one_line(torus, monkeypatch):
 
 @pytest.mark.parametrize("floor", [False, True])
 def test_tiles_reject_an_object_centred_origin_as_untiled(floor):
-    """The sensor check (pcnormal.sensor.confirms) on the tiles' summed evidence: a single view
-    of an object with the origin just below its base is not in its sensor's frame, tiled or
-    not (the orientation of test_orient_parts' object-centred scans)."""
-    from pcnormal import scans
-    from pcnormal.orient import orient
-    from pcnormal.parts import PartReport
+    """The sensor check (pcnormal.orientation.sensor.confirms) on the tiles' summed evidence: a
+    single view of an object with the origin just below its base is not in its sensor's frame, tiled
+    or not (the orientation of test_orient_parts' object-centred scans)."""
+    from pcnormal.data import scans
+    from pcnormal.orientation.orient import orient
+    from pcnormal.orientation.parts import PartReport
     from pcnormal.tiles import orient_tiled
 
     boxes = [((-1.0, -1.0, 0.0), (1.0, -0.6, 1.0)), ((-1.0, 0.6, 0.0), (1.0, 1.0, 1.0)),

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from pcnormal import train as tr
-from pcnormal.datasets import load_dataset
+from pcnormal.data.meshes import load_dataset
 from pcnormal.errors import InputError
 from pcnormal.lab import transfer
 from pcnormal.train import loop as train_loop
@@ -157,7 +157,7 @@ def test_training_lowers_the_loss(data_dir, tmp_path, step):
 
 
 def test_flip_augmentation_flips_frames_deterministically(data_dir, tmp_path):
-    from pcnormal.patches import FRAME_FLIPS, flip_frames
+    from pcnormal.estimators.patches import FRAME_FLIPS, flip_frames
 
     cfg = config(data_dir, tmp_path / "run", augment="flips")
     ts = tr.TrainingSet(load_dataset(data_dir, "train.txt"), min_points=N)
@@ -367,7 +367,7 @@ def test_curve_png_when_matplotlib_is_installed(data_dir, tmp_path):
 @pytest.mark.parametrize("with_val", [False, True])
 def test_curve_png_with_epoch_means_and_validation(tmp_path, with_val):
     pytest.importorskip("matplotlib")
-    from pcnormal.runlog import CURVE, plot_curve
+    from pcnormal.runtime.runlog import CURVE, plot_curve
 
     rows = [{"kind": "train", "step": i + 1, "epoch": i // 60, "patches_seen": 64 * (i + 1),
              "loss": 0.04 - 1e-4 * i, "lr": 5e-4 if i < 60 else 1e-4} for i in range(120)]

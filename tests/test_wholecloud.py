@@ -1,5 +1,5 @@
-"""The whole-cloud pipeline (pcnormal.wholecloud): the network at a few points, its accuracy
-carried to the rest. Most tests use an oracle "network" (the exact normals of an analytic
+"""The whole-cloud pipeline (pcnormal.estimators.wholecloud): the network at a few points, its
+accuracy carried to the rest. Most tests use an oracle "network" (the exact normals of an analytic
 shape), so that what is tested is where the network runs and how its answers are carried."""
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pcnormal import classical, wholecloud as wc
+from pcnormal.estimators import classical, wholecloud as wc
 from pcnormal.errors import PcnormalError
 from pcnormal.estimate import estimate
-from pcnormal.evaluate import angle_errors
+from pcnormal.data.evaluate import angle_errors
 from pcnormal.neighbours import build_tree
-from pcnormal.synthetic import box, sphere
+from pcnormal.data.synthetic import box, sphere
 
 REPO = Path(__file__).resolve().parents[1]
 WEIGHTS = REPO / "weights" / "mambahfit-ours-l.safetensors"
@@ -316,7 +316,7 @@ def test_network_points_follow_budget_times_rate(monkeypatch, n, tolerance):
 
 
 def wc_seconds(value):
-    from pcnormal.rates import parse_seconds
+    from pcnormal.estimators.rates import parse_seconds
 
     return parse_seconds(value)
 

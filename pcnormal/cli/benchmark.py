@@ -5,13 +5,13 @@ from pathlib import Path
 
 import click
 
-from ..datasets import read_list
+from ..data.meshes import read_list
 from ..errors import InputError
 from ..estimate import METHODS, QUALITIES, estimate
-from ..evaluate import (best_per_shape, format_pgp, format_shapes, format_shares, format_table,
-                        run_benchmark)
-from ..progress import progress_bar
-from ..wholecloud import WholeCloudReport
+from ..data.evaluate import (best_per_shape, format_pgp, format_shapes, format_shares,
+                             format_table, run_benchmark)
+from ..runtime.progress import progress_bar
+from ..estimators.wholecloud import WholeCloudReport
 from . import options
 
 
@@ -63,7 +63,7 @@ def benchmark_cmd(data_dir, list_file, methods, ks, max_queries, json_path, keep
     names = read_list(list_path)
     budget = {}
     if "mambahfit" in (methods or ()) and quality != "exact":
-        from ..wholecloud import DEFAULT_TIME_BUDGET
+        from ..estimators.wholecloud import DEFAULT_TIME_BUDGET
         from .estimate import _budget_rate, _budget_words
 
         seconds = time_budget if time_budget is not None else DEFAULT_TIME_BUDGET[quality]

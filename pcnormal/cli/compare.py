@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from ..errors import InputError
-from ..evaluate import format_comparison, load_results, paired_difference
+from ..data.evaluate import format_comparison, load_results, paired_difference
 from . import options
 
 

@@ -7,17 +7,18 @@ from pathlib import Path
 import click
 
 from .. import io
-from ..classical import DEFAULT_PCA_K
+from ..estimators.classical import DEFAULT_PCA_K
 from ..errors import InputError
 from ..estimate import METHODS, ORIENTATIONS, QUALITIES, default_method, estimate, \
     fallback_notice
-from ..progress import phase_progress, progress_bar
-from ..wholecloud import DEFAULT_TIME_BUDGET
+from ..runtime.progress import phase_progress, progress_bar
+from ..estimators.wholecloud import DEFAULT_TIME_BUDGET
 from . import options
 
 FORMATS = ["ply", "xyz", "pcd", "las", "laz"]
 # A MambaH-Fit job whose network part is predicted to take longer than this gets a warning: the
-# prediction uses the rate measured on this machine (pcnormal.rates), else a conservative default.
+# prediction uses the rate measured on this machine (pcnormal.estimators.rates), else a conservative
+# default.
 LONG_JOB_SECONDS = 60.0
 
 
@@ -228,7 +229,7 @@ def _estimate_files(inputs, outputs, method, *, k, order, orient, viewpoint, inp
                     output_format, drop_invalid, overwrite, work_dir, tiled, quiet,
                     **network) -> None:
     """Tiles on files: read and written in chunks (:func:`pcnormal.tiles.estimate_files`)."""
-    from ..parts import PartReport
+    from ..orientation.parts import PartReport
     from ..tiles import estimate_files
 
     network = dict(network)
@@ -265,8 +266,8 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
                   viewpoint, input_format, output_format, drop_invalid, overwrite, quality, model,
                   weights, device, batch_size, precision, views, threads, quiet,
                   tiled=None, time_budget=None) -> None:
-    from ..parts import PartReport
-    from ..wholecloud import WholeCloudReport, budget_patches, plan_patches, settings_for
+    from ..orientation.parts import PartReport
+    from ..estimators.wholecloud import WholeCloudReport, budget_patches, plan_patches, settings_for
 
     cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
     query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
@@ -294,8 +295,8 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
                                                    time_budget, rate, views), err=True)
     key = None
     if method == "mambahfit":
-        from ..inference import COMPILE_MIN_QUERIES
-        from ..rates import network_key
+        from ..estimators.inference import COMPILE_MIN_QUERIES
+        from ..estimators.rates import network_key
 
         key = network_key(device, precision, threads, model, weights,
                           compiled=n_patches >= COMPILE_MIN_QUERIES)
@@ -370,7 +371,7 @@ def _budget_rate(seconds, network: dict):
 
 
 def _rate_source(rate) -> str:
-    """Where a :class:`pcnormal.rates.Rate` comes from, in words."""
+    """Where a :class:`pcnormal.estimators.rates.Rate` comes from, in words."""
     if rate.measured:
         k = rate.key
         return (f"measured on this machine, {k.threads} thread{'s' if k.threads != 1 else ''}"
@@ -380,7 +381,7 @@ def _rate_source(rate) -> str:
 
 def _budget_words(seconds, rate, views) -> str:
     """``time budget 3.0 min buys 7,200 patches at 40.0 patches/s (source)``."""
-    from ..wholecloud import budget_patches
+    from ..estimators.wholecloud import budget_patches
 
     if rate is None:
         return (f"time budget {_seconds(seconds)} not used: no network rate is known for "
@@ -414,10 +415,11 @@ def plan_message(input_path, quality, n_points, plan, bought, seconds, rate, vie
 
 
 def _rate_meter(key, views):
-    """A :class:`pcnormal.rates.RateMeter` for a MambaH-Fit run with a rate key, else None."""
+    """A :class:`pcnormal.estimators.rates.RateMeter` for a MambaH-Fit run with a rate key, else
+    None."""
     if key is None:
         return None
-    from ..rates import RateMeter
+    from ..estimators.rates import RateMeter
 
     return RateMeter(views=views, device_type=key.machine.split(" ", 1)[0])
 
@@ -427,7 +429,7 @@ def _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, qu
     :data:`LONG_JOB_SECONDS` (see :func:`long_job_message`)."""
     if key is None or quiet:
         return
-    from ..rates import predict
+    from ..estimators.rates import predict
 
     seconds, rate = predict(key, n_patches * views)
     message = long_job_message(input_path, seconds, rate, n_patches, n_query, views, whole,
@@ -439,7 +441,7 @@ def _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, qu
 def long_job_message(input_path, seconds, rate, n_patches, n_query, views, whole, quality,
                      has_query) -> "str | None":
     """The warning for a predicted ``seconds`` of network time at ``rate``
-    (:class:`pcnormal.rates.Rate`), or None at or below :data:`LONG_JOB_SECONDS`."""
+    (:class:`pcnormal.estimators.rates.Rate`), or None at or below :data:`LONG_JOB_SECONDS`."""
     if seconds is None or rate is None or not seconds > LONG_JOB_SECONDS:
         return None
     what = (f"about {n_patches:,} network patches for {n_query:,} points (--quality {quality})"

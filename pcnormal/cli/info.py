@@ -4,8 +4,8 @@ Everything is read through the library's own functions (versions, the CPU's flag
 precision ``pcnormal estimate`` would use, the C++ kernels, the weights it would load), so the
 report says what a run would do. Unless ``--no-bench``, it also times the default model on a
 synthetic cloud through the same inference path as ``pcnormal estimate`` (eager: compiling would
-take half a minute) and stores the rate in the cache (:mod:`pcnormal.rates`), where the time
-warning of ``pcnormal estimate`` finds it.
+take half a minute) and stores the rate in the cache (:mod:`pcnormal.estimators.rates`), where the
+time warning of ``pcnormal estimate`` finds it.
 """
 from __future__ import annotations
 
@@ -68,13 +68,13 @@ def collect(skip_bench=None, build: bool = True, model=None, weights=None,
     import torch
 
     from .. import __version__
-    from ..cache import cache_dir
+    from ..runtime.cache import cache_dir
     from ..estimate import VARIANTS, default_method, resolve_weights, shipped_weights
     from ..errors import PcnormalError
     from ..fastpath import resolve_fast_precision
-    from ..inference import resolve_device, resolve_precision
-    from ..rates import cpu_model, key_flags, rates_path
-    from ..threads import network_threads
+    from ..estimators.inference import resolve_device, resolve_precision
+    from ..estimators.rates import cpu_model, key_flags, rates_path
+    from ..runtime.threads import network_threads
 
     out = {"pcnormal": __version__, "python": platform.python_version(),
            "numpy": numpy.__version__, "scipy": scipy.__version__, "torch": torch.__version__}
@@ -120,22 +120,22 @@ def collect(skip_bench=None, build: bool = True, model=None, weights=None,
 def measure(model=None, weights=None, threads=None, seconds: float = None,
             device: str = "auto") -> dict:
     """Patches/s of MambaH-Fit on a synthetic torus through :func:`pcnormal.estimate` (one
-    query per patch, eager: under :data:`~pcnormal.inference.COMPILE_MIN_QUERIES` per call),
-    stored in the cache (:mod:`pcnormal.rates`).
+    query per patch, eager: under :data:`~pcnormal.estimators.inference.COMPILE_MIN_QUERIES` per
+    call), stored in the cache (:mod:`pcnormal.estimators.rates`).
 
     A warm-up call loads the model and the kernels and runs the precision check; then timed
     calls in batches of :data:`BENCH_BATCH` run until their measured batches (all but each
-    call's first, as :class:`pcnormal.rates.RateMeter` counts) add up to ``seconds``.
+    call's first, as :class:`pcnormal.estimators.rates.RateMeter` counts) add up to ``seconds``.
     """
     import numpy as np
 
     from ..errors import PcnormalError
     from ..estimate import estimate
-    from ..inference import resolve_device
+    from ..estimators.inference import resolve_device
     from ..neighbours import build_tree
-    from ..rates import RateMeter, network_key, record
-    from ..synthetic import torus
-    from ..threads import network_threads
+    from ..estimators.rates import RateMeter, network_key, record
+    from ..data.synthetic import torus
+    from ..runtime.threads import network_threads
 
     seconds = BENCH_SECONDS if seconds is None else float(seconds)
     t = int(threads) if threads is not None else network_threads()
@@ -172,13 +172,13 @@ def measure(model=None, weights=None, threads=None, seconds: float = None,
 
 def _fast_precision(model, weights, dev):
     """The precision the fast path chose for the timed model ("auto" resolves per model)."""
-    from ..inference import resolve_precision
+    from ..estimators.inference import resolve_precision
 
     if dev.type != "cpu":
         return resolve_precision("auto", dev)
     try:
         from ..estimate import _load_cached, resolve_weights
-        from ..inference import _fast_fn
+        from ..estimators.inference import _fast_fn
 
         net = _load_cached(resolve_weights(model or "ours-l", weights), model)
         return _fast_fn(net, "auto", False).precision
@@ -188,7 +188,7 @@ def _fast_precision(model, weights, dev):
 
 def flatten(report: dict):
     """(name, value) lines for the plain output."""
-    from ..rates import KEY_FLAGS
+    from ..estimators.rates import KEY_FLAGS
 
     for name in ("pcnormal", "python", "numpy", "scipy", "torch"):
         yield name, report[name]

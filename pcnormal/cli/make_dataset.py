@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from ..progress import progress_bar, stderr_console
+from ..runtime.progress import progress_bar, stderr_console
 from . import options
 
 
@@ -50,7 +50,7 @@ def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretc
     density copies (subsets of the clean cloud, about 50-65% of it), each with a 5000-point
     .pidx, and testset_all.txt plus one testset_*.txt per category.
     """
-    from ..datasets import ANALYTIC_SHAPES, find_meshes, make_benchmark, make_dataset
+    from ..data.meshes import ANALYTIC_SHAPES, find_meshes, make_benchmark, make_dataset
 
     if analytic and not benchmark:
         raise click.UsageError("--analytic applies to --benchmark only")
@@ -61,7 +61,7 @@ def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretc
                                "--stretched-copies (the sensors decide the points)")
     n_meshes = len(find_meshes(meshes_dir))
     if scans:
-        from ..scan_data import make_scan_benchmark, make_scan_dataset
+        from ..data.scan_data import make_scan_benchmark, make_scan_dataset
 
         with progress_bar("scanning meshes", total=n_meshes, quiet=quiet) as bar:
             if benchmark:

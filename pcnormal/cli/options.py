@@ -8,7 +8,7 @@ import sys
 import click
 
 from ..errors import PcnormalError
-from ..heap import keep_freed_memory
+from ..runtime.heap import keep_freed_memory
 
 
 class _WarningLines(logging.Handler):
@@ -69,13 +69,13 @@ views = click.option("--views", type=click.IntRange(1, 4), default=1, show_defau
 
 class Duration(click.ParamType):
     """A duration for ``--time-budget``: seconds, or a number with a unit (90s, 2m, 1h, 1h30m;
-    :func:`pcnormal.rates.parse_seconds`), as seconds; a bad one is click's one-line usage
-    error."""
+    :func:`pcnormal.estimators.rates.parse_seconds`), as seconds; a bad one is click's one-line
+    usage error."""
 
     name = "DURATION"
 
     def convert(self, value, param, ctx):
-        from ..rates import parse_seconds
+        from ..estimators.rates import parse_seconds
 
         try:
             return parse_seconds(value)
@@ -104,9 +104,9 @@ def network(fn):
 
 def network_heap(method: str) -> None:
     """Before MambaH-Fit runs in the CLI's own process: keep the C heap's freed memory for reuse
-    (:func:`pcnormal.heap.keep_freed_memory`), since every batch allocates and frees the same
-    large buffers. The library leaves a caller's heap alone; the CLI owns its process. Measured
-    in ``benchmarks/infer_heap_ab.py`` (see ``pcnormal.heap``)."""
+    (:func:`pcnormal.runtime.heap.keep_freed_memory`), since every batch allocates and frees the
+    same large buffers. The library leaves a caller's heap alone; the CLI owns its process. Measured
+    in ``benchmarks/infer_heap_ab.py`` (see ``pcnormal.runtime.heap``)."""
     if method == "mambahfit":
         keep_freed_memory()
 

@@ -6,7 +6,7 @@ import contextlib
 import click
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from ..progress import stderr_console
+from ..runtime.progress import stderr_console
 from . import options
 
 

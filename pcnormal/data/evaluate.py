@@ -7,7 +7,7 @@ Conventions:
 - Categories follow PCPNet's file names: clean ("None"), white noise at 0.12% / 0.6% / 1.2% of
   the bounding-box diagonal ("Low"/"Med"/"High"), striped and gradient density ("Stripe"/"Grad").
   The table's "Avg" is the mean of the six category means, as in the paper.
-- The scan benchmark (:mod:`pcnormal.scan_data`) adds its own categories, by the same rule
+- The scan benchmark (:mod:`pcnormal.data.scan_data`) adds its own categories, by the same rule
   (name suffixes): "CamLow", "CamHigh", "LiDAR", "Merged"; a table shows the categories its
   results hold ("Avg" over those).
 """
@@ -140,7 +140,7 @@ class BenchmarkResult:
 
 def load_results(path: str | Path) -> list[BenchmarkResult]:
     """The results a ``pcnormal benchmark --json`` file holds, one per method."""
-    from .errors import InputError
+    from ..errors import InputError
 
     try:
         payload = json.loads(Path(path).read_text())
@@ -193,7 +193,7 @@ def paired_difference(base: BenchmarkResult, other: BenchmarkResult, resamples: 
     compared on the first queries both measured (:func:`first_queries`; ``n_truncated``).
     Deterministic for a given ``seed``.
     """
-    from .errors import InputError
+    from ..errors import InputError
 
     a = {s.name: s for s in base.shapes}
     b = {s.name: s for s in other.shapes}
@@ -317,8 +317,8 @@ def run_benchmark(data_dir: str | Path, names: Sequence[str],
     keeps each query's unoriented error (degrees, to 1e-4) in :attr:`ShapeResult.errors`.
     ``pass_name`` calls ``estimator(points, query_idx, name)`` instead, with the shape's name.
     """
-    from .datasets import load_shape
-    from .errors import InputError
+    from .meshes import load_shape
+    from ..errors import InputError
 
     result = BenchmarkResult(method=method, options=dict(options or {}))
     for name in names:

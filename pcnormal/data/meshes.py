@@ -38,7 +38,7 @@ from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 PathLike = Union[str, os.PathLike]
 

@@ -4,8 +4,8 @@ training sets.
 Users' clouds are scans, not uniform samples of surfaces: a grid of rays, spacing stretched where a
 surface is seen at a grazing angle, noise along the line of sight, depth discontinuities at
 silhouettes, holes in shadow, views merged after registration. :func:`make_scan_benchmark` scans
-every mesh of a folder with the scanner model of :mod:`pcnormal.scans` in four ways, one category
-each (:data:`SCAN_KINDS`):
+every mesh of a folder with the scanner model of :mod:`pcnormal.data.scans` in four ways, one
+category each (:data:`SCAN_KINDS`):
 
 ``CamLow`` (``_scan_cam_low``)
     one 640 x 480 depth-camera view (57 x 43 degrees), the object's silhouette filling about 80 %
@@ -47,10 +47,10 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import scans
-from .datasets import (BenchmarkMeshSampler, PathLike, _eval_indices, _write_table,
-                       benchmark_corner_normals, corner_normals, find_meshes, normalisation,
-                       output_folder, read_mesh, write_shape, write_test_lists)
-from .errors import InputError
+from .meshes import (BenchmarkMeshSampler, PathLike, _eval_indices, _write_table,
+                     benchmark_corner_normals, corner_normals, find_meshes, normalisation,
+                     output_folder, read_mesh, write_shape, write_test_lists)
+from ..errors import InputError
 
 __all__ = ["ScanKind", "SCAN_KINDS", "SCAN_LISTS", "scan_clouds", "make_scan_benchmark",
            "training_scan_settings", "make_scan_dataset"]
@@ -58,7 +58,7 @@ __all__ = ["ScanKind", "SCAN_KINDS", "SCAN_LISTS", "scan_clouds", "make_scan_ben
 
 @dataclass(frozen=True)
 class ScanKind:
-    suffix: str     # cloud-name suffix (also its category, see pcnormal.evaluate)
+    suffix: str     # cloud-name suffix (also its category, see pcnormal.data.evaluate)
     category: str
     list_file: str
 

@@ -43,7 +43,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .neighbours import KNNIndex, batch_size_for, build_tree
+from ..neighbours import KNNIndex, batch_size_for, build_tree
 
 __all__ = [
     "DEFAULT_JET_K",

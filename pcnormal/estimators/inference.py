@@ -1,9 +1,10 @@
 """Running a MambaH-Fit model over a whole point cloud, in bounded-memory batches of queries.
 
 :func:`mambahfit_normals` streams over the query points: for each batch it builds the patches
-(:mod:`pcnormal.patches`), runs the network in eval mode under ``torch.inference_mode`` (optionally
-under bf16 autocast), rotates the predictions back to the world frame and writes them into the
-(Q, 3) result. Memory is that of one batch of patches plus the result, whatever the cloud size.
+(:mod:`pcnormal.estimators.patches`), runs the network in eval mode under ``torch.inference_mode``
+(optionally under bf16 autocast), rotates the predictions back to the world frame and writes them
+into the (Q, 3) result. Memory is that of one batch of patches plus the result, whatever the cloud
+size.
 
 On the CPU the network runs through the fast path (:mod:`pcnormal.fastpath`: BN folded, C++ kNN
 and scan, bf16 on AMX/AVX512-BF16 CPUs with ``precision="auto"``, ``torch.compile`` for large
@@ -20,9 +21,9 @@ from typing import Callable, Optional, Union
 import numpy as np
 import torch
 
-from .device import cpu_has_bf16, resolve_device, resolve_precision
-from .errors import PcnormalError
-from .fastpath import make_inference_fn
+from ..runtime.device import cpu_has_bf16, resolve_device, resolve_precision
+from ..errors import PcnormalError
+from ..fastpath import make_inference_fn
 from .patches import FRAME_FLIPS, build_index, extract_patches, flip_frames, to_world
 
 __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_bf16",
@@ -59,7 +60,8 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     index : a :class:`pcnormal.neighbours.KNNIndex` on ``points`` (built if None).
     batch_size : patches built and run per step.
     device : "auto" | "cpu" | "cuda".
-    precision : "auto" | "fp32" | "bf16" (autocast; see :func:`pcnormal.device.resolve_precision`,
+    precision : "auto" | "fp32" | "bf16" (autocast; see
+    :func:`pcnormal.runtime.device.resolve_precision`,
         re-exported here as :func:`resolve_precision`). On the fast
         path also "mixed" | "fast", and "auto" means, on bf16 CPUs, "fast" if a one-time check
         on this model's first 32 patches keeps it well within the accuracy guard, else "mixed"

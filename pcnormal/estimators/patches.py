@@ -56,7 +56,7 @@ class Patches:
 
 def build_index(points: np.ndarray):
     """The project's kd-tree (:func:`pcnormal.neighbours.build_tree`) on ``points``."""
-    from .neighbours import build_tree
+    from ..neighbours import build_tree
 
     return build_tree(points)
 

@@ -2,11 +2,11 @@
 
 Every MambaH-Fit ``pcnormal estimate`` and every ``pcnormal info`` measure how many patches per
 second the network ran at and store it in ``rates.json`` in the user cache folder
-(:func:`pcnormal.cache.cache_dir`), one entry per :class:`RateKey`: the machine (CPU model and
-the instruction-set flags that decide the arithmetic, or the GPU's name), the model (variant,
-patch size and a fingerprint of its architecture), the requested precision, the threads and
-whether the run was compiled. Before a job, :func:`predict` turns the stored rate into seconds;
-with none stored it uses :data:`DEFAULT_CPU_RATE`, a conservative guess, and says so.
+(:func:`pcnormal.runtime.cache.cache_dir`), one entry per :class:`RateKey`: the machine (CPU model
+and the instruction-set flags that decide the arithmetic, or the GPU's name), the model (variant,
+patch size and a fingerprint of its architecture), the requested precision, the threads and whether
+the run was compiled. Before a job, :func:`predict` turns the stored rate into seconds; with none
+stored it uses :data:`DEFAULT_CPU_RATE`, a conservative guess, and says so.
 
 A rate counts patch-views (``--views 2`` runs each patch twice) from the second progress
 callback of a network call to its last, so it is the steady throughput (patch building included,
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
-from .cache import cache_dir
+from ..runtime.cache import cache_dir
 
 __all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS", "cpu_model",
            "machine", "model_fingerprint", "network_key", "rates_path", "load", "record",
@@ -73,7 +73,7 @@ def cpu_model() -> str:
 
 def key_flags() -> list[str]:
     """Those of :data:`KEY_FLAGS` this CPU has, in that order."""
-    from .threads import cpu_flags
+    from ..runtime.threads import cpu_flags
 
     have = cpu_flags()
     return [f for f in KEY_FLAGS if f in have]
@@ -124,11 +124,11 @@ def network_key(device: str = "auto", precision: str = "auto", threads: Optional
     """The :class:`RateKey` of a MambaH-Fit run with these options (as ``pcnormal estimate``
     takes them), or None when they do not describe a runnable job (no weights, no such device,
     an unreadable file): the run itself then says what is wrong."""
-    from .errors import PcnormalError
-    from .estimate import resolve_weights
+    from ..errors import PcnormalError
+    from ..estimate import resolve_weights
     from .inference import resolve_device
-    from .models import read_weights_metadata
-    from .threads import network_threads
+    from ..models import read_weights_metadata
+    from ..runtime.threads import network_threads
 
     try:
         dev = device_obj if device_obj is not None else resolve_device(device)
@@ -256,7 +256,7 @@ def parse_seconds(value) -> float:
     (negative, not finite, no number)."""
     import re
 
-    from .errors import PcnormalError
+    from ..errors import PcnormalError
 
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         seconds = float(value)

@@ -51,8 +51,8 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from .errors import PcnormalError
-from .neighbours import KNNIndex, batch_slices
+from ..errors import PcnormalError
+from ..neighbours import KNNIndex, batch_slices
 
 __all__ = ["QUALITIES", "Settings", "WholeCloudReport", "settings_for", "whole_cloud_normals",
            "DEFAULT_TIME_BUDGET", "budget_patches", "plan_patches", "with_budget"]
@@ -295,7 +295,8 @@ def budget_patches(seconds: Optional[float], patches_per_s: Optional[float],
                    views: int = 1) -> int:
     """Network patches that ``seconds`` of network time buy at ``patches_per_s`` patch-views
     per second with ``views`` views per patch (0 without a budget or a rate). Loading and
-    compiling the network are not counted: the rate is the steady one (:mod:`pcnormal.rates`)."""
+    compiling the network are not counted: the rate is the steady one
+    (:mod:`pcnormal.estimators.rates`)."""
     if not seconds or not patches_per_s or seconds <= 0 or patches_per_s <= 0:
         return 0
     return int(np.floor(float(seconds) * float(patches_per_s) / max(1, int(views)) + 1e-9))
@@ -356,7 +357,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     of the tile's. With ``settings.min_patches`` at least the cloud's size, the network runs
     at every point asked for, and nothing else is computed.
     """
-    from .neighbours import build_tree
+    from ..neighbours import build_tree
 
     if index is None:
         index = build_tree(points)

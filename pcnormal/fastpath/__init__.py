@@ -14,7 +14,7 @@ job:
   every BatchNorm that directly follows a Linear folded into it (the model on disk keeps the
   original format); :func:`reference_model`, the plain reference.
 - :mod:`~pcnormal.fastpath.precision`: what "mixed" and "fast" mean (:data:`MIXED_PARTS`,
-  :data:`FAST_OPS`); "auto" is resolved by :func:`pcnormal.device.resolve_precision`.
+  :data:`FAST_OPS`); "auto" is resolved by :func:`pcnormal.runtime.device.resolve_precision`.
 - :mod:`~pcnormal.fastpath.runner`: :func:`make_inference_fn` returns ``fn(pos) -> normals``
   (where the CPU has AMX / AVX512-BF16: bf16 with fp32 islands if a one-time check on the model
   passes, else bf16 in the PSSM only; ``torch.compile`` with weight freezing when it works,

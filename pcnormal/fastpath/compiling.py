@@ -2,12 +2,13 @@
 before a compile (or a C++ kernel build) that no cache will spare.
 
 Cache: inductor's compiled graphs and the C++ kernels' build go to the user cache folder
-(:func:`pcnormal.cache.cache_dir`: ``$PCNORMAL_CACHE_DIR``, else ``$XDG_CACHE_HOME/pcnormal``,
-else ``~/.cache/pcnormal``), in ``inductor/`` and ``torch_extensions/``, so that a second run on
-this machine skips most of the work, also after a reboot (torch's own default for inductor is a
-folder in /tmp). A ``TORCHINDUCTOR_CACHE_DIR`` (or ``TORCH_EXTENSIONS_DIR``) the user set is left
-alone. The inductor folder is set through ``TORCHINDUCTOR_CACHE_DIR`` in this process, before the
-first compile (inductor reads nothing else), so later compiles in the same process use it too.
+(:func:`pcnormal.runtime.cache.cache_dir`: ``$PCNORMAL_CACHE_DIR``, else
+``$XDG_CACHE_HOME/pcnormal``, else ``~/.cache/pcnormal``), in ``inductor/`` and
+``torch_extensions/``, so that a second run on this machine skips most of the work, also after a
+reboot (torch's own default for inductor is a folder in /tmp). A ``TORCHINDUCTOR_CACHE_DIR`` (or
+``TORCH_EXTENSIONS_DIR``) the user set is left alone. The inductor folder is set through
+``TORCHINDUCTOR_CACHE_DIR`` in this process, before the first compile (inductor reads nothing else),
+so later compiles in the same process use it too.
 
 Notice: :data:`NETWORK_NOTICE` ("compiling the MambaH-Fit network for this CPU (first run here,
 ~30 s; cached for next time)") goes to the ``pcnormal.fastpath.compiling`` logger at WARNING, once
@@ -32,7 +33,7 @@ from typing import Optional
 
 import torch
 
-from ..cache import cache_dir
+from ..runtime.cache import cache_dir
 from ..models import kernels
 
 __all__ = ["use_cache_folder", "inductor_cache_dir", "graph_key", "graph_cached",

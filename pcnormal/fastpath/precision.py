@@ -1,7 +1,7 @@
 """What the fast path's precisions mean for :class:`FastMambaHFit`: "mixed" (:data:`MIXED_PARTS`)
 and "fast" (:data:`FAST_OPS`), set on a model by :func:`_apply_precision`. Which precision "auto"
-resolves to is :func:`pcnormal.device.resolve_precision`'s (:func:`resolve_fast_precision` is it
-with the fast path's keywords)."""
+resolves to is :func:`pcnormal.runtime.device.resolve_precision`'s (:func:`resolve_fast_precision`
+is it with the fast path's keywords)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Optional
 
 import torch
 
-from ..device import PRECISIONS, resolve_precision
+from ..runtime.device import PRECISIONS, resolve_precision
 
 if TYPE_CHECKING:
     from .forward import FastMambaHFit
@@ -41,7 +41,7 @@ def resolve_fast_precision(precision: Optional[str], device: torch.device,
     """"auto" → where the hardware has fast bf16 (AMX / AVX512-BF16 CPU, bf16 GPU): "fast" for
     inference (the candidate: :class:`InferenceFn` checks it on the model and falls back to
     "mixed"), "bf16" for training; else "fp32". Other values are checked and returned.
-    (:func:`pcnormal.device.resolve_precision` with ``fast=purpose``.)"""
+    (:func:`pcnormal.runtime.device.resolve_precision` with ``fast=purpose``.)"""
     return resolve_precision(precision, device,
                              fast="inference" if purpose == "inference" else "training")
 

@@ -13,7 +13,7 @@ from typing import Dict, Optional
 
 import torch
 
-from ..evaluate import angle_errors
+from ..data.evaluate import angle_errors
 from ..models.mambahfit import MambaHFit
 from . import compiling
 from .compiling import _compile, _quiet
@@ -73,7 +73,8 @@ class InferenceFn:
         self._state_digest: Optional[str] = None
         self._compiled_shapes: set = set()        # input shapes this graph has compiled for
         # One call at a time: the function is shared (pcnormal.estimate caches models, and
-        # pcnormal.inference one function per model), and auto's check may switch its precision.
+        # pcnormal.estimators.inference one function per model), and auto's check may switch its
+        # precision.
         self._lock = threading.Lock()
 
     def _autocast(self):

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from ..models.mambahfit import MambaHFit, mambahfit_loss
-from ..parallel import apply_step
+from ..runtime.parallel import apply_step
 from .forward import FastMambaHFit
 from .precision import _apply_precision, resolve_fast_precision
 
@@ -110,10 +110,10 @@ def make_train_step(model: MambaHFit, optimizer: torch.optim.Optimizer, precisio
     the loss is non-finite (then ``(None, {})`` and no update) runs backward and
     ``optimizer.step()``. Returns the loss and ``{"sin": …, "sin2": …, "weight": …}`` (the
     parts of :func:`mambahfit_loss`) as floats. With ``step.group`` set to a
-    :class:`pcnormal.parallel.DataParallel`, ``step(pos, normal_gt, share)`` takes this rank's
-    shard (``share`` of the batch); the update and the returned losses are then those of the whole
-    batch. With ``compile=True`` the forward+loss is compiled with ``torch.compile`` per (B, N)
-    (AOTAutograd compiles the backward); a failure falls back to eager silently. Parameter names,
+    :class:`pcnormal.runtime.parallel.DataParallel`, ``step(pos, normal_gt, share)`` takes this
+    rank's shard (``share`` of the batch); the update and the returned losses are then those of the
+    whole batch. With ``compile=True`` the forward+loss is compiled with ``torch.compile`` per (B,
+    N) (AOTAutograd compiles the backward); a failure falls back to eager silently. Parameter names,
     the state dict and BatchNorm running statistics are those of ``model`` (updated in place).
     """
     return TrainStep(model, optimizer, precision=precision, compile=compile, **kw)

@@ -15,7 +15,7 @@ from typing import Any, Dict, List
 import torch
 
 from ..errors import InputError, PcnormalError
-from ..runlog import LOG, atomic_write_text
+from ..runtime.runlog import LOG, atomic_write_text
 from ..train.checkpoint import CHECKPOINT, CONFIG, WEIGHTS, atomic_torch_save, \
     export_run_weights, export_weights, load_checkpoint
 

@@ -2,19 +2,20 @@
 
 The kernels live in ``_cpu_kernels.cpp`` next to this file and are compiled on first use with
 ``torch.utils.cpp_extension.load_inline`` (needs a C++ compiler and ninja; the build, ~30-60 s, is
-cached in the user cache folder (``torch_extensions/`` under :func:`pcnormal.cache.cache_dir`) or
-under ``$TORCH_EXTENSIONS_DIR`` when set (:func:`build_directory`), in a folder named for this
-CPU's instruction set: the build uses ``-march=native``, so a cache shared between machines, a
-home directory on a cluster's nodes say, must not hand one CPU's binary to another, where AVX-512
-code would die of an illegal instruction). torch guards a build with a ``lock`` file in that folder
-and waits, without a time limit, while it exists; a build that was killed (Ctrl-C during the first
-``pcnormal estimate``, a CI job cancelled) leaves it behind, so :func:`load` first removes a lock
-that no running process holds open (:func:`clear_stale_lock`). When the build is not
-possible, :func:`available` is False, :func:`build_error` says why in one line, and callers fall
-back to the pure-torch implementations; the failure is logged once per process as a warning on
-the ``pcnormal.models.kernels`` logger (one line on stderr where logging is not configured; the
-CLI prints it as ``pcnormal: warning: ...`` and not at all with ``--quiet``). Nothing is logged
-when ``PCNORMAL_NO_CPP_KERNELS`` disables them on purpose.
+cached in the user cache folder (``torch_extensions/`` under
+:func:`pcnormal.runtime.cache.cache_dir`) or under ``$TORCH_EXTENSIONS_DIR`` when set
+(:func:`build_directory`), in a folder named for this CPU's instruction set: the build uses
+``-march=native``, so a cache shared between machines, a home directory on a cluster's nodes say,
+must not hand one CPU's binary to another, where AVX-512 code would die of an illegal instruction).
+torch guards a build with a ``lock`` file in that folder and waits, without a time limit, while it
+exists; a build that was killed (Ctrl-C during the first ``pcnormal estimate``, a CI job cancelled)
+leaves it behind, so :func:`load` first removes a lock that no running process holds open
+(:func:`clear_stale_lock`). When the build is not possible, :func:`available` is False,
+:func:`build_error` says why in one line, and callers fall back to the pure-torch implementations;
+the failure is logged once per process as a warning on the ``pcnormal.models.kernels`` logger (one
+line on stderr where logging is not configured; the CLI prints it as ``pcnormal: warning: ...`` and
+not at all with ``--quiet``). Nothing is logged when ``PCNORMAL_NO_CPP_KERNELS`` disables them on
+purpose.
 
 The source ships as package data (pyproject.toml), and ninja is a dependency of the package:
 torch runs the ``ninja`` executable, which ``pip install`` puts in the environment's ``bin/``,
@@ -82,7 +83,7 @@ def _cpu_features() -> str:
     """What ``-march=native`` depends on: the architecture and, on Linux, the CPU's flags."""
     import platform
 
-    from ..threads import cpu_flags
+    from ..runtime.threads import cpu_flags
 
     return f"{platform.machine()}|{' '.join(sorted(cpu_flags())) or platform.processor()}"
 
@@ -252,10 +253,11 @@ def clear_stale_lock(path: Path, *, max_age_s: float = 3600.0, settle_s: float =
 def build_directory(name: str) -> Path:
     """Where the extension ``name`` is built and cached: ``$TORCH_EXTENSIONS_DIR/name`` when set
     (torch's rule), else ``torch_extensions/pyXY_torchV/name`` in the user cache folder
-    (:func:`pcnormal.cache.cache_dir`; per Python and torch version, which the binary needs)."""
+    (:func:`pcnormal.runtime.cache.cache_dir`; per Python and torch version, which the binary
+    needs)."""
     import sys
 
-    from ..cache import cache_dir
+    from ..runtime.cache import cache_dir
 
     if os.environ.get("TORCH_EXTENSIONS_DIR"):
         return Path(os.environ["TORCH_EXTENSIONS_DIR"]).expanduser() / name

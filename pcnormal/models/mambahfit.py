@@ -399,9 +399,9 @@ class NormalHead(nn.Module):
 class MambaHFit(nn.Module):
     """MambaH-Fit (Ours / Ours-L): forward(pos (B, N, 3)) → (normal (B, 3) unit, weights (B, M)).
 
-    ``pos`` is a patch in the PCA frame (:mod:`pcnormal.patches`): rows nearest-first, the query at
-    the origin in row 0, scaled into the unit ball. N may be any multiple of 4 (≥ 20); M = N/4.
-    The output normal is in the same PCA frame.
+    ``pos`` is a patch in the PCA frame (:mod:`pcnormal.estimators.patches`): rows nearest-first,
+    the query at the origin in row 0, scaled into the unit ball. N may be any multiple of 4 (≥ 20);
+    M = N/4. The output normal is in the same PCA frame.
     """
 
     def __init__(self, cfg: Optional[MambaHFitConfig] = None):

@@ -11,10 +11,10 @@ Modes of :func:`orient`:
     each normal flipped to have n_z >= 0 (terrain, aerial LiDAR).
 ``mst``
     consistent propagation over a neighbourhood graph (Hoppe et al. 1992), then a global sign per
-    connected part by the part's kind (:mod:`pcnormal.parts`): closed parts outward, open parts
-    (single-view scans) towards the sensor (:mod:`pcnormal.sensor`: ``viewpoint``, else the
-    file's, else the origin of a cloud in its sensor's frame, if the propagated normals confirm
-    it: seen from it at clear angles and one-sided), open terrain up.
+    connected part by the part's kind (:mod:`pcnormal.orientation.parts`): closed parts outward,
+    open parts (single-view scans) towards the sensor (:mod:`pcnormal.orientation.sensor`:
+    ``viewpoint``, else the file's, else the origin of a cloud in its sensor's frame, if the
+    propagated normals confirm it: seen from it at clear angles and one-sided), open terrain up.
 ``outward``
     the same propagation with every part outward (what ``mst`` did before it told parts apart).
 
@@ -41,12 +41,12 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    the component's extent from its extreme along d lie on the convex hull, where an outward normal
    has n . d > 0; each direction casts a vote sum(n . d) / sum|n . d| over its band and the
    component is flipped when the votes sum to less than zero. ``mst`` first decides each part's
-   rule (:func:`pcnormal.parts.part_rules`): a part is closed when it has (nearly) no boundary
-   points and its 26 votes agree; closed parts take the outward vote (or, around a given sensor,
-   face it), open parts with a sensor the vote of facing it, open terrain-like parts that of n_z.
-   A sensor guessed from the sensor frame is checked first, over the spanning tree
-   (:func:`pcnormal.sensor.sensor_evidence`): an origin inside or just below an object is no
-   sensor, and the parts get the rules without one.
+   rule (:func:`pcnormal.orientation.parts.part_rules`): a part is closed when it has (nearly) no
+   boundary points and its 26 votes agree; closed parts take the outward vote (or, around a given
+   sensor, face it), open parts with a sensor the vote of facing it, open terrain-like parts that of
+   n_z. A sensor guessed from the sensor frame is checked first, over the spanning tree
+   (:func:`pcnormal.orientation.sensor.sensor_evidence`): an origin inside or just below an object
+   is no sensor, and the parts get the rules without one.
 6. **Output.** Each *input* normal keeps its direction and takes the sign that agrees with its
    oriented guide normal; in an open part with a sensor, each normal then faces the sensor
    unless it is within 2.9 degrees of perpendicular to its line of sight (``GRAZING_COS``),
@@ -55,8 +55,8 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
 Exact duplicate points are collapsed before all this (copies take their representative's sign).
 Each connected component of the graph is its own part: the inner wall of a hollow shell, if it
 is a separate component, is oriented away from its own centre, and a small fragment (a sparse
-region the kNN graph does not reach, under :data:`pcnormal.parts.MIN_PART` points) counts as
-open.
+region the kNN graph does not reach, under :data:`pcnormal.orientation.parts.MIN_PART` points)
+counts as open.
 
 Measured (``python benchmarks/orient_bench.py``, 2 shared vCPUs, kd-tree build included): torus
 and box, clean and sigma = 0.6% of the bbox diagonal, PCA normals at the default k = 150:
@@ -79,7 +79,7 @@ from scipy.sparse.csgraph import (
     minimum_spanning_tree,
 )
 
-from .neighbours import KNNIndex, batch_size_for, build_tree
+from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
 from .sensor import GUESSED, Sensor, find_sensor, sensor_evidence
 
@@ -116,14 +116,15 @@ def orient(
     normals : (P, 3) normals, signs arbitrary.
     mode : "none", "viewpoint", "up", "mst" or "outward" (see the module docstring).
     viewpoint : (3,) world position; for "viewpoint" the normals face it (default the origin); for
-        "mst" it is the sensor that open parts face (:mod:`pcnormal.sensor`).
+        "mst" it is the sensor that open parts face (:mod:`pcnormal.orientation.sensor`).
     k : neighbours per point in the "mst" graph.
     index : a prebuilt :class:`~pcnormal.neighbours.KNNIndex` of exactly ``points`` (for "mst").
     progress : optional ``progress(n)`` callable; "mst" advances it over P points.
     workers : kd-tree threads (-1: all cores).
     meta : the file's format data (:attr:`pcnormal.io.PointCloud.meta`), for "mst": a recorded
         acquisition viewpoint is the sensor when ``viewpoint`` is not given.
-    report : a :class:`pcnormal.parts.PartReport`, filled in by "mst" with each part's rule.
+    report : a :class:`pcnormal.orientation.parts.PartReport`, filled in by "mst" with each part's
+    rule.
 
     Returns
     -------
@@ -174,10 +175,10 @@ def orient_mst(
     """Consistent orientation by MST propagation, with each part's global sign by its rule.
 
     ``rules="parts"``: closed parts outward, open ones towards ``sensor`` (or ``viewpoint``,
-    the same as a given sensor), see :mod:`pcnormal.parts`; ``rules="outward"``: every part
-    outward. Exact duplicate points are collapsed first (a kNN graph over many copies of the same
-    point falls apart into small pieces, each with a guessed global sign); every copy then takes
-    the sign of its representative (the copy with the longest normal).
+    the same as a given sensor), see :mod:`pcnormal.orientation.parts`; ``rules="outward"``: every
+    part outward. Exact duplicate points are collapsed first (a kNN graph over many copies of the
+    same point falls apart into small pieces, each with a guessed global sign); every copy then
+    takes the sign of its representative (the copy with the longest normal).
     """
     normals = np.array(normals, dtype=np.float64, copy=True)
     points = np.asarray(points, dtype=np.float64)
@@ -278,7 +279,7 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     if got is None:
         return None
     guide, labels, n_comp, parent = got
-    # 5. global sign per component, by its rule (pcnormal.parts)
+    # 5. global sign per component, by its rule (pcnormal.orientation.parts)
     face = np.zeros(P, dtype=bool)
     votes = _outward_votes(pts, guide, labels, n_comp, per_direction=True)
     outward = votes.sum(axis=0)

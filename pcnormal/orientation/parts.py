@@ -1,9 +1,9 @@
 """The parts of a cloud for orientation: closed or open, and the rule that signs each.
 
-A *part* is a connected component of the orientation graph (:mod:`pcnormal.orient`). Outward is
-the right global sign for a part that encloses a volume and undefined for one that does not (a
-depth frame, a LiDAR sweep, terrain). What tells them apart is a boundary: an open surface has
-one, a closed one has none.
+A *part* is a connected component of the orientation graph (:mod:`pcnormal.orientation.orient`).
+Outward is the right global sign for a part that encloses a volume and undefined for one that does
+not (a depth frame, a LiDAR sweep, terrain). What tells them apart is a boundary: an open surface
+has one, a closed one has none.
 
 Boundary points (:func:`boundary_mask`): project a point's :data:`BOUNDARY_K` nearest neighbours
 onto its tangent plane (the sign-free guide normal's); the point lies on a boundary when the
@@ -17,12 +17,13 @@ Rules (:func:`part_rules`), for each part:
 
 - closed: ``outward``; with a given or recorded sensor that the part encloses (a room scanned
   from inside: nearly no outward normal faces it) ``inward``, i.e. towards the sensor.
-- open, with a sensor (:mod:`pcnormal.sensor`; a guessed one only when the cloud confirms it,
-  :func:`pcnormal.sensor.confirms`, else the rules without a sensor below, and the report says
-  why): ``sensor``: every normal faces the sensor, since
-  a single view sees each surface from the sensor's side; where a normal is nearly perpendicular
-  to its line of sight (:data:`GRAZING_COS`), the sign comes from the consistent propagation
-  instead, because the estimate's error decides the side there.
+- open, with a sensor (:mod:`pcnormal.orientation.sensor`; a guessed one only when the cloud
+confirms it,
+  :func:`pcnormal.orientation.sensor.confirms`, else the rules without a sensor below, and the
+  report says why): ``sensor``: every normal faces the sensor, since a single view sees each surface
+  from the sensor's side; where a normal is nearly perpendicular to its line of sight
+  (:data:`GRAZING_COS`), the sign comes from the consistent propagation instead, because the
+  estimate's error decides the side there.
 - open, no sensor, terrain-like (most guide normals within 45 degrees of vertical): ``up``.
 - open, no sensor, otherwise: ``outward`` as a guess (said so on stderr by the CLI).
 """
@@ -53,14 +54,15 @@ RULES = ("outward", "inward", "sensor", "up", "outward (guess)")
 
 @dataclass
 class PartReport:
-    """What :func:`pcnormal.orient.orient` decided, part by part (filled in when passed)."""
-    sensor: Optional[object] = None  # pcnormal.sensor.Sensor or None
+    """What :func:`pcnormal.orientation.orient.orient` decided, part by part (filled in when
+    passed)."""
+    sensor: Optional[object] = None  # pcnormal.orientation.sensor.Sensor or None
     sizes: List[int] = field(default_factory=list)
     rules: List[str] = field(default_factory=list)
     boundary_fraction: List[float] = field(default_factory=list)
     agreement: List[float] = field(default_factory=list)
     rejected: Optional[object] = None  # a guessed sensor the cloud did not confirm
-    why: str = ""  # ... and why not (pcnormal.sensor.confirms)
+    why: str = ""  # ... and why not (pcnormal.orientation.sensor.confirms)
 
     def summary(self) -> str:
         """One line: how many parts (and points) got each rule, and a guessed sensor that was
@@ -122,8 +124,8 @@ def part_rules(index, guide: np.ndarray, labels: np.ndarray, n_comp: int, sensor
     ``report`` filled in. ``guide`` must be oriented consistently within each part (for the
     sensor-inside and terrain tests; the closed/open test ignores signs). ``agreement``: per
     part, how much the outward votes of the single directions agree (|sum| / sum of |votes|,
-    1 for a closed surface). ``evidence``: :func:`pcnormal.sensor.sensor_evidence` for a guessed
-    ``sensor``."""
+    1 for a closed surface). ``evidence``: :func:`pcnormal.orientation.sensor.sensor_evidence` for a
+    guessed ``sensor``."""
     P = len(labels)
     sizes = np.bincount(labels, minlength=n_comp)
     step = max(1, -(-P // BOUNDARY_SAMPLE))
@@ -155,9 +157,9 @@ def decide_rules(sizes: np.ndarray, tested: np.ndarray, on_edge: np.ndarray,
     ``on_edge`` (boundary tests and hits), ``agreement`` of the outward votes, ``vertical``
     (points whose guide is within 45 degrees of vertical), ``facing`` (points whose
     consistently signed guide faces the sensor; None without a sensor, or for a sensor known
-    only from the sensor frame), ``evidence`` (:func:`pcnormal.sensor.sensor_evidence`, for a
-    guessed sensor: without it, or when it does not confirm the sensor, the parts get the rules
-    without a sensor). Tiles (:mod:`pcnormal.tiles.stitch`) sum these over tiles."""
+    only from the sensor frame), ``evidence`` (:func:`pcnormal.orientation.sensor.sensor_evidence`,
+    for a guessed sensor: without it, or when it does not confirm the sensor, the parts get the
+    rules without a sensor). Tiles (:mod:`pcnormal.tiles.stitch`) sum these over tiles."""
     sizes = np.asarray(sizes)
     rejected, why = None, ""
     if sensor is not None and sensor.source in GUESSED:

@@ -16,9 +16,9 @@ Otherwise there is no sensor (``None``).
 
 A sensor of rule 3 is a guess (:data:`GUESSED`), and the cloud must confirm it after the
 consistent propagation (:func:`sensor_evidence`, :func:`confirms`; applied by
-:func:`pcnormal.parts.decide_rules`), since an object merely placed near the origin (a turntable
-or photogrammetry scan, a CAD export, a registered scan in the object's frame) can pass the
-empty-cone test too. A sensor sees the front of every surface it returns, from a clear angle:
+:func:`pcnormal.orientation.parts.decide_rules`), since an object merely placed near the origin (a
+turntable or photogrammetry scan, a CAD export, a registered scan in the object's frame) can pass
+the empty-cone test too. A sensor sees the front of every surface it returns, from a clear angle:
 
 - it stands off the surface: at least :data:`MIN_CLEAR` of the points are seen from it at a
   clear angle (the sign-free guide normal at least :data:`CLEAR_COS` from perpendicular to the
@@ -62,7 +62,7 @@ MIN_CLEAR = 0.5
 MIN_ONE_SIDED = 0.95
 #: the pieces: tree edges leaving either end's tangent plane by more than asin(this) are cut
 TANGENT_CUT = 0.7
-#: pieces smaller than this do not count (as pcnormal.parts.MIN_PART)
+#: pieces smaller than this do not count (as pcnormal.orientation.parts.MIN_PART)
 MIN_PIECE = 64
 _SAMPLE = 20_000
 _N_DIRECTIONS = 200

@@ -1,9 +1,9 @@
 """The user cache folder: where pcnormal keeps what it learns about this machine between runs.
 
 One rule, :func:`cache_dir`, for everything kept there (measured network rates in
-:mod:`pcnormal.rates`; compiled artefacts). Nothing in it is needed for a correct result: every
-reader treats a missing, unreadable or corrupt entry as absent, and every writer ignores a failure
-to write.
+:mod:`pcnormal.estimators.rates`; compiled artefacts). Nothing in it is needed for a correct result:
+every reader treats a missing, unreadable or corrupt entry as absent, and every writer ignores a
+failure to write.
 """
 from __future__ import annotations
 

@@ -27,7 +27,7 @@ from typing import Optional, Union
 
 import torch
 
-from .errors import InputError, PcnormalError
+from ..errors import InputError, PcnormalError
 from .threads import cpu_flags
 
 __all__ = ["PRECISIONS", "resolve_device", "resolve_precision", "cpu_has_bf16", "cpu_has_amx",

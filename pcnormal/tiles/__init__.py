@@ -32,17 +32,17 @@ What is guaranteed
       Only an exact tie in distance between two neighbours can order them differently.
     - ``mambahfit`` with the whole-cloud default (``quality="balanced"`` or ``"fast"``): nothing
       exact. Its global statistics, seeds and calibration are per tile: each tile is a whole-cloud
-      run on its points plus halo (:mod:`pcnormal.wholecloud`, answered at the own points); no
-      halo check applies. A ``time_budget`` is the whole job's: converted into patches once
-      (one rate, on the client), each tile spends the share of them its own points hold (plus
-      the network its halo's neighbours need); a budget for every point is the network at every
-      own point, as ``exact``.
+      run on its points plus halo (:mod:`pcnormal.estimators.wholecloud`, answered at the own
+      points); no halo check applies. A ``time_budget`` is the whole job's: converted into patches
+      once (one rate, on the client), each tile spends the share of them its own points hold (plus
+      the network its halo's neighbours need); a budget for every point is the network at every own
+      point, as ``exact``.
     - Orientation: ``viewpoint`` and ``up`` are per point: equal to the untiled run's.
       ``mst``/``outward`` propagate over each tile's region (own points + an orientation halo
       of about :data:`~pcnormal.tiles.run.ORIENT_HALO_K` neighbours' radius), then choose one
       sign per tile component from the overlaps and each part's global sign by the rules of
-      :mod:`pcnormal.parts` (:mod:`pcnormal.tiles.stitch`). Nothing is exact here: the tiles'
-      graphs differ from the whole cloud's near their edges; measured on noisy tori and boxes
+      :mod:`pcnormal.orientation.parts` (:mod:`pcnormal.tiles.stitch`). Nothing is exact here: the
+      tiles' graphs differ from the whole cloud's near their edges; measured on noisy tori and boxes
       in ``tests/test_tiles.py`` (consistency within 0.5 % of the untiled run's).
 
 Engines

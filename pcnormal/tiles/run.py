@@ -28,7 +28,7 @@ def neighbourhood_size(method: str, estimate_kwargs: dict) -> Optional[int]:
     """The k whose neighbourhoods must be complete in a tile: pca/jet's ``k`` (or its default),
     MambaH-Fit per point: the model's patch size N; None for the whole-cloud MambaH-Fit (no
     exact tiling, no check)."""
-    from .. import classical
+    from ..estimators import classical
 
     if method in ("pca", "jet"):
         k = estimate_kwargs.get("k")
@@ -111,9 +111,10 @@ def orient_tiled(points: np.ndarray, normals: np.ndarray, *, orient: str = "mst"
                  scheduler: Optional[str] = None, viewpoint=None, meta: Optional[dict] = None,
                  orient_report=None, tile_done: TileDone = None, stats: Optional[dict] = None,
                  threads: Optional[int] = None) -> np.ndarray:
-    """Orient given ``normals`` of ``points`` tile by tile, as :func:`pcnormal.orient.orient`
-    would on the whole cloud (``mst``/``outward``: stitched across tiles, see
-    :mod:`pcnormal.tiles.stitch`; ``viewpoint``/``up``: per point). Returns (P, 3) float64."""
+    """Orient given ``normals`` of ``points`` tile by tile, as
+    :func:`pcnormal.orientation.orient.orient` would on the whole cloud (``mst``/``outward``:
+    stitched across tiles, see :mod:`pcnormal.tiles.stitch`; ``viewpoint``/``up``: per point).
+    Returns (P, 3) float64."""
     from ..estimate import checked_points
 
     _checked_options("pca", orient, workers, {})
@@ -264,7 +265,7 @@ def _pipeline(cells: Cells, sample: np.ndarray, get, put, *, method, workers, sc
             _orient_phase(engine, cells, sample, get, put, orient, viewpoint, meta,
                           orient_report, kwargs.get("threads"), tile_done, info, arrays)
     if orient in ("viewpoint", "up"):
-        from ..orient import orient as orient_normals
+        from ..orientation.orient import orient as orient_normals
 
         for t in range(len(cells.tiling.tiles)):
             ids, pts = cells.own(t)
@@ -316,9 +317,9 @@ def _estimate_phase(engine: Engine, cells: Cells, method: str, kwargs: dict, k, 
 
 def _orient_phase(engine: Engine, cells: Cells, sample, get, put, orient, viewpoint, meta,
                   report, threads, tile_done: TileDone, info: dict, arrays) -> None:
-    from ..orient import DEFAULT_MST_K
-    from ..parts import BOUNDARY_SAMPLE
-    from ..sensor import find_sensor
+    from ..orientation.orient import DEFAULT_MST_K
+    from ..orientation.parts import BOUNDARY_SAMPLE
+    from ..orientation.sensor import find_sensor
 
     tiling = cells.tiling
     n_tiles = len(tiling.tiles)

@@ -1,7 +1,7 @@
 """Orientation across tiles: each tile propagates its own consistent signs over its region
 (:func:`pcnormal.tiles.tasks.orient_tile`); this module chooses one sign per tile component
 from the overlaps, and the global sign of each part of the whole cloud by the rules of
-:mod:`pcnormal.parts`.
+:mod:`pcnormal.orientation.parts`.
 
 Nodes and overlaps
     A *node* is one connected component of one tile's graph. A halo point of tile A is an own
@@ -11,15 +11,15 @@ Nodes and overlaps
     flip one node relative to the other or not; its size: how much evidence). Tiles whose
     propagated signs disagree near a boundary only weaken an edge; the spanning tree keeps the
     most certain edges (weight 1 / (1 + |s|)), and the signs propagate along it as points'
-    signs do within a tile (:func:`pcnormal.orient._path_products`).
+    signs do within a tile (:func:`pcnormal.orientation.orient._path_products`).
 
 Parts and rules
     A *part* is a connected set of nodes: what the untiled run sees as one connected component.
     Its rule (closed: outward; open: towards the sensor; terrain: up) is decided from per-node
-    counts summed over the part (:func:`pcnormal.parts.decide_rules`), a guessed sensor
-    (:data:`pcnormal.sensor.GUESSED`) only where the tiles' evidence, summed over the cloud,
-    confirms it (:func:`pcnormal.sensor.confirms`); the outward votes need
-    each part's extent along the 26 directions first, then one more pass over the tiles
+    counts summed over the part (:func:`pcnormal.orientation.parts.decide_rules`), a guessed sensor
+    (:data:`pcnormal.orientation.sensor.GUESSED`) only where the tiles' evidence, summed over the
+    cloud, confirms it (:func:`pcnormal.orientation.sensor.confirms`); the outward votes need each
+    part's extent along the 26 directions first, then one more pass over the tiles
     (:func:`pcnormal.tiles.tasks.vote_tile`) to sum the normals in each part's hull bands.
 
 Memory
@@ -35,11 +35,11 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import minimum_spanning_tree
 
-from ..orient import _path_products, tree_parents
-from ..parts import GRAZING_COS, PartReport, decide_rules
-from ..sensor import GUESSED
+from ..orientation.orient import _path_products, tree_parents
+from ..orientation.parts import GRAZING_COS, PartReport, decide_rules
+from ..orientation.sensor import GUESSED
 
-BAND = 0.02                      # as pcnormal.orient._outward_votes: 2 % of the extent
+BAND = 0.02                      # as pcnormal.orientation.orient._outward_votes: 2 % of the extent
 PENDING = 4_000_000              # overlap records kept before they are reduced
 _SUMS = ("size", "tested", "hits", "vertical")
 _SIGNED = ("up", "facing_sum")
@@ -59,7 +59,7 @@ class Stitcher:
         self.rules = rules
         self.n_nodes = 0
         self.stats: dict = {k: [] for k in _SUMS + _SIGNED + ("facing", "proj_hi", "proj_lo")}
-        self.evidence = np.zeros(4)  # pcnormal.sensor.sensor_evidence, summed over the tiles
+        self.evidence = np.zeros(4)  # orientation.sensor.sensor_evidence, summed over the tiles
         self._pending: list = []
         self._n_pending = 0
         self._edges = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
@@ -190,7 +190,7 @@ class Stitcher:
         out = np.asarray(normals, dtype=np.float64) * (s * self.flip[p])[:, None]
         face = self.face[p]
         if face.any():
-            # open parts seen from the sensor (as pcnormal.orient.orient_mst)
+            # open parts seen from the sensor (as pcnormal.orientation.orient.orient_mst)
             pos = np.asarray(self.sensor.position, dtype=np.float64)
             v = pos - points[face]
             n = out[face]

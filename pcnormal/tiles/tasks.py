@@ -46,8 +46,9 @@ def estimate_tile(points: np.ndarray, n_own: int, centre: np.ndarray, region_lo,
 
 def orient_tile(points: np.ndarray, normals: np.ndarray, n_own: int, centre: np.ndarray,
                 sensor: Optional[np.ndarray], k: int, step: int, threads: Optional[int]) -> dict:
-    """Consistent propagation over the tile's region (:func:`pcnormal.orient.consistent_guide`)
-    and what the global signs need from it (:mod:`pcnormal.tiles.stitch`).
+    """Consistent propagation over the tile's region
+    (:func:`pcnormal.orientation.orient.consistent_guide`) and what the global signs need from it
+    (:mod:`pcnormal.tiles.stitch`).
 
     Returns a dict of arrays: ``sign`` (int8, every region point: +1 where its normal agrees
     with the tile's propagated guide), ``label`` (int32, its component in the tile's graph),
@@ -55,14 +56,13 @@ def orient_tile(points: np.ndarray, normals: np.ndarray, n_own: int, centre: np.
     ``hits`` (the boundary test at every ``step``-th own point), ``vertical`` (guide within
     45 degrees of vertical), ``up`` (sum of the guide's z), ``facing``/``facing_sum`` (with a
     ``sensor``: the count and the sum of the signs of guide . (sensor - point)), and for the
-    whole tile ``evidence`` (with a ``sensor``: :func:`pcnormal.sensor.sensor_evidence` over the
-    own points, on the tile's spanning tree),
-    ``proj_hi``/``proj_lo`` ((26, n_comp) extremes of the centred points along the 26
-    directions).
+    whole tile ``evidence`` (with a ``sensor``: :func:`pcnormal.orientation.sensor.sensor_evidence`
+    over the own points, on the tile's spanning tree), ``proj_hi``/``proj_lo`` ((26, n_comp)
+    extremes of the centred points along the 26 directions).
     """
-    from ..orient import _directions, consistent_guide
-    from ..parts import boundary_mask
-    from ..sensor import sensor_evidence
+    from ..orientation.orient import _directions, consistent_guide
+    from ..orientation.parts import boundary_mask
+    from ..orientation.sensor import sensor_evidence
 
     workers = -1 if threads is None else int(threads)
     index = FrameIndex(points, centre)
@@ -113,7 +113,7 @@ def vote_tile(points: np.ndarray, normals: np.ndarray, part: np.ndarray, centre:
     orientation has them, ``part`` each point's part (0..m-1 within this task), ``threshold``
     (26, m): a point is in its part's band along direction d when its projection reaches it.
     Returns ((26, m) sum of n . d, (26, m) sum of |n . d|) over the band points."""
-    from ..orient import _directions
+    from ..orientation.orient import _directions
 
     pts = points - centre
     m = threshold.shape[1]

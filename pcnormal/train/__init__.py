@@ -35,9 +35,10 @@ module that reads it (e.g. ``pcnormal.train.loop.time``, ``pcnormal.train.data.a
 """
 from __future__ import annotations
 
-from ..datasets import Shape, load_dataset, sample_mesh_shapes  # noqa: F401
+from ..data.meshes import Shape, load_dataset, sample_mesh_shapes  # noqa: F401
 from ..errors import InputError  # noqa: F401
-from ..runlog import LOG, ProgressFn, RunLog, atomic_write_text, plot_curve, read_log  # noqa: F401
+from ..runtime.runlog import (  # noqa: F401
+    LOG, ProgressFn, RunLog, atomic_write_text, plot_curve, read_log)
 from .checkpoint import (  # noqa: F401
     CHECKPOINT, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CONFIG, WEIGHTS, _check_run_dir,
     _rng_state, _set_rng_state, _State, _to_lists, _to_tuples, _weights_metadata,

@@ -1,7 +1,7 @@
 """What a run leaves on disk and reads back: the checkpoint (model, optimiser, position, RNG
 states, config; written atomically), resume from it, the run folder, and the weights file with
 its training metadata (also the ``--init`` weights a new run starts from). The log is
-:mod:`pcnormal.runlog`'s."""
+:mod:`pcnormal.runtime.runlog`'s."""
 from __future__ import annotations
 
 import contextlib

@@ -14,7 +14,7 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from ..datasets import Shape, load_dataset, sample_mesh_shapes
+from ..data.meshes import Shape, load_dataset, sample_mesh_shapes
 from ..errors import InputError
 from .config import TrainConfig, draw_end, mesh_seed_at, patch_size_at
 
@@ -51,7 +51,7 @@ def check_memory(n_points: int, what: str, available: Optional[int] = None) -> N
 def load_training_shapes(config: TrainConfig, epoch: int = 0) -> List[Shape]:
     """Every training cloud named by the config for ``epoch``: PCPNet folders, then mesh folders
     (sampled with :func:`mesh_seed_at`)."""
-    from ..datasets import clouds_per_mesh, find_meshes
+    from ..data.meshes import clouds_per_mesh, find_meshes
 
     shapes: List[Shape] = []
     for data_dir, list_file in zip(config.data, config.lists):
@@ -110,7 +110,7 @@ class TrainingSet:
                     signs: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
         """Patches (B, N, 3) float32 and ground-truth normals (B, 3) float32, PCA frame; with
         ``signs`` (B, 3) each patch's frame axes are flipped by its row (flip augmentation)."""
-        from ..patches import extract_patches, flip_frames
+        from ..estimators.patches import extract_patches, flip_frames
 
         gids = np.asarray(gids, dtype=np.int64)
         shape_of = np.searchsorted(self.ends, gids, side="right")
@@ -235,7 +235,7 @@ class ValidationSet:
         self._cache: Dict[int, list] = {}
 
     def patches(self, n: int) -> list:
-        from ..patches import extract_patches
+        from ..estimators.patches import extract_patches
 
         if n not in self._cache:
             self._cache.clear()  # one N at a time bounds memory
@@ -264,7 +264,7 @@ def _flip_signs(config: TrainConfig, epoch: int, step: int, n: int) -> Optional[
     the seed and the position, so a resumed run and every data-parallel rank draw the same)."""
     if config.augment != "flips":
         return None
-    from ..patches import FRAME_FLIPS
+    from ..estimators.patches import FRAME_FLIPS
 
     rng = np.random.default_rng([int(config.seed), int(epoch), int(step), 0xF11B5])
     return FRAME_FLIPS[rng.integers(0, len(FRAME_FLIPS), size=n)]

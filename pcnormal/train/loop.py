@@ -1,6 +1,6 @@
 """The run: :func:`train` (and :func:`train_from_args`, its CLI-style entry), one draw of the
 clouds after another, each rank's model and loader (``processes > 1`` forks the ranks through
-:mod:`pcnormal.parallel`), the step loop with its stops and checkpoints, the training step,
+:mod:`pcnormal.runtime.parallel`), the step loop with its stops and checkpoints, the training step,
 validation and the end of an epoch."""
 from __future__ import annotations
 
@@ -18,12 +18,12 @@ from typing import Any, Callable, Dict, Optional
 import numpy as np
 import torch
 
-from ..datasets import load_dataset
+from ..data.meshes import load_dataset
 from ..errors import InputError
-from ..heap import keep_freed_memory, release_free_memory
-from ..parallel import DataParallel, apply_step, fork_group
-from ..runlog import ProgressFn, RunLog, atomic_write_text, plot_curve
-from ..threads import network_threads
+from ..runtime.heap import keep_freed_memory, release_free_memory
+from ..runtime.parallel import DataParallel, apply_step, fork_group
+from ..runtime.runlog import ProgressFn, RunLog, atomic_write_text, plot_curve
+from ..runtime.threads import network_threads
 from .checkpoint import CHECKPOINT, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CONFIG, WEIGHTS, \
     _check_run_dir, _rng_state, _set_rng_state, _State, _weights_metadata, atomic_torch_save, \
     export_weights, initial_weights, load_checkpoint, resume_config
@@ -128,7 +128,8 @@ def _run_draw(config, run_dir, log, ckpt, t_start, device, precision, val, init,
     ts = TrainingSet(load_training_shapes(config, epoch), min_points=max_n)
     release_free_memory()
     # Every step allocates and frees the same large buffers: keep them from now on
-    # (pcnormal.heap). Set once the data is loaded and before the ranks fork, so they inherit it.
+    # (pcnormal.runtime.heap). Set once the data is loaded and before the ranks fork, so they
+    # inherit it.
     keep_freed_memory()
     load_s = time.monotonic() - t_load
     n_centres = ts.centres_per_epoch(config.patches_per_shape)
@@ -476,8 +477,8 @@ def validate(model, val: ValidationSet, patch_size: int, device, precision: str,
              should_stop: Callable[[], bool] = lambda: False) -> Optional[Dict[str, float]]:
     """Unoriented RMSE (degrees) per validation shape, predicting in the PCA frame and mapping
     back to world like inference.  None if ``should_stop`` fired part-way."""
-    from ..evaluate import angle_errors, rmse
-    from ..patches import to_world
+    from ..data.evaluate import angle_errors, rmse
+    from ..estimators.patches import to_world
 
     was_training = model.training
     model.eval()

@@ -1,14 +1,14 @@
 """The device and autocast precision a training run resolves ``auto`` to (through the one
-resolver, :mod:`pcnormal.device`: bf16 on CUDA devices with bf16 support and on CPUs with AMX,
-else fp32)."""
+resolver, :mod:`pcnormal.runtime.device`: bf16 on CUDA devices with bf16 support and on CPUs with
+AMX, else fp32)."""
 from __future__ import annotations
 
 import contextlib
 
 import torch
 
-from ..device import cpu_has_amx, resolve_device  # noqa: F401 (re-exported)
-from ..device import resolve_precision as _resolve
+from ..runtime.device import cpu_has_amx, resolve_device  # noqa: F401 (re-exported)
+from ..runtime.device import resolve_precision as _resolve
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
