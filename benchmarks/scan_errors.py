@@ -24,7 +24,7 @@ import json
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcnormal.data.meshes import load_shape
+from pcnormal.data.pcpnet import load_shape
 from pcnormal.data.evaluate import category_of
 
 

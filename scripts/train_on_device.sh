@@ -40,7 +40,8 @@ prepare)
     PYTHONPATH="$REPO${PYTHONPATH:+:$PYTHONPATH}" "$PYTHON" - "$1" "$PACK" <<'PY'
 import json, os, shutil, subprocess, sys, tarfile
 from pathlib import Path
-from pcnormal.data.meshes import find_meshes, read_list, resolve_list
+from pcnormal.data.meshes import find_meshes
+from pcnormal.data.pcpnet import read_list, resolve_list
 from pcnormal.errors import PcnormalError
 from pcnormal.train import load_checkpoint
 from pcnormal.lab.transfer import export_for_transfer

@@ -463,7 +463,7 @@ def test_benchmark_quality_scores_the_whole_cloud_pipeline(tmp_path):
     shares = [s["network_share"] for s in payload[0]["shapes"]]
     assert all(0 < x < 1 for x in shares) and payload[0]["options"]["quality"] == "balanced"
     # the same run at the query points equals a whole-cloud run read at those points
-    from pcnormal.data.meshes import load_shape
+    from pcnormal.data.pcpnet import load_shape
     from pcnormal.estimate import estimate
     shape = load_shape(data, "ball")
     whole = estimate(shape.points, method="mambahfit", weights=wfile, precision="fp32")

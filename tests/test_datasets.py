@@ -1,4 +1,4 @@
-"""PCPNet-layout reading and mesh sampling (pcnormal.data.meshes)."""
+"""PCPNet-layout reading and writing, mesh sampling and the dev test set (pcnormal.data)."""
 from __future__ import annotations
 
 import os
@@ -7,7 +7,7 @@ import stat
 import numpy as np
 import pytest
 
-from pcnormal.data import meshes as ds
+from pcnormal.data import benchmark as bm, meshes as ms, pcpnet as pp
 from pcnormal.errors import InputError
 from pcnormal.data.synthetic import sphere
 
@@ -35,11 +35,11 @@ def pcpnet_dir(tmp_path):
 # ----------------------------------------------------------------------------------- reading
 
 def test_read_list_skips_blanks_and_comments(pcpnet_dir):
-    assert ds.read_list(pcpnet_dir / "list.txt") == ["ball", "ball2"]
+    assert pp.read_list(pcpnet_dir / "list.txt") == ["ball", "ball2"]
 
 
 def test_load_shape_roundtrip(pcpnet_dir):
-    s = ds.load_shape(pcpnet_dir, "ball")
+    s = pp.load_shape(pcpnet_dir, "ball")
     p, n = sphere_cloud(300)
     assert s.points.dtype == np.float64 and s.points.shape == (300, 3)
     np.testing.assert_allclose(s.points, p, atol=1e-6)
@@ -47,34 +47,34 @@ def test_load_shape_roundtrip(pcpnet_dir):
     np.testing.assert_allclose(np.linalg.norm(s.normals, axis=1), 1.0, atol=1e-6)  # rescaled
     np.testing.assert_allclose(s.normals, n, atol=1e-5)
     assert s.pidx.dtype == np.int64 and list(s.pidx[:3]) == [0, 3, 6]
-    assert ds.load_shape(pcpnet_dir, "ball2").pidx is None
+    assert pp.load_shape(pcpnet_dir, "ball2").pidx is None
     assert not s.points.flags.writeable
 
 
 def test_load_dataset_list_inside_folder_or_path(pcpnet_dir):
-    a = ds.load_dataset(pcpnet_dir, "list.txt")
-    b = ds.load_dataset(pcpnet_dir, pcpnet_dir / "list.txt")
+    a = pp.load_dataset(pcpnet_dir, "list.txt")
+    b = pp.load_dataset(pcpnet_dir, pcpnet_dir / "list.txt")
     assert [s.name for s in a] == [s.name for s in b] == ["ball", "ball2"]
 
 
 def test_cache_dir_is_used_and_data_folder_untouched(pcpnet_dir, tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
     before = sorted(os.listdir(pcpnet_dir))
-    ds.set_memory_cache_bytes(0)  # force a real read
+    pp.set_memory_cache_bytes(0)  # force a real read
     try:
-        s1 = ds.load_shape(pcpnet_dir, "ball", cache_dir=cache)
+        s1 = pp.load_shape(pcpnet_dir, "ball", cache_dir=cache)
         assert any(f.endswith(".npy") for f in os.listdir(cache))
-        s2 = ds.load_shape(pcpnet_dir, "ball", cache_dir=cache)   # from the sidecar
+        s2 = pp.load_shape(pcpnet_dir, "ball", cache_dir=cache)   # from the sidecar
         np.testing.assert_array_equal(s1.points, s2.points)
     finally:
-        ds.set_memory_cache_bytes(1 << 30)
+        pp.set_memory_cache_bytes(1 << 30)
     assert sorted(os.listdir(pcpnet_dir)) == before
 
 
 def test_read_only_folder(pcpnet_dir):
     os.chmod(pcpnet_dir, stat.S_IRUSR | stat.S_IXUSR)
     try:
-        assert len(ds.load_shape(pcpnet_dir, "ball2")) == 200
+        assert len(pp.load_shape(pcpnet_dir, "ball2")) == 200
     finally:
         os.chmod(pcpnet_dir, stat.S_IRWXU)
 
@@ -134,7 +134,7 @@ def test_bad_datasets_give_clear_errors(tmp_path, case, message):
     if case != "no_list" and folder.exists():
         (folder / "list.txt").write_text(names)
     with pytest.raises(InputError, match=message):
-        ds.load_dataset(folder, "list.txt")
+        pp.load_dataset(folder, "list.txt")
 
 
 # ----------------------------------------------------------------------------------- meshes
@@ -197,7 +197,7 @@ def test_read_mesh_formats_agree(tmp_path):
     off.write_text("OFF\n8 6 0\n" + "".join(f"{a} {b} {c}\n" for a, b, c in v)
                    + "".join("4 " + " ".join(map(str, q)) + "\n" for q in CUBE_QUADS))
     write_ply(tmp_path / "c.ply", v, CUBE_QUADS)
-    meshes = [ds.read_mesh(tmp_path / f"c.{ext}") for ext in ("ply", "obj", "off")]
+    meshes = [ms.read_mesh(tmp_path / f"c.{ext}") for ext in ("ply", "obj", "off")]
     for verts, faces in meshes:
         assert faces.shape == (12, 3)
         np.testing.assert_array_equal(verts, v)
@@ -206,15 +206,15 @@ def test_read_mesh_formats_agree(tmp_path):
 
 def test_cube_normals_stay_sharp_and_sphere_smooth(mesh_dir):
     rng = np.random.default_rng(0)
-    v, f = ds.read_mesh(mesh_dir / "cube.ply")
-    p, n = ds.MeshSampler(v, f).sample(5000, rng)
+    v, f = ms.read_mesh(mesh_dir / "cube.ply")
+    p, n = ms.MeshSampler(v, f).sample(5000, rng)
     # Every sample's normal is exactly a face's axis, even right at the edges.
     np.testing.assert_allclose(np.abs(n).max(axis=1), 1.0, atol=1e-9)
     axis = np.abs(n).argmax(axis=1)
     on_face = np.abs(np.abs(p[np.arange(len(p)), axis]) - 0.5 / np.sqrt(3)) < 1e-9
     assert on_face.all()  # and the normal's axis is the face the point lies on
-    v, f = ds.read_mesh(mesh_dir / "ball.ply")
-    p, n = ds.MeshSampler(v, f).sample(5000, rng)
+    v, f = ms.read_mesh(mesh_dir / "ball.ply")
+    p, n = ms.MeshSampler(v, f).sample(5000, rng)
     radial = p / np.linalg.norm(p, axis=1, keepdims=True)
     cos = np.abs(np.einsum("nd,nd->n", n, radial))
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 3.0     # smooth, close to exact
@@ -223,25 +223,25 @@ def test_cube_normals_stay_sharp_and_sphere_smooth(mesh_dir):
 def test_make_dataset_layout(mesh_dir, tmp_path):
     out = tmp_path / "out"
     calls = []
-    names = ds.make_dataset(mesh_dir, out, points=3000, seed=1, density_variants=True,
+    names = ms.make_dataset(mesh_dir, out, points=3000, seed=1, density_variants=True,
                             progress=calls.append)
     assert calls == [1, 1]
     base = ["ball", "ball_noise_white_1.00e-02", "ball_noise_white_5.00e-02",
             "ball_noise_white_1.00e-01", "ball_ddist_minmax", "ball_ddist_minmax_layers"]
     assert names[:6] == base and len(names) == 12
-    assert ds.read_list(out / "trainingset_all.txt") == names
-    assert ds.read_list(out / "trainingset_no_noise.txt") == ["ball", "cube"]
-    assert len(ds.read_list(out / "trainingset_whitenoise.txt")) == 8
-    shapes = {s.name: s for s in ds.load_dataset(out, "trainingset_all.txt", require_pidx=True)}
+    assert pp.read_list(out / "trainingset_all.txt") == names
+    assert pp.read_list(out / "trainingset_no_noise.txt") == ["ball", "cube"]
+    assert len(pp.read_list(out / "trainingset_whitenoise.txt")) == 8
+    shapes = {s.name: s for s in pp.load_dataset(out, "trainingset_all.txt", require_pidx=True)}
     clean = shapes["ball"]
     assert len(clean) == 3000 and len(np.unique(clean.pidx)) == 3000  # min(5000, P)
     lo, hi = clean.points.min(0), clean.points.max(0)
     assert abs(np.linalg.norm(hi - lo) - 1.0) < 0.02 and np.abs((lo + hi) / 2).max() < 0.01
-    for suffix, sigma in ds.NOISE_LEVELS:
+    for suffix, sigma in pp.NOISE_LEVELS:
         noisy = shapes["ball" + suffix]
         np.testing.assert_array_equal(noisy.normals, clean.normals)
         assert abs(np.std(noisy.points - clean.points) / sigma - 1.0) < 0.05
-    for suffix, _ in ds.DENSITY_VARIANTS:
+    for suffix, _ in pp.DENSITY_VARIANTS:
         assert len(shapes["ball" + suffix]) == 3000
     import json
     manifest = json.loads((out / "make_dataset.json").read_text())
@@ -250,8 +250,8 @@ def test_make_dataset_layout(mesh_dir, tmp_path):
 
 
 def test_density_gradient_is_a_gradient(mesh_dir):
-    v, f = ds.read_mesh(mesh_dir / "ball.ply")
-    sampler = ds.MeshSampler(v, f)
+    v, f = ms.read_mesh(mesh_dir / "ball.ply")
+    sampler = ms.MeshSampler(v, f)
     rng = np.random.default_rng(3)
     p, _ = sampler.sample_density(20000, "gradient", rng)
     uniform, _ = sampler.sample(20000, np.random.default_rng(4))
@@ -263,36 +263,36 @@ def test_density_gradient_is_a_gradient(mesh_dir):
 
 def test_make_dataset_deterministic_and_variant_independent(mesh_dir, tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    ds.make_dataset(mesh_dir, a, points=500, seed=7)
-    ds.make_dataset(mesh_dir, b, points=500, seed=7, density_variants=True)
-    ds.make_dataset(mesh_dir, c, points=500, seed=8)
+    ms.make_dataset(mesh_dir, a, points=500, seed=7)
+    ms.make_dataset(mesh_dir, b, points=500, seed=7, density_variants=True)
+    ms.make_dataset(mesh_dir, c, points=500, seed=8)
     for name in ("cube.xyz", "cube_noise_white_1.00e-01.xyz", "ball.normals", "ball.pidx"):
         assert (a / name).read_bytes() == (b / name).read_bytes()
     assert (a / "cube.xyz").read_bytes() != (c / "cube.xyz").read_bytes()
-    mem = {s.name: s for s in ds.sample_mesh_shapes(mesh_dir, points=500, seed=7)}
-    np.testing.assert_allclose(mem["cube"].points, ds.load_shape(a, "cube").points, atol=6e-7)
+    mem = {s.name: s for s in ms.sample_mesh_shapes(mesh_dir, points=500, seed=7)}
+    np.testing.assert_allclose(mem["cube"].points, pp.load_shape(a, "cube").points, atol=6e-7)
 
 
 def test_make_dataset_errors(tmp_path):
     with pytest.raises(InputError, match="mesh folder not found"):
-        ds.make_dataset(tmp_path / "none", tmp_path / "out")
+        ms.make_dataset(tmp_path / "none", tmp_path / "out")
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "notes.txt").write_text("hi")
     with pytest.raises(InputError, match="no .ply, .obj or .off meshes"):
-        ds.make_dataset(empty, tmp_path / "out")
+        ms.make_dataset(empty, tmp_path / "out")
     cloud = tmp_path / "cloud"
     cloud.mkdir()
     from plyfile import PlyData, PlyElement
     v = np.array([(0.0, 0.0, 0.0), (1.0, 0.0, 0.0)], dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
     PlyData([PlyElement.describe(v, "vertex")]).write(str(cloud / "pts.ply"))
     with pytest.raises(InputError, match="pts.ply: mesh has no faces"):
-        ds.make_dataset(cloud, tmp_path / "out")
+        ms.make_dataset(cloud, tmp_path / "out")
     bad = tmp_path / "bad"
     bad.mkdir()
     write_ply(bad / "tri.ply", CUBE_V[:3], [[0, 1, 7]])
     with pytest.raises(InputError, match="vertex that does not exist"):
-        ds.make_dataset(bad, tmp_path / "out")
+        ms.make_dataset(bad, tmp_path / "out")
 
 
 def test_stretched_copy_is_a_new_shape_with_exact_normals(mesh_dir, tmp_path):
@@ -300,16 +300,16 @@ def test_stretched_copy_is_a_new_shape_with_exact_normals(mesh_dir, tmp_path):
     ball's radial ones, and the unstretched clouds are the same with or without copies."""
     out, plain = tmp_path / "out", tmp_path / "plain"
     calls = []
-    names = ds.make_dataset(mesh_dir, out, points=4000, seed=2, stretched_copies=2,
+    names = ms.make_dataset(mesh_dir, out, points=4000, seed=2, stretched_copies=2,
                             max_stretch=2.0, progress=calls.append)
-    ds.make_dataset(mesh_dir, plain, points=4000, seed=2)
+    ms.make_dataset(mesh_dir, plain, points=4000, seed=2)
     assert calls == [1] * 6                                   # 2 meshes x (itself + 2 copies)
     assert names[:8] == ["ball", "ball_noise_white_1.00e-02", "ball_noise_white_5.00e-02",
                          "ball_noise_white_1.00e-01", "ball_stretch1",
                          "ball_stretch1_noise_white_1.00e-02", "ball_stretch1_noise_white_5.00e-02",
                          "ball_stretch1_noise_white_1.00e-01"]
     assert len(names) == 24
-    assert ds.read_list(out / "trainingset_no_noise.txt") == [
+    assert pp.read_list(out / "trainingset_no_noise.txt") == [
         "ball", "ball_stretch1", "ball_stretch2", "cube", "cube_stretch1", "cube_stretch2"]
     for name in ("ball.xyz", "cube_noise_white_1.00e-01.xyz", "ball.normals"):
         assert (out / name).read_bytes() == (plain / name).read_bytes()
@@ -323,7 +323,7 @@ def test_stretched_copy_is_a_new_shape_with_exact_normals(mesh_dir, tmp_path):
         np.testing.assert_allclose(a, a.T)
         assert np.all(np.linalg.eigvalsh(a) >= 0.5 - 1e-12) and np.all(np.linalg.eigvalsh(a) <= 2.0)
     info = manifest["shapes"]["ball_stretch1"]
-    s = ds.load_shape(out, "ball_stretch1")
+    s = pp.load_shape(out, "ball_stretch1")
     # The ball is 3 u + 1 (|u| = 1); stretched, w = A (3 u + 1); w = p * diagonal + centre.
     w = s.points * info["diagonal"] + np.array(info["centre"])
     inv = np.linalg.inv(a1)
@@ -338,18 +338,18 @@ def test_stretched_copy_is_a_new_shape_with_exact_normals(mesh_dir, tmp_path):
     radial = s.points - centre
     radial /= np.linalg.norm(radial, axis=1, keepdims=True)
     assert worst(radial) > 5.0                                # so the check above can fail
-    mem = {x.name: x for x in ds.sample_mesh_shapes(mesh_dir, points=4000, seed=2,
+    mem = {x.name: x for x in ms.sample_mesh_shapes(mesh_dir, points=4000, seed=2,
                                                     stretched_copies=2, max_stretch=2.0)}
     assert sorted(mem) == sorted(names)
     np.testing.assert_allclose(mem["cube_stretch2"].points,
-                               ds.load_shape(out, "cube_stretch2").points, atol=6e-7)
+                               pp.load_shape(out, "cube_stretch2").points, atol=6e-7)
 
 
 def test_stretched_copies_errors(mesh_dir, tmp_path):
     with pytest.raises(InputError, match="largest stretch must be >= 1"):
-        ds.make_dataset(mesh_dir, tmp_path / "a", points=100, stretched_copies=1, max_stretch=0.5)
+        ms.make_dataset(mesh_dir, tmp_path / "a", points=100, stretched_copies=1, max_stretch=0.5)
     with pytest.raises(InputError, match="stretched copies must be an integer >= 0"):
-        ds.sample_mesh_shapes(mesh_dir, points=100, stretched_copies=-1)
+        ms.sample_mesh_shapes(mesh_dir, points=100, stretched_copies=-1)
     assert not (tmp_path / "a").exists()
 
 
@@ -403,7 +403,7 @@ def test_benchmark_is_the_lab_builders_byte_for_byte(bench_meshes, tmp_path):
     res = run_make_dataset(bench_meshes, out, "--benchmark", "--analytic", "--seed", 1,
                            "--points", 1500, "-q")
     assert res.exit_code == 0, res.output
-    shapes = ["ball", "tri"] + list(ds.ANALYTIC_SHAPES)
+    shapes = ["ball", "tri"] + list(bm.ANALYTIC_SHAPES)
     assert sorted(p.name for p in out.iterdir()) == sorted(
         [n + s + e for n in shapes for s in BENCH_SUFFIXES for e in (".xyz", ".normals", ".pidx")]
         + BENCH_LISTS)
@@ -412,16 +412,16 @@ def test_benchmark_is_the_lab_builders_byte_for_byte(bench_meshes, tmp_path):
 
 def test_benchmark_layout_lists_pidx_noise_and_density(bench_meshes, tmp_path):
     out = tmp_path / "bench"
-    names = ds.make_benchmark(out, bench_meshes, points=6000, seed=3)
+    names = bm.make_benchmark(out, bench_meshes, points=6000, seed=3)
     assert names == [m + s for m in ("ball", "tri") for s in BENCH_SUFFIXES]
-    assert ds.read_list(out / "testset_no_noise.txt") == ["ball", "tri"]
-    assert ds.read_list(out / "testset_low_noise.txt") == ["ball_noise_white_1.00e-02",
+    assert pp.read_list(out / "testset_no_noise.txt") == ["ball", "tri"]
+    assert pp.read_list(out / "testset_low_noise.txt") == ["ball_noise_white_1.00e-02",
                                                            "tri_noise_white_1.00e-02"]
-    assert ds.read_list(out / "testset_vardensity_striped.txt") == [
+    assert pp.read_list(out / "testset_vardensity_striped.txt") == [
         "ball_ddist_minmax_layers", "tri_ddist_minmax_layers"]
-    assert ds.read_list(out / "testset_all.txt") == [m + s for s in BENCH_SUFFIXES
+    assert pp.read_list(out / "testset_all.txt") == [m + s for s in BENCH_SUFFIXES
                                                      for m in ("ball", "tri")]
-    shapes = {s.name: s for s in ds.load_dataset(out, "testset_all.txt", require_pidx=True)}
+    shapes = {s.name: s for s in pp.load_dataset(out, "testset_all.txt", require_pidx=True)}
     for name, shape in shapes.items():
         assert len(shape.pidx) == min(5000, len(shape)) == len(np.unique(shape.pidx))
         assert shape.pidx.min() >= 0 and shape.pidx.max() < len(shape)
@@ -431,14 +431,14 @@ def test_benchmark_layout_lists_pidx_noise_and_density(bench_meshes, tmp_path):
         assert len(clean) == 6000
         lo, hi = clean.points.min(0), clean.points.max(0)      # its own sample's unit box
         assert abs(np.linalg.norm(hi - lo) - 1.0) < 2e-6 and np.abs(lo + hi).max() < 2e-6
-        for suffix, sigma in ds.NOISE_LEVELS:
+        for suffix, sigma in pp.NOISE_LEVELS:
             noisy = shapes[mesh + suffix]
             np.testing.assert_array_equal(noisy.normals, clean.normals)
             assert abs(np.std(noisy.points - clean.points) / sigma - 1.0) < 0.05
         # a density copy keeps a subset of the clean cloud's lines, in order
         lines = (out / f"{mesh}.xyz").read_text().splitlines()
         nlines = (out / f"{mesh}.normals").read_text().splitlines()
-        for suffix, _ in ds.DENSITY_VARIANTS:
+        for suffix, _ in pp.DENSITY_VARIANTS:
             kept = (out / f"{mesh}{suffix}.xyz").read_text().splitlines()
             assert 0.4 * 6000 < len(kept) < 0.75 * 6000
             where = {line: i for i, line in enumerate(lines)}
@@ -455,7 +455,7 @@ def test_density_keep_follows_the_profile():
     line = np.stack([x, 2 * x, -x], axis=1)          # t along any axis is x or 1 - x
     for kind, profile in (("gradient", lambda t: 1 - 0.9 * t),
                           ("striped", lambda t: np.where(np.floor(t * 10) % 2 == 0, 1, 0.15))):
-        keep = ds._density_keep(line, kind, np.random.default_rng(0))
+        keep = bm._density_keep(line, kind, np.random.default_rng(0))
         bins = np.minimum((x * 20).astype(int), 19)
         rate = np.bincount(bins, weights=keep) / np.bincount(bins)
         centre = (np.arange(20) + 0.5) / 20
@@ -463,18 +463,18 @@ def test_density_keep_follows_the_profile():
         assert (np.abs(rate - expect).max() < 0.02
                 or np.abs(rate - expect[::-1]).max() < 0.02), (kind, rate.round(2))
     with pytest.raises(ValueError, match="unknown density kind"):
-        ds._density_keep(line, "ramp", np.random.default_rng(0))
+        bm._density_keep(line, "ramp", np.random.default_rng(0))
 
 
 def test_benchmark_deterministic_and_per_shape(bench_meshes, tmp_path):
     a, b, c, d = (tmp_path / x for x in "abcd")
     for out, seed in ((a, 5), (b, 5), (c, 6)):
-        ds.make_benchmark(out, bench_meshes, points=400, seed=seed)
+        bm.make_benchmark(out, bench_meshes, points=400, seed=seed)
     assert folder_digest(a) == folder_digest(b)
     assert (a / "ball.xyz").read_bytes() != (c / "ball.xyz").read_bytes()
     # a shape's clouds depend on its name and the seed only: not on the other shapes
     (bench_meshes / "tri.ply").unlink()
-    ds.make_benchmark(d, bench_meshes, analytic=True, points=400, seed=5)
+    bm.make_benchmark(d, bench_meshes, analytic=True, points=400, seed=5)
     for suffix in BENCH_SUFFIXES:
         for ext in (".xyz", ".normals", ".pidx"):
             name = f"ball{suffix}{ext}"
@@ -482,13 +482,13 @@ def test_benchmark_deterministic_and_per_shape(bench_meshes, tmp_path):
 
 
 def test_benchmark_corner_normals_match_and_chunking_is_exact(bench_meshes):
-    v, f = ds.read_mesh(bench_meshes / "ball.ply")
-    v = ds.benchmark_normalise(v)
-    area2, cn = ds.benchmark_corner_normals(v, f)
+    v, f = ms.read_mesh(bench_meshes / "ball.ply")
+    v = bm.benchmark_normalise(v)
+    area2, cn = bm.benchmark_corner_normals(v, f)
     for slots in (1, 5, 777):
-        a, c = ds.benchmark_corner_normals(v, f, max_slots=slots)
+        a, c = bm.benchmark_corner_normals(v, f, max_slots=slots)
         assert np.array_equal(a, area2) and np.array_equal(c, cn)
-    a, c = ds.corner_normals(v, f)
+    a, c = ms.corner_normals(v, f)
     np.testing.assert_allclose(a, area2, rtol=1e-12)
     np.testing.assert_allclose(c, cn, atol=1e-12)
     assert not np.array_equal(cn, np.repeat(c[:, :1], 3, axis=1))   # smooth: corners differ
@@ -497,12 +497,12 @@ def test_benchmark_corner_normals_match_and_chunking_is_exact(bench_meshes):
 def test_benchmark_analytic_shapes_have_exact_normals(tmp_path):
     out = tmp_path / "bench"
     calls = []
-    names = ds.make_benchmark(out, analytic=True, points=3000, seed=0, progress=calls.append)
+    names = bm.make_benchmark(out, analytic=True, points=3000, seed=0, progress=calls.append)
     assert calls == [1] * 4 and len(names) == 24
-    assert ds.read_list(out / "testset_no_noise.txt") == list(ds.ANALYTIC_SHAPES)
+    assert pp.read_list(out / "testset_no_noise.txt") == list(bm.ANALYTIC_SHAPES)
     shapes = {}
-    for name in ds.ANALYTIC_SHAPES:
-        s = shapes[name] = ds.load_shape(out, name)
+    for name in bm.ANALYTIC_SHAPES:
+        s = shapes[name] = pp.load_shape(out, name)
         assert len(s) == 3000
         lo, hi = s.points.min(0), s.points.max(0)
         assert abs(np.linalg.norm(hi - lo) - 1.0) < 2e-6 and np.abs(lo + hi).max() < 2e-6
@@ -526,7 +526,7 @@ def test_benchmark_analytic_shapes_have_exact_normals(tmp_path):
     expect = np.stack([-dzdx, -dzdy, np.ones_like(x)], axis=1)
     expect /= np.linalg.norm(expect, axis=1, keepdims=True)
     np.testing.assert_allclose(sh.normals, expect, atol=3e-3)
-    g = ds.load_shape(out, "sphere_analytic_ddist_minmax")
+    g = pp.load_shape(out, "sphere_analytic_ddist_minmax")
     assert 0.4 * 3000 < len(g) < 0.75 * 3000
     best = max(abs(np.mean(g.points @ d > 0) - 0.5)
                for d in np.eye(3).tolist() + (-np.eye(3)).tolist())
@@ -539,14 +539,14 @@ def test_benchmark_errors(mesh_dir, tmp_path):
     res = run_make_dataset(mesh_dir, tmp_path / "x", "--benchmark", "--stretched-copies", 1)
     assert res.exit_code == 2 and "--stretched-copies" in res.output
     with pytest.raises(InputError, match="nothing to build"):
-        ds.make_benchmark(tmp_path / "y")
+        bm.make_benchmark(tmp_path / "y")
     with pytest.raises(InputError, match="--seed must be >= 0"):
-        ds.make_benchmark(tmp_path / "y", mesh_dir, seed=-1)
+        bm.make_benchmark(tmp_path / "y", mesh_dir, seed=-1)
     clash = tmp_path / "clash"
     clash.mkdir()
     write_ply(clash / "sphere_analytic.ply", CUBE_V, CUBE_QUADS)
     with pytest.raises(InputError, match="name of an analytic shape"):
-        ds.make_benchmark(tmp_path / "z", clash, analytic=True)
+        bm.make_benchmark(tmp_path / "z", clash, analytic=True)
     # a bad mesh anywhere in the folder stops the build before anything is written
     flat = tmp_path / "flat"
     flat.mkdir()
@@ -556,6 +556,6 @@ def test_benchmark_errors(mesh_dir, tmp_path):
     assert res.exit_code != 0 and "b_flat.ply: mesh has zero surface area" in res.output
     write_ply(flat / "b_flat.ply", [[1, 1, 1], [1, 1, 1], [1, 1, 1]], [[0, 1, 2]])
     with pytest.raises(InputError, match="b_flat.ply: mesh has zero extent"):
-        ds.make_benchmark(tmp_path / "w", flat)
+        bm.make_benchmark(tmp_path / "w", flat)
     for folder in "xyzw":
         assert not (tmp_path / folder).exists()

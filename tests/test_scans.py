@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from pcnormal.data import scans
 from pcnormal.cli.main import cli
-from pcnormal.data.meshes import load_shape, read_list
+from pcnormal.data.pcpnet import load_shape, read_list
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_datasets import CUBE_QUADS, CUBE_V, icosphere, write_ply  # noqa: E402
@@ -213,7 +213,8 @@ def test_scan_benchmark_is_a_pcpnet_layout_that_benchmark_reads(scan_meshes, tmp
     per_k = zip(rows["pca k=12"], rows["pca k=40"])
     assert all(t <= min(a, b) + 1e-9 for t, (a, b) in zip(tuned, per_k))
     # the same seed, the same clouds: the cube's scans drawn again in memory
-    from pcnormal.data.meshes import BenchmarkMeshSampler, benchmark_corner_normals, read_mesh
+    from pcnormal.data.benchmark import BenchmarkMeshSampler, benchmark_corner_normals
+    from pcnormal.data.meshes import read_mesh
     from pcnormal.data.scan_data import scan_clouds
 
     sampler = BenchmarkMeshSampler(*read_mesh(scan_meshes / "cube.ply", keep_degenerate=True))

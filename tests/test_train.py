@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from pcnormal import train as tr
-from pcnormal.data.meshes import load_dataset
+from pcnormal.data.pcpnet import load_dataset
 from pcnormal.errors import InputError
 from pcnormal.lab import transfer
 from pcnormal.train import loop as train_loop

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from ..data.meshes import read_list
+from ..data.pcpnet import read_list
 from ..errors import InputError
 from ..estimate import METHODS, QUALITIES, estimate
 from ..data.evaluate import (best_per_shape, format_pgp, format_shapes, format_shares,

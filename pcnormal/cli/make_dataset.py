@@ -50,7 +50,8 @@ def make_dataset_cmd(meshes_dir, out_dir, points, seed, density_variants, stretc
     density copies (subsets of the clean cloud, about 50-65% of it), each with a 5000-point
     .pidx, and testset_all.txt plus one testset_*.txt per category.
     """
-    from ..data.meshes import ANALYTIC_SHAPES, find_meshes, make_benchmark, make_dataset
+    from ..data.benchmark import ANALYTIC_SHAPES, make_benchmark
+    from ..data.meshes import find_meshes, make_dataset
 
     if analytic and not benchmark:
         raise click.UsageError("--analytic applies to --benchmark only")

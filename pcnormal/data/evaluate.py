@@ -317,7 +317,7 @@ def run_benchmark(data_dir: str | Path, names: Sequence[str],
     keeps each query's unoriented error (degrees, to 1e-4) in :attr:`ShapeResult.errors`.
     ``pass_name`` calls ``estimator(points, query_idx, name)`` instead, with the shape's name.
     """
-    from .meshes import load_shape
+    from .pcpnet import load_shape
     from ..errors import InputError
 
     result = BenchmarkResult(method=method, options=dict(options or {}))

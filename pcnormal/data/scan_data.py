@@ -47,9 +47,9 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import scans
-from .meshes import (BenchmarkMeshSampler, PathLike, _eval_indices, _write_table,
-                     benchmark_corner_normals, corner_normals, find_meshes, normalisation,
-                     output_folder, read_mesh, write_shape, write_test_lists)
+from .benchmark import BenchmarkMeshSampler, _eval_indices, benchmark_corner_normals
+from .meshes import corner_normals, find_meshes, normalisation, read_mesh
+from .pcpnet import PathLike, _write_table, output_folder, write_shape, write_test_lists
 from ..errors import InputError
 
 __all__ = ["ScanKind", "SCAN_KINDS", "SCAN_LISTS", "scan_clouds", "make_scan_benchmark",

@@ -35,7 +35,8 @@ module that reads it (e.g. ``pcnormal.train.loop.time``, ``pcnormal.train.data.a
 """
 from __future__ import annotations
 
-from ..data.meshes import Shape, load_dataset, sample_mesh_shapes  # noqa: F401
+from ..data.meshes import sample_mesh_shapes  # noqa: F401
+from ..data.pcpnet import Shape, load_dataset  # noqa: F401
 from ..errors import InputError  # noqa: F401
 from ..runtime.runlog import (  # noqa: F401
     LOG, ProgressFn, RunLog, atomic_write_text, plot_curve, read_log)

@@ -14,7 +14,8 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from ..data.meshes import Shape, load_dataset, sample_mesh_shapes
+from ..data.meshes import sample_mesh_shapes
+from ..data.pcpnet import Shape, load_dataset
 from ..errors import InputError
 from .config import TrainConfig, draw_end, mesh_seed_at, patch_size_at
 

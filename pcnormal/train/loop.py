@@ -18,7 +18,7 @@ from typing import Any, Callable, Dict, Optional
 import numpy as np
 import torch
 
-from ..data.meshes import load_dataset
+from ..data.pcpnet import load_dataset
 from ..errors import InputError
 from ..runtime.heap import keep_freed_memory, release_free_memory
 from ..runtime.parallel import DataParallel, apply_step, fork_group
