@@ -18,7 +18,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _heap_ab import heap_ab  # noqa: E402
 
-from pcnormal.estimate import resolve_weights  # noqa: E402
+from pcnormal.shipped import resolve_weights  # noqa: E402
 from pcnormal.estimators.inference import mambahfit_normals  # noqa: E402
 from pcnormal.models import load_weights  # noqa: E402
 from pcnormal.estimators.patches import build_index  # noqa: E402

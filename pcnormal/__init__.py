@@ -5,16 +5,10 @@ with orientation as a separate step (viewpoint, up, or a consistent minimum-span
 propagation with an outward global sign). The CLI ``pcnormal`` is a thin layer over
 :func:`pcnormal.estimate` and :mod:`pcnormal.io`.
 """
-from importlib.metadata import PackageNotFoundError, version as _version
-
-try:
-    __version__ = _version("pcnormal")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.1.0+local"
-
-from .errors import InputError, PcnormalError, WeightsError  # noqa: E402
-from .estimate import estimate  # noqa: E402
-from .tiles import estimate_tiled  # noqa: E402
+from ._version import __version__
+from .errors import InputError, PcnormalError, WeightsError
+from .estimate import estimate
+from .tiles import estimate_tiled
 
 __all__ = ["estimate", "estimate_tiled", "PcnormalError", "InputError", "WeightsError",
            "__version__"]

@@ -30,7 +30,8 @@ def cache(tmp_path, monkeypatch):
 
 
 def test_json_fields_match_the_library(cache):
-    from pcnormal.estimate import VARIANTS, default_method, resolve_weights, shipped_weights
+    from pcnormal.estimate import VARIANTS
+    from pcnormal.shipped import default_method, resolve_weights, shipped_weights
     from pcnormal.fastpath import resolve_fast_precision
     from pcnormal.estimators.inference import resolve_device, resolve_precision
 

@@ -29,6 +29,7 @@ from pcnormal.models import kernels
 from pcnormal.data.synthetic import sphere
 
 est = importlib.import_module("pcnormal.estimate")   # the module, not the function
+shipped = importlib.import_module("pcnormal.shipped")
 
 REPO = Path(__file__).resolve().parents[1]
 WEIGHTS = sorted((REPO / "weights").glob("*.safetensors"))
@@ -120,33 +121,33 @@ def test_sdist_ships_the_weights_and_the_kernel_source(tmp_path):
 def test_weights_lookup_order_and_override(tmp_path, monkeypatch):
     monkeypatch.delenv("PCNORMAL_WEIGHTS_DIR", raising=False)
     # A source checkout: no pcnormal/weights/, so the repository's weights/.
-    assert est.shipped_weights("ours-l") == REPO / "weights" / "mambahfit-ours-l.safetensors"
-    assert est.default_method() == "mambahfit" and est.fallback_notice() is None
+    assert shipped.shipped_weights("ours-l") == REPO / "weights" / "mambahfit-ours-l.safetensors"
+    assert shipped.default_method() == "mambahfit" and shipped.fallback_notice() is None
     # An installed package's own folder comes first.
     pkg = tmp_path / "pkg"
     pkg.mkdir()
     (pkg / "mambahfit-ours-l.safetensors").symlink_to(REPO / "weights" /
                                                       "mambahfit-ours-l.safetensors")
-    monkeypatch.setattr(est, "_PACKAGE_WEIGHTS", pkg)
-    assert est.weights_dir_candidates()[0] == pkg
-    assert est.shipped_weights("ours-l") == pkg / "mambahfit-ours-l.safetensors"
-    assert est.resolve_weights("ours-l", None) == pkg / "mambahfit-ours-l.safetensors"
-    assert est.weights_dir() == pkg
+    monkeypatch.setattr(shipped, "_PACKAGE_WEIGHTS", pkg)
+    assert shipped.weights_dir_candidates()[0] == pkg
+    assert shipped.shipped_weights("ours-l") == pkg / "mambahfit-ours-l.safetensors"
+    assert shipped.resolve_weights("ours-l", None) == pkg / "mambahfit-ours-l.safetensors"
+    assert shipped.weights_dir() == pkg
     if (REPO / "weights" / "mambahfit-ours.safetensors").is_file():   # per file: ours from repo
-        assert est.shipped_weights("ours") == REPO / "weights" / "mambahfit-ours.safetensors"
+        assert shipped.shipped_weights("ours") == REPO / "weights" / "mambahfit-ours.safetensors"
     # PCNORMAL_WEIGHTS_DIR overrides both, read on each call.
     empty = tmp_path / "empty"
     empty.mkdir()
     monkeypatch.setenv("PCNORMAL_WEIGHTS_DIR", str(empty))
-    assert est.weights_dir_candidates() == [empty]
-    assert est.shipped_weights("ours-l") == empty / "mambahfit-ours-l.safetensors"
-    assert est.default_method() == "pca"
-    assert est.default_method(model="ours-l") == "mambahfit"       # asked for: no fallback
-    assert est.default_method(weights="x.safetensors") == "mambahfit"
-    notice = est.fallback_notice()
+    assert shipped.weights_dir_candidates() == [empty]
+    assert shipped.shipped_weights("ours-l") == empty / "mambahfit-ours-l.safetensors"
+    assert shipped.default_method() == "pca"
+    assert shipped.default_method(model="ours-l") == "mambahfit"       # asked for: no fallback
+    assert shipped.default_method(weights="x.safetensors") == "mambahfit"
+    notice = shipped.fallback_notice()
     assert notice is not None and str(empty) in notice and "pca" in notice
-    with pytest.raises(est.WeightsError, match="not found .*PCNORMAL_WEIGHTS_DIR"):
-        est.resolve_weights("ours-l", None)
+    with pytest.raises(shipped.WeightsError, match="not found .*PCNORMAL_WEIGHTS_DIR"):
+        shipped.resolve_weights("ours-l", None)
 
 
 def test_library_fallback_is_logged_once(tmp_path, monkeypatch, caplog):
@@ -280,7 +281,7 @@ import json, sys
 import numpy as np
 import pcnormal
 from pcnormal import io
-from pcnormal.estimate import default_method, shipped_weights
+from pcnormal.shipped import default_method, shipped_weights
 from pcnormal.models import kernels
 
 out = io.read(sys.argv[1])

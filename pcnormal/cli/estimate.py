@@ -9,9 +9,9 @@ import click
 from .. import io
 from ..estimators.classical import DEFAULT_PCA_K
 from ..errors import InputError
-from ..estimate import METHODS, ORIENTATIONS, QUALITIES, default_method, estimate, \
-    fallback_notice
+from ..estimate import METHODS, ORIENTATIONS, QUALITIES, estimate
 from ..runtime.progress import phase_progress, progress_bar
+from ..shipped import default_method, fallback_notice
 from ..estimators.wholecloud import DEFAULT_TIME_BUDGET
 from . import options
 

@@ -67,9 +67,10 @@ def collect(skip_bench=None, build: bool = True, model=None, weights=None,
     import scipy
     import torch
 
-    from .. import __version__
+    from .._version import __version__
     from ..runtime.cache import cache_dir
-    from ..estimate import VARIANTS, default_method, resolve_weights, shipped_weights
+    from ..estimate import VARIANTS
+    from ..shipped import default_method, resolve_weights, shipped_weights
     from ..errors import PcnormalError
     from ..fastpath import resolve_fast_precision
     from ..estimators.inference import resolve_device, resolve_precision
@@ -177,7 +178,8 @@ def _fast_precision(model, weights, dev):
     if dev.type != "cpu":
         return resolve_precision("auto", dev)
     try:
-        from ..estimate import _load_cached, resolve_weights
+        from ..estimate import _load_cached
+        from ..shipped import resolve_weights
         from ..estimators.inference import _fast_fn
 
         net = _load_cached(resolve_weights(model or "ours-l", weights), model)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from .. import __version__
+from .._version import __version__
 from .benchmark import benchmark_cmd
 from .compare import compare_cmd
 from .estimate import estimate_cmd

@@ -125,9 +125,9 @@ def network_key(device: str = "auto", precision: str = "auto", threads: Optional
     takes them), or None when they do not describe a runnable job (no weights, no such device,
     an unreadable file): the run itself then says what is wrong."""
     from ..errors import PcnormalError
-    from ..estimate import resolve_weights
     from .inference import resolve_device
     from ..models import read_weights_metadata
+    from ..shipped import resolve_weights
     from ..runtime.threads import network_threads
 
     try:

@@ -129,7 +129,7 @@ def load_weights(path: PathLike, variant: Optional[str] = None,
     try:
         cfg = MambaHFitConfig.from_dict(info["config"])
     except UnknownConfigFields as err:
-        from .. import __version__
+        from .._version import __version__
         raise WeightsError(f"{path}: {err}; the file is probably from a newer pcnormal (this is "
                            f"{__version__}): upgrade pcnormal to read it") from None
     except (TypeError, ValueError) as err:

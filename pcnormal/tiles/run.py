@@ -42,7 +42,8 @@ def neighbourhood_size(method: str, estimate_kwargs: dict) -> Optional[int]:
 
 def patch_size(estimate_kwargs: dict) -> int:
     """The MambaH-Fit model's patch size N (the model is loaded once and cached)."""
-    from ..estimate import DEFAULT_VARIANT, _load_cached, resolve_weights
+    from ..estimate import _load_cached
+    from ..shipped import DEFAULT_VARIANT, resolve_weights
 
     variant = estimate_kwargs.get("model")
     path = resolve_weights(variant or DEFAULT_VARIANT, estimate_kwargs.get("weights"))
