@@ -7,6 +7,7 @@ import io
 import os
 import struct
 import sys
+from pathlib import Path
 
 import numpy as np
 import plyfile
@@ -664,7 +665,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
         f.write(b"partial data")
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(pio, "_write_xyz", broken)
+    monkeypatch.setattr(pio.formats, "_write_xyz", broken)
     with pytest.raises(RuntimeError):
         pio.write(cloud, None, tmp_path / "out.xyz")
     assert set(os.listdir(tmp_path)) == before
@@ -684,7 +685,7 @@ def test_write_os_error_becomes_input_error_and_cleans_up(tmp_path, monkeypatch)
     def broken(cloud, normals, f):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(pio, "_write_xyz", broken)
+    monkeypatch.setattr(pio.formats, "_write_xyz", broken)
     out = tmp_path / "out.xyz"
     expect_error(lambda: pio.write(cloud, None, out), out, "No space left")
     assert set(os.listdir(tmp_path)) == before
@@ -739,9 +740,9 @@ def test_write_checks_normals_shape(tmp_path):
 
 def test_default_output_path(tmp_path):
     assert pio.default_output_path(tmp_path / "scan.ply") == tmp_path / "scan_normals.ply"
-    assert pio.default_output_path("a/b.txt") == pio.Path("a/b_normals.txt")
-    assert pio.default_output_path("b.txt", "xyz") == pio.Path("b_normals.txt")
-    assert pio.default_output_path("b.PLY", "pcd") == pio.Path("b_normals.pcd")
+    assert pio.default_output_path("a/b.txt") == Path("a/b_normals.txt")
+    assert pio.default_output_path("b.txt", "xyz") == Path("b_normals.txt")
+    assert pio.default_output_path("b.PLY", "pcd") == Path("b_normals.pcd")
     expect_error(lambda: pio.default_output_path("-"), "<stdin>", "-o")
 
 

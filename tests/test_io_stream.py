@@ -11,7 +11,7 @@ import pytest
 
 from pcnormal import io as pio
 from pcnormal.errors import InputError
-from pcnormal.io import stream
+from pcnormal.io import formats, stream
 
 laspy = pytest.importorskip("laspy")
 
@@ -221,7 +221,7 @@ def same_bytes_as_write(tmp_path, path, out_name, rows, fmt=None, drop_invalid=F
 
     if monkeypatch is not None:     # a streamed write: the file is never read whole
         with monkeypatch.context() as m:
-            m.setattr(pio, "_read_unchecked", no_whole_read)
+            m.setattr(formats, "_read_unchecked", no_whole_read)
             pio.write_like(src, got, fmt, normals_of, rows=rows)
     else:
         pio.write_like(src, got, fmt, normals_of, rows=rows)

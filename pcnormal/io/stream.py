@@ -150,7 +150,7 @@ def open_source(path: PathLike, fmt: Optional[str] = None, *,
     (a non-finite coordinate is found by :meth:`Source.chunks`), any other file is read whole.
     ``"-"`` (standard input, ``fmt`` required) is read whole.
     """
-    from . import _resolve_format
+    from .formats import _resolve_format
 
     if _is_stdio(path):
         kind = _resolve_format(path, fmt, STDIN_NAME, reading=True)
@@ -197,7 +197,7 @@ def write_like(source: Source, output: PathLike, fmt: Optional[str], normals_of:
     over ``output`` when complete and removed on any error (also one raised by
     ``normals_of``). An existing ``output`` is replaced only with ``overwrite``, never the input.
     """
-    from . import _resolve_format
+    from .formats import _resolve_format
 
     rows = _check_rows(rows)
     to_stdout = _is_stdio(output)
@@ -221,7 +221,7 @@ def write_like(source: Source, output: PathLike, fmt: Optional[str], normals_of:
 
 def _write_whole(source: Source, output, fmt, normals_of, overwrite, rows) -> None:
     """The fallback: the whole cloud, its normals gathered chunk by chunk, through io.write."""
-    from . import write
+    from .formats import write
 
     cloud, keep = source._whole()
     normals = np.empty((source.n_rows, 3), dtype=np.float64)
@@ -278,7 +278,7 @@ class _MemoryBackend:
     """A file read whole once by io.read (the formats and layouts that do not stream)."""
 
     def __init__(self, path, fmt, drop_invalid: bool) -> None:
-        from . import _check_finite, _read_unchecked
+        from .formats import _check_finite, _read_unchecked
 
         raw, self.name = _read_unchecked(path, fmt)
         self.source_path = raw.source
@@ -485,7 +485,7 @@ class _ExtraBytesRanges:
 
 def _read_whole(path, fmt: Optional[str], drop_invalid: bool, name: str):
     """io.read of a streamable file, and the mask of the rows it kept (None: all)."""
-    from . import _check_finite, _read_unchecked
+    from .formats import _check_finite, _read_unchecked
 
     raw, _ = _read_unchecked(path, fmt)
     cloud = _check_finite(raw, name, drop_invalid)
