@@ -143,3 +143,17 @@ def test_every_folder_under_the_package_is_a_package():
     for folder in PACKAGE.rglob("*"):
         if folder.is_dir() and folder.name != "__pycache__" and any(folder.glob("*.py")):
             assert (folder / "__init__.py").is_file(), folder
+
+
+def test_no_circle_between_packages():
+    """One level up too: the packages and root modules (``runtime``, ``io``, ``estimators``, ...)
+    import each other one way only, in the order of ARCHITECTURE.md's table."""
+    def unit(name: str) -> str:
+        return name.split(".")[1] if "." in name else name
+    graph: dict[str, set[str]] = {}
+    for mod, deps in import_graph().items():
+        graph.setdefault(unit(mod), set()).update(unit(d) for d in deps if unit(d) != unit(mod))
+    for deps in list(graph.values()):
+        for d in deps:
+            graph.setdefault(d, set())
+    assert not cycles(graph), cycles(graph)
