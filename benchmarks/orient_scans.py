@@ -40,7 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pcnormal import io, scans
+from pcnormal import io
+from pcnormal.data import scans
 from pcnormal.data.meshes import MeshSampler, read_mesh
 from pcnormal.estimate import estimate
 from pcnormal.orientation.orient import orient

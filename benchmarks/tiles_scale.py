@@ -86,7 +86,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pcnormal import io, synthetic  # noqa: E402
+from pcnormal import io  # noqa: E402
+from pcnormal.data import synthetic  # noqa: E402
 from pcnormal.data.evaluate import angle_errors, rmse  # noqa: E402
 
 BLOCK = 50.0                          # block side, metres

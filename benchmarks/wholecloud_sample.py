@@ -29,7 +29,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pcnormal  # noqa: E402
-from pcnormal import io, wholecloud as wc  # noqa: E402
+from pcnormal import io  # noqa: E402
+from pcnormal.estimators import wholecloud as wc  # noqa: E402
 from pcnormal.estimate import network_cache_key  # noqa: E402
 from pcnormal.data.evaluate import angle_errors, rmse  # noqa: E402
 from pcnormal.neighbours import build_tree  # noqa: E402

@@ -66,7 +66,8 @@ def test_the_precision_table(machine, flags, dev, requested, kw, want):
 def test_the_old_names_give_the_table(machine):
     """inference.resolve_precision and fastpath.resolve_fast_precision are the resolver with
     their keywords."""
-    from pcnormal import fastpath, inference
+    from pcnormal import fastpath
+    from pcnormal.estimators import inference
 
     assert inference.resolve_precision is dv.resolve_precision
     assert inference.resolve_device is dv.resolve_device
@@ -145,12 +146,12 @@ def _imports(path: Path):
 def test_imports_run_one_way():
     """inference → fastpath → device; neither fastpath nor device imports inference (no cycle),
     and device imports neither."""
-    for path in sorted((PKG / "fastpath").glob("*.py")) + [PKG / "device.py"]:
+    for path in sorted((PKG / "fastpath").glob("*.py")) + [PKG / "runtime" / "device.py"]:
         mods = set(_imports(path))
         assert not any(m.startswith("pcnormal.estimators.inference") for m in mods), (path, mods)
         if path.name == "device.py":
             assert not any(m.startswith("pcnormal.fastpath") for m in mods), mods
-    assert "pcnormal.fastpath" in set(_imports(PKG / "inference.py"))
+    assert "pcnormal.fastpath" in set(_imports(PKG / "estimators" / "inference.py"))
 
 
 @pytest.mark.parametrize("module", ["pcnormal.fastpath.runner", "pcnormal.estimators.inference"])

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pcnormal import io, scans, synthetic
+from pcnormal import io
+from pcnormal.data import scans, synthetic
 from pcnormal.estimators.classical import pca_normals
 from pcnormal.cli.main import cli
 from pcnormal.estimate import estimate

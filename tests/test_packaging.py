@@ -326,7 +326,8 @@ def test_wheel_in_a_fresh_venv_runs_the_default_model(wheel, tmp_path):
     run(py, "-m", "pip", "install", "-q", wheel, cwd=work)
     # A sphere dense enough for the network's 700-point patches, estimated at 100 of its points
     # (100 patches: seconds).
-    run(py, "-c", "import numpy as np; from pcnormal import io, synthetic; "
+    run(py, "-c", "import numpy as np; from pcnormal import io; "
+                  "from pcnormal.data import synthetic; "
                   "p, n = synthetic.sphere(3000, seed=5); "
                   "q = np.random.default_rng(0).choice(len(p), 100, replace=False); "
                   "np.savetxt('q.pidx', q, fmt='%d'); np.save('truth.npy', n[q]); "

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pcnormal import PcnormalError, estimate, estimate_tiled, synthetic
+from pcnormal import PcnormalError, estimate, estimate_tiled
+from pcnormal.data import synthetic
 from pcnormal.tiles import first_halo, make_tiling
 from pcnormal.tiles.cells import MemoryCells
 from pcnormal.tiles.run import tile_args
