@@ -64,17 +64,16 @@ def benchmark_cmd(data_dir, list_file, methods, ks, max_queries, json_path, keep
     budget = {}
     if "mambahfit" in (methods or ()) and quality != "exact":
         from ..estimators.wholecloud import DEFAULT_TIME_BUDGET
-        from .estimate import _budget_rate, _budget_words
 
         seconds = time_budget if time_budget is not None else DEFAULT_TIME_BUDGET[quality]
         rate = None
         if seconds:                     # one rate for every cloud: reproducible given it
-            rate = _budget_rate(seconds, dict(model=model, weights=weights, device=device,
-                                              precision=precision, threads=threads,
-                                              views=views))
+            rate = options.budget_rate(seconds, dict(model=model, weights=weights,
+                                                     device=device, precision=precision,
+                                                     threads=threads, views=views))
             if not quiet:
-                click.echo(f"pcnormal: {_budget_words(seconds, rate, views)} per cloud, where "
-                           f"it is more than the {quality} plan", err=True)
+                click.echo(f"pcnormal: {options.budget_words(seconds, rate, views)} per cloud, "
+                           f"where it is more than the {quality} plan", err=True)
         budget = dict(time_budget=seconds or None,
                       network_rate=None if rate is None else rate.patches_per_s)
     elif time_budget is not None:

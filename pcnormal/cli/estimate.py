@@ -234,10 +234,11 @@ def _estimate_files(inputs, outputs, method, *, k, order, orient, viewpoint, inp
 
     network = dict(network)
     if method == "mambahfit" and network["quality"] != "exact" and network["time_budget"]:
-        rate = _budget_rate(network["time_budget"], network)
+        rate = options.budget_rate(network["time_budget"], network)
         network["network_rate"] = None if rate is None else rate.patches_per_s
         if not quiet:
-            click.echo(f"pcnormal: {_budget_words(network['time_budget'], rate, network['views'])}"
+            words = options.budget_words(network['time_budget'], rate, network['views'])
+            click.echo(f"pcnormal: {words}"
                        f" for the whole job, split over the tiles by their points, where it is "
                        f"more than the {network['quality']} plan", err=True)
     t0 = time.perf_counter()
@@ -283,9 +284,9 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
     if whole:
         # the plan, and what the time budget buys at the rate used (once, up front)
         plan = plan_patches(settings_for(quality), n_query)
-        rate = _budget_rate(time_budget, dict(model=model, weights=weights, device=device,
-                                              precision=precision, threads=threads,
-                                              views=views)) if time_budget else None
+        job = dict(model=model, weights=weights, device=device, precision=precision,
+                   threads=threads, views=views)
+        rate = options.budget_rate(time_budget, job) if time_budget else None
         rate_per_s = None if rate is None else rate.patches_per_s
         bought = budget_patches(time_budget, rate_per_s, views)
         n_patches = min(n_query, max(plan, bought))
@@ -361,37 +362,6 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
                    f"{seconds:.1f} s", err=True)
 
 
-def _budget_rate(seconds, network: dict):
-    """The rate a time budget of ``seconds`` is converted at (:func:`pcnormal.budget_rate`)."""
-    from ..estimate import budget_rate
-
-    return budget_rate(seconds, network.get("views", 1), network.get("model"),
-                       network.get("weights"), network.get("device", "auto"),
-                       network.get("precision", "auto"), network.get("threads"))
-
-
-def _rate_source(rate) -> str:
-    """Where a :class:`pcnormal.estimators.rates.Rate` comes from, in words."""
-    if rate.measured:
-        k = rate.key
-        return (f"measured on this machine, {k.threads} thread{'s' if k.threads != 1 else ''}"
-                f", {'compiled' if k.compiled else 'eager'}")
-    return "an estimate: no rate measured on this machine yet; `pcnormal info` measures one"
-
-
-def _budget_words(seconds, rate, views) -> str:
-    """``time budget 3.0 min buys 7,200 patches at 40.0 patches/s (source)``."""
-    from ..estimators.wholecloud import budget_patches
-
-    if rate is None:
-        return (f"time budget {_seconds(seconds)} not used: no network rate is known for "
-                f"this device yet (`pcnormal info` measures one)")
-    per = f" ({views} views each)" if views > 1 else ""
-    return (f"time budget {_seconds(seconds)} buys "
-            f"{budget_patches(seconds, rate.patches_per_s, views):,} patches{per} at "
-            f"{_rate(rate.patches_per_s)} patches/s ({_rate_source(rate)})")
-
-
 def plan_message(input_path, quality, n_points, plan, bought, seconds, rate, views) -> str:
     """The plan line of a whole-cloud run: how many points get the network, and why (the
     quality's plan of ``plan`` patches, or the ``bought`` patches of a time budget of
@@ -406,7 +376,7 @@ def plan_message(input_path, quality, n_points, plan, bought, seconds, rate, vie
             f"points ({where})")
     if not seconds:
         return f"{head}: the {quality} plan (no time budget)"
-    words = _budget_words(seconds, rate, views)
+    words = options.budget_words(seconds, rate, views)
     if bought > plan:
         return f"{head}: the {words}, more than the {quality} plan's {plan:,}"
     if rate is None:
@@ -448,26 +418,10 @@ def long_job_message(input_path, seconds, rate, n_patches, n_query, views, whole
             if whole else f"{n_patches:,} network patches")
     if views > 1:
         what += f" x {views} views"
-    source = _rate_source(rate)
+    source = options.rate_source(rate)
     hint = ("; --quality fast takes a fraction of that" if whole and quality != "fast"
             else "; --quality balanced runs the network where it matters"
             if not whole and not has_query else "")
-    return (f"{input_path}: MambaH-Fit: {what} take about {_duration(seconds / 60)} at "
-            f"{_rate(rate.patches_per_s)} patches/s ({source}){hint}")
-
-
-def _seconds(seconds: float) -> str:
-    """A time budget in words: seconds below 90 s, else as :func:`_duration`."""
-    return f"{seconds:.0f} s" if seconds < 90 else _duration(seconds / 60)
-
-
-def _duration(minutes: float) -> str:
-    if minutes < 10:
-        return f"{minutes:.1f} min"
-    if minutes < 90:
-        return f"{minutes:.0f} min"
-    return f"{minutes:.0f} min ({minutes / 60:.1f} h)"
-
-
-def _rate(patches_per_s: float) -> str:
-    return f"{patches_per_s:.1f}" if patches_per_s < 100 else f"{patches_per_s:.0f}"
+    return (f"{input_path}: MambaH-Fit: {what} take about "
+            f"{options.minutes_words(seconds / 60)} at "
+            f"{options.rate_words(rate.patches_per_s)} patches/s ({source}){hint}")

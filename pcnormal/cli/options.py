@@ -138,3 +138,54 @@ def parse_vector(value: str, option: str) -> tuple[float, float, float]:
     if len(parts) != 3:
         raise click.BadParameter(f"expected X,Y,Z, got {value!r}", param_hint=option)
     return parts[0], parts[1], parts[2]
+
+
+# The time budget and network rates in words, for estimate's and benchmark's stderr lines.
+
+
+def budget_rate(seconds, network: dict):
+    """The rate a time budget of ``seconds`` is converted at (:func:`pcnormal.budget_rate`)."""
+    from ..estimate import budget_rate as library_budget_rate
+
+    return library_budget_rate(seconds, network.get("views", 1), network.get("model"),
+                               network.get("weights"), network.get("device", "auto"),
+                               network.get("precision", "auto"), network.get("threads"))
+
+
+def rate_source(rate) -> str:
+    """Where a :class:`pcnormal.estimators.rates.Rate` comes from, in words."""
+    if rate.measured:
+        k = rate.key
+        return (f"measured on this machine, {k.threads} thread{'s' if k.threads != 1 else ''}"
+                f", {'compiled' if k.compiled else 'eager'}")
+    return "an estimate: no rate measured on this machine yet; `pcnormal info` measures one"
+
+
+def budget_words(seconds, rate, views) -> str:
+    """``time budget 3.0 min buys 7,200 patches at 40.0 patches/s (source)``."""
+    from ..estimators.wholecloud import budget_patches
+
+    if rate is None:
+        return (f"time budget {seconds_words(seconds)} not used: no network rate is known for "
+                f"this device yet (`pcnormal info` measures one)")
+    per = f" ({views} views each)" if views > 1 else ""
+    return (f"time budget {seconds_words(seconds)} buys "
+            f"{budget_patches(seconds, rate.patches_per_s, views):,} patches{per} at "
+            f"{rate_words(rate.patches_per_s)} patches/s ({rate_source(rate)})")
+
+
+def seconds_words(seconds: float) -> str:
+    """A time budget in words: seconds below 90 s, else as :func:`minutes_words`."""
+    return f"{seconds:.0f} s" if seconds < 90 else minutes_words(seconds / 60)
+
+
+def minutes_words(minutes: float) -> str:
+    if minutes < 10:
+        return f"{minutes:.1f} min"
+    if minutes < 90:
+        return f"{minutes:.0f} min"
+    return f"{minutes:.0f} min ({minutes / 60:.1f} h)"
+
+
+def rate_words(patches_per_s: float) -> str:
+    return f"{patches_per_s:.1f}" if patches_per_s < 100 else f"{patches_per_s:.0f}"
