@@ -45,8 +45,12 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    boundary points and its 26 votes agree; closed parts take the outward vote (or, around a given
    sensor, face it), open parts with a sensor the vote of facing it, open terrain-like parts that of
    n_z. A sensor guessed from the sensor frame is checked first, over the spanning tree
-   (:func:`pcnormal.orientation.sensor.sensor_evidence`): an origin inside or just below an object
-   is no sensor, and the parts get the rules without one.
+   (:func:`pcnormal.orientation.sensor.sensor_evidence`, and no position found from the cloud
+   may see it much better, :func:`pcnormal.orientation.view.confirms_view`): an origin inside or
+   just below an object is no sensor, and the parts get the rules without one. Parts without a
+   sensor (up, outward as a guess) that look like a single view first have their smooth pieces
+   re-signed to face it (:mod:`pcnormal.orientation.view`): an object the propagation flipped
+   against the floor it rests on comes back.
 6. **Output.** Each *input* normal keeps its direction and takes the sign that agrees with its
    oriented guide normal; in an open part with a sensor, each normal then faces the sensor
    unless it is within 2.9 degrees of perpendicular to its line of sight (``GRAZING_COS``),
@@ -81,7 +85,8 @@ from scipy.sparse.csgraph import (
 
 from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
-from .sensor import GUESSED, Sensor, find_sensor, sensor_evidence
+from .sensor import GUESSED, Sensor, confirms, find_sensor, sensor_evidence, smooth_pieces
+from .view import MIN_VIEW_SHARE, View, confirms_view, resign, single_view
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
            "orient_mst"]
@@ -288,13 +293,23 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     else:
         agreement = np.divide(np.abs(outward), np.abs(votes).sum(axis=0),
                               out=np.zeros(n_comp), where=outward != 0)
-        evidence = None
+        evidence = verdict = None
         if sensor is not None and sensor.source in GUESSED:   # the cloud must confirm it
-            evidence = sensor_evidence(pts, guide, parent,
-                                       np.asarray(sensor.position, dtype=np.float64)
-                                       - index.centre)
+            at = np.asarray(sensor.position, dtype=np.float64) - index.centre
+            evidence = sensor_evidence(pts, guide, parent, at)
+            verdict = confirms(evidence)
+            if verdict[0]:   # and no other position may see the cloud much better
+                n_pieces, piece = smooth_pieces(pts, guide, parent)
+                verdict = confirms_view(single_view(pts, guide, piece, n_pieces, labels,
+                                                    also=at, rank=False))
         part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
-                                   report, evidence))
+                                   report, evidence, verdict))
+        guessed = np.isin(part, ("up", "outward (guess)"))
+        if guessed.any():  # no sensor: if the cloud is a single view, its pieces face one way
+            changed = _single_view_signs(pts, guide, parent, labels, n_comp, guessed[labels],
+                                         index.centre, report)
+            if changed:
+                outward = _outward_votes(pts, guide, labels, n_comp)
         vote = outward.copy()
         towards = np.isin(part, ("inward", "sensor"))
         if towards.any():
@@ -312,6 +327,28 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     face_out = np.empty_like(face)
     face_out[perm] = face
     return oriented, face_out
+
+
+def _single_view_signs(pts: np.ndarray, guide: np.ndarray, parent: np.ndarray,
+                       labels: np.ndarray, n_comp: int, eligible: np.ndarray,
+                       centre: np.ndarray, report: Optional[PartReport]) -> bool:
+    """Sign the smooth pieces of the ``eligible`` points (parts with no sensor) to face the
+    single view they look seen from (:mod:`pcnormal.orientation.view`), in place in ``guide``;
+    whether any sign changed. ``pts`` in the index's local frame (``centre`` added back for
+    the report)."""
+    n_pieces, piece = smooth_pieces(pts, guide, parent)
+    found = single_view(pts, guide, piece, n_pieces, labels, eligible)
+    if found is None or found.share < MIN_VIEW_SHARE:
+        return False
+    sign = resign(guide, pts, piece, n_pieces, labels, n_comp, found, eligible)
+    flipped = sign < 0
+    if report is not None:
+        report.view = View(found.position + centre, found.share)
+        report.view_flipped = int(flipped.sum())
+    if not flipped.any():
+        return False
+    guide[flipped] *= -1.0
+    return True
 
 
 def _propagate(index: KNNIndex, unit: np.ndarray, *, k: int, smooth, progress: Progress,

@@ -26,12 +26,15 @@ confirms it,
   estimate's error decides the side there.
 - open, no sensor, terrain-like (most guide normals within 45 degrees of vertical): ``up``.
 - open, no sensor, otherwise: ``outward`` as a guess (said so on stderr by the CLI).
+
+Before the last two vote, :mod:`pcnormal.orientation.view` may re-sign the smooth pieces of a
+cloud that looks like a single view (:attr:`PartReport.view`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import numpy as np
 
@@ -63,6 +66,8 @@ class PartReport:
     agreement: List[float] = field(default_factory=list)
     rejected: Optional[object] = None  # a guessed sensor the cloud did not confirm
     why: str = ""  # ... and why not (pcnormal.orientation.sensor.confirms)
+    view: Optional[object] = None  # pcnormal.orientation.view.View: a single view found
+    view_flipped: int = 0  # points re-signed with their pieces to face it
 
     def summary(self) -> str:
         """One line: how many parts (and points) got each rule, and a guessed sensor that was
@@ -72,6 +77,11 @@ class PartReport:
         if self.rejected is not None:
             bits.append(f"{self.rejected.describe(guess=True)} is not taken as the sensor: "
                         f"{self.why}")
+        if self.view is not None and self.view_flipped:
+            where = ", ".join(f"{x:.3g}" for x in self.view.position)
+            bits.append(f"the cloud looks like a single view from about ({where}): "
+                        f"{self.view_flipped:,} points ({100 * self.view_flipped / total:.1f} %) "
+                        "re-signed with their smooth pieces to face it")
         for rule in RULES:
             n = [s for s, r in zip(self.sizes, self.rules) if r == rule]
             if n:
@@ -119,13 +129,15 @@ def boundary_mask(index, guide: np.ndarray, rows: np.ndarray, workers: int = -1)
 def part_rules(index, guide: np.ndarray, labels: np.ndarray, n_comp: int, sensor,
                agreement: np.ndarray, workers: int = -1,
                report: Optional[PartReport] = None,
-               evidence: Optional[np.ndarray] = None) -> List[str]:
+               evidence: Optional[np.ndarray] = None,
+               verdict: Optional[Tuple[bool, str]] = None) -> List[str]:
     """One rule of :data:`RULES` per part (``labels``: local order, as ``guide``), and the
     ``report`` filled in. ``guide`` must be oriented consistently within each part (for the
     sensor-inside and terrain tests; the closed/open test ignores signs). ``agreement``: per
     part, how much the outward votes of the single directions agree (|sum| / sum of |votes|,
     1 for a closed surface). ``evidence``: :func:`pcnormal.orientation.sensor.sensor_evidence` for a
-    guessed ``sensor``."""
+    guessed ``sensor``; ``verdict``: whether to take it and why not, when decided already
+    (:func:`decide_rules`)."""
     P = len(labels)
     sizes = np.bincount(labels, minlength=n_comp)
     step = max(1, -(-P // BOUNDARY_SAMPLE))
@@ -146,24 +158,29 @@ def part_rules(index, guide: np.ndarray, labels: np.ndarray, n_comp: int, sensor
                                                        s - index.local_points) > 0,
                              minlength=n_comp)
     return decide_rules(sizes, tested, on_edge, agreement, vertical, facing, sensor, report,
-                        evidence)
+                        evidence, verdict)
 
 
 def decide_rules(sizes: np.ndarray, tested: np.ndarray, on_edge: np.ndarray,
                  agreement: np.ndarray, vertical: np.ndarray, facing: Optional[np.ndarray],
                  sensor, report: Optional[PartReport] = None,
-                 evidence: Optional[np.ndarray] = None) -> List[str]:
+                 evidence: Optional[np.ndarray] = None,
+                 verdict: Optional[Tuple[bool, str]] = None) -> List[str]:
     """The rules of :func:`part_rules` from per-part counts: ``sizes`` (points), ``tested`` and
     ``on_edge`` (boundary tests and hits), ``agreement`` of the outward votes, ``vertical``
     (points whose guide is within 45 degrees of vertical), ``facing`` (points whose
     consistently signed guide faces the sensor; None without a sensor, or for a sensor known
     only from the sensor frame), ``evidence`` (:func:`pcnormal.orientation.sensor.sensor_evidence`,
     for a guessed sensor: without it, or when it does not confirm the sensor, the parts get the
-    rules without a sensor). Tiles (:mod:`pcnormal.tiles.stitch`) sum these over tiles."""
+    rules without a sensor), ``verdict`` (``(take it, why not)``, decided already: replaces
+    ``evidence``). Tiles (:mod:`pcnormal.tiles.stitch`) sum these over tiles."""
     sizes = np.asarray(sizes)
     rejected, why = None, ""
     if sensor is not None and sensor.source in GUESSED:
-        ok, why = confirms(evidence) if evidence is not None else (False, "no evidence")
+        if verdict is not None:
+            ok, why = verdict
+        else:
+            ok, why = confirms(evidence) if evidence is not None else (False, "no evidence")
         if not ok:
             rejected, sensor = sensor, None
     n_comp = len(sizes)

@@ -47,6 +47,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 __all__ = ["Sensor", "find_sensor", "file_viewpoint", "sensor_evidence", "confirms",
+           "fibonacci_sphere", "smooth_pieces",
            "EMPTY_CONE_DEG", "GUESSED", "CLEAR_COS", "MIN_CLEAR", "MIN_ONE_SIDED", "TANGENT_CUT"]
 
 #: half-angle of the cone of directions from the origin that must hold no point for the origin
@@ -97,7 +98,8 @@ def file_viewpoint(meta: dict) -> Optional[np.ndarray]:
     return np.asarray(values[:3], dtype=np.float64)
 
 
-def _fibonacci_sphere(n: int) -> np.ndarray:
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """(n, 3) unit directions spread nearly evenly over the sphere (a Fibonacci lattice)."""
     i = np.arange(n) + 0.5
     z = 1 - 2 * i / n
     phi = np.pi * (1 + 5 ** 0.5) * i
@@ -120,7 +122,7 @@ def in_sensor_frame(points: np.ndarray) -> bool:
         return False
     cos_cone = np.cos(np.radians(EMPTY_CONE_DEG))
     nearest = np.full(_N_DIRECTIONS, -np.inf)
-    dirs = _fibonacci_sphere(_N_DIRECTIONS)
+    dirs = fibonacci_sphere(_N_DIRECTIONS)
     for s in range(0, len(u), 4096):
         nearest = np.maximum(nearest, (u[s:s + 4096] @ dirs.T).max(axis=0))
     return bool(np.any(nearest < cos_cone))
@@ -139,6 +141,23 @@ def find_sensor(points: np.ndarray, viewpoint: Optional[Sequence[float]] = None,
     return None
 
 
+def smooth_pieces(points: np.ndarray, guide: np.ndarray, parent: np.ndarray):
+    """``(n_pieces, piece)``: the spanning forest cut where an edge leaves either end's tangent
+    plane by more than 44 degrees (|g . e| > :data:`TANGENT_CUT`), where the propagation can
+    cross between two sheets; ``parent``: each point's parent (a root is its own)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    P = len(points)
+    e = points[parent] - points
+    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-300)
+    off = np.maximum(np.abs(np.einsum("ij,ij->i", guide, e)),
+                     np.abs(np.einsum("ij,ij->i", guide[parent], e)))
+    i = np.nonzero((off <= TANGENT_CUT) & (parent != np.arange(P)))[0]
+    return connected_components(csr_matrix((np.ones(len(i)), (i, parent[i])), shape=(P, P)),
+                                directed=False)
+
+
 def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
                     position: np.ndarray, count: Optional[np.ndarray] = None) -> np.ndarray:
     """What the cloud says about a sensor at ``position``: ``[points, seen at a clear angle,
@@ -150,21 +169,12 @@ def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
     ``count``: bool mask of the points to count (a tile's own points); the pieces are found
     over all points.
     """
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-
     P = len(points)
     if P == 0:
         return np.zeros(4)
     v = np.asarray(position, dtype=np.float64) - points
     c = np.einsum("ij,ij->i", guide, v) / np.maximum(np.linalg.norm(v, axis=1), 1e-300)
-    e = points[parent] - points
-    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-300)
-    off = np.maximum(np.abs(np.einsum("ij,ij->i", guide, e)),
-                     np.abs(np.einsum("ij,ij->i", guide[parent], e)))
-    i = np.nonzero((off <= TANGENT_CUT) & (parent != np.arange(P)))[0]
-    n_piece, piece = connected_components(
-        csr_matrix((np.ones(len(i)), (i, parent[i])), shape=(P, P)), directed=False)
+    n_piece, piece = smooth_pieces(points, guide, parent)
     size = np.bincount(piece, minlength=n_piece)
     mask = np.ones(P, dtype=bool) if count is None else np.asarray(count, dtype=bool)
     clear = mask & (np.abs(c) >= CLEAR_COS)

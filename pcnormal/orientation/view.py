@@ -1,0 +1,266 @@
+"""The single view a cloud was seen from, estimated from its normals, and what it decides.
+
+An object scanned from one side in an object-centred frame (a turntable, a structured-light
+scanner, photogrammetry) has no sensor to face (:mod:`pcnormal.orientation.sensor` rejects an
+origin inside or just below the object), so its open parts keep the propagation's own signs with
+one global sign by their rule. The propagation can cross between two sheets where an object
+rests on a floor or a turntable, and then flips the whole object against the floor (``bear`` on
+a floor: 82 % right, the bear inside out).
+
+A single view has a structure to use instead: every surface it returns faces one position, the
+sensor's. The spanning tree cut where an edge leaves either end's tangent plane
+(:func:`pcnormal.orientation.sensor.smooth_pieces`) splits the cloud into smooth pieces whose
+signs are right relative to each other only within a piece. :func:`single_view` scores
+positions by the share of the points seen at a clear angle (:data:`CLEAR_COS`) that face it
+with their piece's majority (sign-free per piece), over :data:`VIEW_DIRECTIONS` directions at
+:data:`VIEW_RADII` times the cloud's diagonal from its centre (the last one far away: an
+orthographic view). Many positions tie (a ball's visible cap is one-sided from in front and
+from behind it), so of those within :data:`VIEW_TIE` of the best share it takes the one whose
+image of the cloud has the fewest holes (:func:`_holes`, after a short local search: the
+scanner's own image has none, while from behind an object its shadow on the floor shows up as
+a hole), then the one the propagated signs already agree with most (re-signing only what the
+view demands).
+
+Two uses:
+
+- **No sensor.** When the best share is at least :data:`MIN_VIEW_SHARE`, the cloud is taken for
+  a single view and :func:`resign` signs each piece that is one-sided from there
+  (:data:`SURE_SHARE` of at least :data:`SURE_POINTS` clear points) to face it; the other
+  pieces follow the sign the sure ones needed, size-weighted, within their part. Relative signs
+  only: each part's global sign is still its rule's (:mod:`pcnormal.orientation.parts`), since
+  a position's mirror image behind the object sees the same pieces one-sided.
+- **A guessed sensor** (the origin of a cloud that looks like it is in its sensor's frame):
+  :func:`confirms_view` rejects it when a position found from the cloud sees more than
+  :data:`MAX_SHARE_GAP` more of the points head-on and one-sided than it does. An origin just
+  below a convex object on a small floor sees every piece one-sided (from behind) and the floor
+  edge-on; a real sensor sees its cloud head-on as well as any position can.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+from scipy.ndimage import binary_fill_holes
+
+from .sensor import CLEAR_COS, MIN_PIECE, fibonacci_sphere
+
+__all__ = ["MAX_SHARE_GAP", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS", "VIEW_RADII", "SURE_SHARE",
+           "SURE_POINTS", "VIEW_TIE", "HOLE_POINTS", "HOLE_TIE", "View", "confirms_view",
+           "resign", "single_view"]
+
+#: a guessed sensor is not taken when a view found from the cloud sees more than this share of
+#: its points head-on and one-sided beyond what the sensor does
+MAX_SHARE_GAP = 0.1
+#: a cloud is a single view when at least this share of its points face the best position with
+#: their piece's majority, at a clear angle
+MIN_VIEW_SHARE = 0.95
+VIEW_DIRECTIONS = 256
+#: views whose share is within this of the best count as equally good; of those, the one the
+#: propagated signs already agree with most is taken (re-signing only what the view demands)
+VIEW_TIE = 0.02
+#: candidate distances from the cloud's centre, in bounding-box diagonals
+VIEW_RADII = (0.6, 1.0, 2.0, 4.0, 8.0, 1000.0)
+#: a piece is signed by the view when this share of its clear points agree, and at least
+#: SURE_POINTS of them
+SURE_SHARE = 0.9
+SURE_POINTS = 20
+#: holes in a view's image (:func:`_holes`): a grid of about HOLE_POINTS points an occupied cell;
+#: views whose hole share is within HOLE_TIE of the least count as equally whole
+HOLE_POINTS = 8
+HOLE_TIE = 0.0005
+_SAMPLE = 20_000
+_MAX_TIED = 256
+_REFINE = 4
+_BATCH = 64
+
+
+@dataclass
+class View:
+    """A position a cloud looks seen from: ``share`` of the sampled points face it one-sided per
+    piece (sign-free), ``position`` in the frame of the points it was found from."""
+    position: np.ndarray
+    share: float
+    also: Optional[float] = None   # the share of another position asked for, on the same sample
+
+
+def _facing(points: np.ndarray, guide: np.ndarray, position: np.ndarray):
+    """(clear, faces): which points are seen from ``position`` at a clear angle, and which of
+    those face it with their signed ``guide``."""
+    w = position - points
+    c = np.einsum("ij,ij->i", guide, w) / np.maximum(np.linalg.norm(w, axis=1), 1e-300)
+    clear = np.abs(c) >= CLEAR_COS
+    return clear, clear & (c > 0)
+
+
+def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_pieces: int,
+                labels: Optional[np.ndarray] = None, eligible: Optional[np.ndarray] = None,
+                rng: Optional[np.random.Generator] = None,
+                also: Optional[np.ndarray] = None, rank: bool = True) -> Optional[View]:
+    """The best position of the module doc for the ``eligible`` points (bool mask, default all)
+    in pieces of at least :data:`~pcnormal.orientation.sensor.MIN_PIECE` points, or ``None``
+    when none is left. ``rng`` draws the evenly spread sample the candidates are scored on.
+    ``also``: a position (3,) scored on the same sample, its share in ``View.also``;
+    ``rank=False``: the first candidate with the best share, without the holes and the
+    refinement that choose among equally good ones (enough when only the share matters)."""
+    got = _sample(points, guide, piece, n_pieces, labels, eligible, rng)
+    if got is None:
+        return None
+    p, g, pc, lab = got
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    centre, diag = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)), 1e-300)
+    cand = np.concatenate([centre + r * diag * fibonacci_sphere(VIEW_DIRECTIONS)
+                           for r in VIEW_RADII])  # (C, 3)
+    share, kept = _scores(p, g, pc, lab, cand)
+    other = None if also is None else float(_scores(p, g, pc, lab, np.reshape(also, (1, 3)))[0][0])
+    if not rank:
+        best = int(np.argmax(share))
+        return View(cand[best], float(share[best]), other)
+    # of the (nearly) best views, those whose image of the cloud has (nearly) no holes; of
+    # those, the one that asks for the fewest re-signed pieces
+    top = share.max() - VIEW_TIE
+    tied = np.nonzero(share >= top)[0]
+    tied = tied[np.argsort(-share[tied], kind="stable")[:_MAX_TIED]]
+    holes = np.array([_holes(p, cand[i], centre) for i in tied])
+    # the grid of candidates is coarse: walk the few with the fewest holes downhill
+    for i in tied[np.argsort(holes, kind="stable")[:_REFINE]]:
+        v, h = cand[i], float(holes[tied == i][0])
+        for step in (0.25, 0.1):
+            near = _around(v, centre, step)
+            ok = _scores(p, g, pc, lab, near)[0] >= top
+            for u in near[ok]:
+                hu = _holes(p, u, centre)
+                if hu < h:
+                    v, h = u, hu
+        cand = np.vstack([cand, v])
+        share, kept = np.r_[share, _scores(p, g, pc, lab, v[None])[0]], \
+            np.r_[kept, _scores(p, g, pc, lab, v[None])[1]]
+        tied, holes = np.r_[tied, len(cand) - 1], np.r_[holes, h]
+    tied = tied[holes <= holes.min() + HOLE_TIE]
+    best = int(tied[np.argmax(kept[tied])])
+    return View(cand[best], float(share[best]), other)
+
+
+def confirms_view(view: Optional[View]) -> Tuple[bool, str]:
+    """Whether a guessed sensor whose share is ``view.also`` (:func:`single_view` with
+    ``also``) stands up to the best view found, and why not (a phrase for the report)."""
+    if view is None or view.also is None or view.also >= view.share - MAX_SHARE_GAP:
+        return True, ""
+    return False, (f"from it {100 * view.also:.0f} % of the normals are seen head-on and "
+                   f"one-sided, from another position {100 * view.share:.0f} % (a sensor sees "
+                   "what it returns head-on)")
+
+
+def _sample(points, guide, piece, n_pieces, labels, eligible, rng):
+    """(points, guide, piece, part) of the eligible points in large pieces, at most
+    :data:`_SAMPLE` of them drawn by ``rng``, pieces and parts renumbered from 0; or None."""
+    idx = np.arange(len(points)) if eligible is None else np.nonzero(eligible)[0]
+    size = np.bincount(piece, minlength=n_pieces)
+    idx = idx[size[piece[idx]] >= MIN_PIECE]
+    if len(idx) == 0:
+        return None
+    if len(idx) > _SAMPLE:
+        rng = np.random.default_rng(0) if rng is None else rng
+        idx = np.sort(rng.choice(idx, _SAMPLE, replace=False))
+    # pieces renumbered among the sample, so that each candidate's counts are short
+    _, pc = np.unique(piece[idx], return_inverse=True)
+    _, lab = np.unique(np.zeros(len(idx), np.int64) if labels is None else labels[idx],
+                       return_inverse=True)
+    return points[idx], guide[idx], pc, lab
+
+
+def _around(v: np.ndarray, centre: np.ndarray, step: float) -> np.ndarray:
+    """Positions near ``v``: its direction from ``centre`` turned by ``step`` radians four
+    ways, and its distance from ``centre`` times 0.7 and 1.4."""
+    r = v - centre
+    dist = max(float(np.linalg.norm(r)), 1e-300)
+    a = r / dist
+    e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    turned = [np.cos(step) * a + np.sin(step) * e for e in (e1, -e1, e2, -e2)]
+    return centre + np.array([dist * t for t in turned] + [0.7 * r, 1.4 * r])
+
+
+def _scores(p: np.ndarray, g: np.ndarray, pc: np.ndarray, lab: np.ndarray, cand: np.ndarray):
+    """(share, kept) per candidate position (C, 3): the share of the points seen at a clear
+    angle on their piece's majority side (``pc``: piece, 0..m-1), and how much of each part
+    (``lab``) already faces it with one sign (1: no piece to re-sign), both over all points."""
+    m, n_lab = int(pc.max()) + 1, int(lab.max()) + 1
+    gp = np.einsum("ij,ij->i", g, p)[:, None]
+    pp = np.einsum("ij,ij->i", p, p)[:, None]
+    share, kept = np.empty(len(cand)), np.empty(len(cand))
+    for s in range(0, len(cand), _BATCH):
+        v = cand[s:s + _BATCH]  # (B, 3): cosines of all sampled points at once, (n, B)
+        dist = np.sqrt(np.maximum(pp - 2 * p @ v.T + np.einsum("ij,ij->i", v, v), 1e-300))
+        c = (g @ v.T - gp) / dist
+        clear = np.abs(c) >= CLEAR_COS
+        faces = clear & (c > 0)
+        slot = (pc[:, None] + m * np.arange(len(v))).ravel()  # (piece, candidate) pairs
+        f = np.bincount(slot, weights=faces.ravel(), minlength=m * len(v)).reshape(len(v), m)
+        t = np.bincount(slot, weights=clear.ravel(), minlength=m * len(v)).reshape(len(v), m)
+        share[s:s + len(v)] = np.maximum(f, t - f).sum(axis=1) / len(p)
+        slot = (lab[:, None] + n_lab * np.arange(len(v))).ravel()
+        w = (2.0 * faces - clear).ravel()
+        kept[s:s + len(v)] = np.abs(np.bincount(slot, weights=w, minlength=n_lab * len(v))
+                                    .reshape(len(v), n_lab)).sum(axis=1) / len(p)
+    return share, kept
+
+
+def _holes(p: np.ndarray, v: np.ndarray, centre: np.ndarray) -> float:
+    """The share of the image of ``p`` seen from ``v`` (gnomonic, about the direction to
+    ``centre``; every point must lie ahead) that is a hole: empty cells of a grid with about
+    :data:`HOLE_POINTS` points an occupied cell that occupied cells enclose. A scanner's own
+    view has none (each ray returns a point or leaves the scene); from elsewhere, what the
+    object hid from the scanner (its shadow on a floor) shows up as a hole."""
+    a = centre - v
+    a /= max(float(np.linalg.norm(a)), 1e-300)
+    e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    w = p - v
+    ahead = w @ a
+    if not np.all(ahead > 0):
+        return 1.0
+    xy = np.stack([w @ e1, w @ e2], axis=1) / ahead[:, None]
+    xy -= xy.min(axis=0)
+    xy /= max(float(xy.max()), 1e-300)
+    side = max(2, int(np.sqrt(len(p) / HOLE_POINTS)))
+    for refine in (True, False):   # once more with the cell size the occupied area asks for
+        ij = np.minimum((xy * side).astype(np.int64), side - 1)
+        occupied = np.zeros((side, side), dtype=bool)
+        occupied[ij[:, 0], ij[:, 1]] = True
+        if refine:
+            per = len(p) / max(int(occupied.sum()), 1)
+            side = max(2, int(side * np.sqrt(per / HOLE_POINTS)))
+    filled = binary_fill_holes(occupied)
+    return float((filled & ~occupied).sum()) / max(int(filled.sum()), 1)
+
+
+def resign(guide: np.ndarray, points: np.ndarray, piece: np.ndarray, n_pieces: int,
+           labels: np.ndarray, n_comp: int, view: View,
+           eligible: Optional[np.ndarray] = None) -> np.ndarray:
+    """The signs that make each eligible piece of ``guide`` face ``view`` as the module doc
+    says, relative to its part: (P,) +1 / -1 to multiply ``guide`` by, +1 outside ``eligible``
+    and on most of each part (the part's global sign is its rule's). ``labels``: each point's
+    part (the pieces lie within parts)."""
+    P = len(points)
+    ok = np.ones(P, dtype=bool) if eligible is None else np.asarray(eligible, dtype=bool)
+    clear, faces = _facing(points, guide, view.position)
+    clear &= ok
+    faces &= ok
+    f = np.bincount(piece, weights=faces, minlength=n_pieces)
+    t = np.bincount(piece, weights=clear, minlength=n_pieces)
+    sure = (t >= SURE_POINTS) & (np.maximum(f, t - f) >= SURE_SHARE * t)
+    sign = np.where(f >= t - f, 1.0, -1.0)
+    # a piece's part: that of any of its points
+    part = np.zeros(n_pieces, dtype=np.int64)
+    part[piece] = labels
+    size = np.bincount(piece, minlength=n_pieces)
+    bulk = np.bincount(part, weights=np.where(sure, size * sign, 0.0), minlength=n_comp)
+    sign = np.where(sure, sign, np.where(bulk >= 0, 1.0, -1.0)[part])
+    out = np.where(ok, sign[piece], 1.0)
+    # the global sign is the part's rule's: keep the propagated sign of most of each part
+    keep = np.bincount(labels, weights=out, minlength=n_comp) >= 0
+    return np.where(keep[labels], out, -out)

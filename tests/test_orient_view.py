@@ -1,0 +1,113 @@
+"""The single view a cloud with no known sensor was seen from (pcnormal.orientation.view).
+
+Scenes are exact ray casts of an object on a floor (pcnormal.data.scans), in an object-centred
+frame (the origin at the object's centre or just below its base), with PCA normals, signs
+scrambled; truth: every visible surface faces the real camera.
+"""
+import numpy as np
+import pytest
+
+from pcnormal.data import scans, synthetic
+from pcnormal.estimators.classical import pca_normals
+from pcnormal.orientation import orient as orient_module
+from pcnormal.orientation import view
+from pcnormal.orientation.orient import consistent_guide, orient
+from pcnormal.orientation.parts import PartReport
+from pcnormal.orientation.sensor import smooth_pieces
+
+FLOOR = ((-4.0, -4.0, -0.2), (4.0, 4.0, 0.0))
+SCENES = {
+    # a ball sunk a little into the floor: the propagation crosses the crease and flips it
+    "ball": (scans.Scene(boxes=[FLOOR], spheres=[((0.0, 0.0, 0.45), 0.5)]),
+             (1.5, -2.0, 1.2), (0.0, 0.0, 0.3)),
+    # two balls, the floor in front of them out of the frame (only their shadow tells)
+    "snowman": (scans.Scene(boxes=[FLOOR], spheres=[((0.0, 0.0, 0.5), 0.5),
+                                                    ((0.3, 0.2, 1.1), 0.3)]),
+                (1.5, -2.0, 1.0), (0.0, 0.0, 0.5)),
+    # a box with a ball on it, seen close: little floor, every piece one-sided from below too
+    "box": (scans.Scene(boxes=[FLOOR, ((-0.5, -0.5, 0.0), (0.5, 0.5, 0.8))],
+                        spheres=[((0.0, 0.0, 0.95), 0.3)]),
+            (1.5, -2.0, 1.4), (0.0, 0.0, 0.5)),
+}
+
+
+def _scan(name, frame):
+    scene, cam, aim = SCENES[name]
+    cam = np.asarray(cam, dtype=np.float64)
+    p, truth = scans.raycast(scene, cam, scans.camera_rays(np.asarray(aim) - cam,
+                                                           pixels=(200, 150), fov_deg=(40, 30)))
+    obj = p[:, 2] > 1e-6
+    lo, hi = p[obj].min(axis=0), p[obj].max(axis=0)
+    origin = {"camera": cam, "centre": (lo + hi) / 2,
+              "base": np.r_[(lo[:2] + hi[:2]) / 2, -0.02]}[frame]
+    n = pca_normals(p, k=30)
+    n[np.random.default_rng(0).random(len(n)) < 0.5] *= -1
+    return p - origin, n, truth
+
+
+def _agree(a, b):
+    return float(np.mean(np.einsum("ij,ij->i", a, b) > 0))
+
+
+@pytest.mark.parametrize("name", ["ball", "snowman"])
+@pytest.mark.parametrize("frame", ["centre", "base"])
+def test_an_object_on_a_floor_is_not_flipped_against_it(name, frame, monkeypatch):
+    p, n, truth = _scan(name, frame)
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert _agree(got, truth) >= 0.99
+    assert rep.sensor is None and rep.view is not None and rep.view_flipped > 0
+    assert "looks like a single view" in rep.summary()
+    # without the view the propagation's flip stands: the object inside out against the floor
+    monkeypatch.setattr(orient_module, "MIN_VIEW_SHARE", 2.0)
+    assert _agree(orient(p, n, "mst"), truth) < 0.7
+
+
+def test_an_origin_below_a_convex_object_is_rejected_by_a_better_view(monkeypatch):
+    p, n, truth = _scan("box", "base")
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert _agree(got, truth) >= 0.99
+    assert rep.rejected is not None and "head-on" in rep.why
+    # the older checks alone take it (every piece is one-sided from below, the floor is small)
+    monkeypatch.setattr(view, "MAX_SHARE_GAP", 1.0)
+    rep = PartReport()
+    assert _agree(orient(p, n, "mst", report=rep), truth) < 0.1
+    assert rep.sensor is not None and rep.sensor.source == "sensor frame"
+
+
+@pytest.mark.parametrize("name", ["ball", "box"])
+def test_the_real_camera_in_its_own_frame_is_still_the_sensor(name):
+    p, n, truth = _scan(name, "camera")
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert rep.sensor is not None and rep.sensor.source == "sensor frame" and not rep.why
+    assert _agree(got, truth) >= 0.999
+
+
+def test_resign_makes_a_flipped_object_agree_with_its_floor():
+    p, _, truth = _scan("box", "centre")
+    flipped = truth.copy()
+    flipped[p[:, 2] > p[:, 2].min() + 1e-6] *= -1     # everything but the floor
+    _, labels, n_comp, parent = consistent_guide(p, flipped, with_parent=True)
+    n_pieces, piece = smooth_pieces(p, flipped, parent)
+    assert n_pieces > 1
+    found = view.single_view(p, flipped, piece, n_pieces, labels)
+    assert found.share >= view.MIN_VIEW_SHARE
+    sign = view.resign(flipped, p, piece, n_pieces, labels, n_comp, found)
+    assert set(np.unique(sign)) == {-1.0, 1.0}
+    fixed = _agree(flipped * sign[:, None], truth)
+    assert max(fixed, 1 - fixed) > 0.995
+
+
+def test_a_cloud_seen_all_round_is_no_single_view():
+    p, n = synthetic.sphere(20_000, seed=2)
+    keep = p[:, 2] < 0.8                                   # open: a cap cut off
+    p, n = p[keep], n[keep]
+    g, labels, _, parent = consistent_guide(p, n, with_parent=True)
+    n_pieces, piece = smooth_pieces(p, g, parent)
+    found = view.single_view(p, g, piece, n_pieces, labels)
+    assert found.share < view.MIN_VIEW_SHARE
+    rep = PartReport()
+    got = orient(p, n * -1, "mst", report=rep)
+    assert rep.view is None and _agree(got, n) > 0.99
