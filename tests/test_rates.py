@@ -112,7 +112,7 @@ def test_rate_meter_times_from_the_second_batch(cache, monkeypatch):
     from pcnormal.estimators.inference import COMPILE_MIN_QUERIES
 
     now = [0.0]
-    meter = rates.RateMeter(views=2, clock=lambda: now[0])
+    meter = rates.RateMeter(views=2, clock=lambda: now[0], cpu_clock=lambda: 2 * now[0])
     seen = []
 
     def inner_phase(name, total):
@@ -141,6 +141,27 @@ def test_rate_meter_times_from_the_second_batch(cache, monkeypatch):
     tick = plain.progress(None, 10)
     tick(10)                                   # one batch: nothing to time
     assert plain.samples() == {}
+
+
+@pytest.mark.parametrize("cpu_per_second, stored", [(2.0, True), (1.5, True), (1.0, False)])
+def test_a_rate_measured_on_a_shared_cpu_is_not_stored(cache, cpu_per_second, stored):
+    # two threads asked for: a process that got one core's worth shared the machine
+    now = [0.0]
+    meter = rates.RateMeter(clock=lambda: now[0], cpu_clock=lambda: cpu_per_second * now[0])
+    tick = meter.progress(None, 1000)
+    for t in (1.0, 3.0, 5.0, 7.0):
+        now[0] = t
+        tick(64)
+    assert meter.cpu_share() == pytest.approx(cpu_per_second)
+    assert meter.loaded(2) is not stored and not meter.loaded(1)
+    meter.record(key(threads=2))
+    assert (rates.lookup(key(threads=2)) is not None) is stored
+    gpu = rates.RateMeter(device_type="cuda", clock=lambda: now[0], cpu_clock=lambda: 0.0)
+    tick = gpu.progress(None, 1000)
+    for t in (8.0, 9.0, 10.0):
+        now[0] = t
+        tick(64)
+    assert not gpu.loaded(2)                 # a GPU run's host CPU time says nothing
 
 
 def test_network_key_fingerprints_the_architecture(tmp_path):

@@ -32,9 +32,9 @@ from typing import Callable, Optional
 
 from ..runtime.cache import cache_dir
 
-__all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS", "cpu_model",
-           "machine", "model_fingerprint", "network_key", "rates_path", "load", "record",
-           "lookup", "predict", "parse_seconds"]
+__all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS",
+           "MIN_CPU_SHARE", "cpu_model", "machine", "model_fingerprint", "network_key",
+           "rates_path", "load", "record", "lookup", "predict", "parse_seconds"]
 
 RATES_FILE = "rates.json"
 FORMAT = "pcnormal-rates"
@@ -47,6 +47,9 @@ DEFAULT_CPU_RATE = {"bf16": 40.0, "fp32": 20.0}
 #: Seconds ``torch.compile`` adds to a compiled CPU job (25-35 s on one thread of the Intel
 #: machine, 56 s on the AVX2 one; inference.COMPILE_MIN_QUERIES).
 COMPILE_SECONDS = 45.0
+#: A CPU run whose process got less than this share of its threads' CPU time while the network
+#: ran shared the machine with other work: its rate is not recorded (RateMeter.loaded).
+MIN_CPU_SHARE = 0.7
 #: A network call is measured only over at least this many patch-views and seconds.
 MIN_SAMPLE_PATCHES = 32
 MIN_SAMPLE_SECONDS = 0.2
@@ -289,24 +292,26 @@ class RateMeter:
     NETWORK_PHASES = ("network", "refine", "budget")
 
     def __init__(self, views: int = 1, device_type: str = "cpu",
-                 clock: Callable[[], float] = time.perf_counter):
+                 clock: Callable[[], float] = time.perf_counter,
+                 cpu_clock: Callable[[], float] = time.process_time):
         self.views = int(views)
         self.device_type = device_type
         self._clock = clock
+        self._cpu_clock = cpu_clock
         self._streams: list[dict] = []
 
     def progress(self, inner: Optional[ProgressFn], total: int) -> ProgressFn:
         """A progress callable for one network call over ``total`` queries."""
-        s = {"total": int(total), "n": 0, "t0": None, "t1": None}
+        s = {"total": int(total), "n": 0, "t0": None, "t1": None, "c0": None, "c1": None}
         self._streams.append(s)
 
         def tick(n: int) -> None:
-            now = self._clock()
+            now, cpu = self._clock(), self._cpu_clock()
             if s["t0"] is None:
-                s["t0"] = now
+                s["t0"], s["c0"] = now, cpu
             else:
                 s["n"] += n
-            s["t1"] = now
+            s["t1"], s["c1"] = now, cpu
             if inner is not None:
                 inner(n)
         return tick
@@ -330,9 +335,27 @@ class RateMeter:
             out[compiled] = (p + s["n"] * self.views, t + s["t1"] - s["t0"])
         return out
 
+    def cpu_share(self) -> Optional[float]:
+        """CPU seconds this process spent per second of the measured calls (about the threads
+        it ran on when it had its cores to itself), or None before any was measured."""
+        timed = [s for s in self._streams if s["t0"] is not None and s["n"] > 0]
+        wall = sum(s["t1"] - s["t0"] for s in timed)
+        if not timed or wall <= 0:
+            return None
+        return sum(s["c1"] - s["c0"] for s in timed) / wall
+
+    def loaded(self, threads: int) -> bool:
+        """Whether the calls ran on a CPU shared with other work: this process got less than
+        :data:`MIN_CPU_SHARE` of the ``threads`` it asked for."""
+        share = self.cpu_share()
+        return (self.device_type == "cpu" and share is not None
+                and share < MIN_CPU_SHARE * max(1, int(threads)))
+
     def record(self, key: Optional[RateKey]) -> None:
-        """Store the measured rates under ``key`` (its ``compiled`` set per call)."""
-        if key is None:
+        """Store the measured rates under ``key`` (its ``compiled`` set per call), unless the
+        CPU was shared with other work (:meth:`loaded`): a rate measured then is not this
+        machine's, and stored it would make the next time budget buy too few patches."""
+        if key is None or self.loaded(key.threads):
             return
         for compiled, (patches, seconds) in self.samples().items():
             record(dataclasses.replace(key, compiled=compiled), patches, seconds)
