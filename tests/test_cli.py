@@ -161,8 +161,9 @@ def test_fewer_points_than_k_warns_and_works(tmp_path):
 
 @pytest.fixture
 def rate_cache(tmp_path, monkeypatch):
-    """The rates cache in a fresh folder (PCNORMAL_CACHE_DIR), any size of sample recorded. The
-    C++ kernels are loaded first, from the real cache, so that they are not rebuilt there."""
+    """The rates cache in a fresh folder (PCNORMAL_CACHE_DIR), any size of sample recorded, on a
+    loaded machine too (the load check has its own tests in test_rates.py). The C++ kernels are
+    loaded first, from the real cache, so that they are not rebuilt there."""
     from pcnormal.estimators import rates
     from pcnormal.models import kernels
 
@@ -170,6 +171,7 @@ def rate_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setattr(rates, "MIN_SAMPLE_PATCHES", 1)
     monkeypatch.setattr(rates, "MIN_SAMPLE_SECONDS", 0.0)
+    monkeypatch.setattr(rates, "MIN_CPU_SHARE", 0.0)
     return tmp_path / "cache"
 
 

@@ -57,8 +57,8 @@ MAX_SHARE_GAP = 0.1
 #: their piece's majority, at a clear angle
 MIN_VIEW_SHARE = 0.95
 VIEW_DIRECTIONS = 256
-#: views whose share is within this of the best count as equally good; of those, the one the
-#: propagated signs already agree with most is taken (re-signing only what the view demands)
+#: views whose share is within this of the best count as equally good; of those, the ones with
+#: the fewest holes in their image, then the one the propagated signs agree with most
 VIEW_TIE = 0.02
 #: candidate distances from the cloud's centre, in bounding-box diagonals
 VIEW_RADII = (0.6, 1.0, 2.0, 4.0, 8.0, 1000.0)
