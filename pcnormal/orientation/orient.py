@@ -293,20 +293,22 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     else:
         agreement = np.divide(np.abs(outward), np.abs(votes).sum(axis=0),
                               out=np.zeros(n_comp), where=outward != 0)
-        evidence = verdict = None
+        evidence = verdict = pieces = None   # pieces: (n, piece) of smooth_pieces, once
         if sensor is not None and sensor.source in GUESSED:   # the cloud must confirm it
             at = np.asarray(sensor.position, dtype=np.float64) - index.centre
-            evidence = sensor_evidence(pts, guide, parent, at)
+            pieces = smooth_pieces(pts, guide, parent)
+            evidence = sensor_evidence(pts, guide, parent, at, pieces=pieces)
             verdict = confirms(evidence)
             if verdict[0]:   # and no other position may see the cloud much better
-                n_pieces, piece = smooth_pieces(pts, guide, parent)
-                verdict = confirms_view(single_view(pts, guide, piece, n_pieces, labels,
+                verdict = confirms_view(single_view(pts, guide, pieces[1], pieces[0], labels,
                                                     also=at, rank=False))
         part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
                                    report, evidence, verdict))
         guessed = np.isin(part, ("up", "outward (guess)"))
         if guessed.any():  # no sensor: if the cloud is a single view, its pieces face one way
-            changed = _single_view_signs(pts, guide, parent, labels, n_comp, guessed[labels],
+            if pieces is None:
+                pieces = smooth_pieces(pts, guide, parent)
+            changed = _single_view_signs(pts, guide, pieces, labels, n_comp, guessed[labels],
                                          index.centre, report)
             if changed:
                 outward = _outward_votes(pts, guide, labels, n_comp)
@@ -329,14 +331,14 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     return oriented, face_out
 
 
-def _single_view_signs(pts: np.ndarray, guide: np.ndarray, parent: np.ndarray,
-                       labels: np.ndarray, n_comp: int, eligible: np.ndarray,
-                       centre: np.ndarray, report: Optional[PartReport]) -> bool:
-    """Sign the smooth pieces of the ``eligible`` points (parts with no sensor) to face the
-    single view they look seen from (:mod:`pcnormal.orientation.view`), in place in ``guide``;
-    whether any sign changed. ``pts`` in the index's local frame (``centre`` added back for
-    the report)."""
-    n_pieces, piece = smooth_pieces(pts, guide, parent)
+def _single_view_signs(pts: np.ndarray, guide: np.ndarray, pieces, labels: np.ndarray,
+                       n_comp: int, eligible: np.ndarray, centre: np.ndarray,
+                       report: Optional[PartReport]) -> bool:
+    """Sign the smooth pieces (``pieces``: :func:`pcnormal.orientation.sensor.smooth_pieces`)
+    of the ``eligible`` points (parts with no sensor) to face the single view they look seen
+    from (:mod:`pcnormal.orientation.view`), in place in ``guide``; whether any sign changed.
+    ``pts`` in the index's local frame (``centre`` added back for the report)."""
+    n_pieces, piece = pieces
     found = single_view(pts, guide, piece, n_pieces, labels, eligible)
     if found is None or found.share < MIN_VIEW_SHARE:
         return False

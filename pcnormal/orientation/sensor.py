@@ -159,7 +159,8 @@ def smooth_pieces(points: np.ndarray, guide: np.ndarray, parent: np.ndarray):
 
 
 def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
-                    position: np.ndarray, count: Optional[np.ndarray] = None) -> np.ndarray:
+                    position: np.ndarray, count: Optional[np.ndarray] = None,
+                    pieces=None) -> np.ndarray:
     """What the cloud says about a sensor at ``position``: ``[points, seen at a clear angle,
     of those in smooth pieces, of those the one-sided share of their piece]`` (counts, summable
     over tiles; :func:`confirms` decides).
@@ -167,14 +168,14 @@ def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
     ``points``, ``guide`` (consistently signed along the spanning tree) and ``position`` in one
     frame; ``parent``: each point's parent in the spanning forest (a root is its own parent).
     ``count``: bool mask of the points to count (a tile's own points); the pieces are found
-    over all points.
+    over all points (``pieces``: :func:`smooth_pieces` of these, when the caller has them).
     """
     P = len(points)
     if P == 0:
         return np.zeros(4)
     v = np.asarray(position, dtype=np.float64) - points
     c = np.einsum("ij,ij->i", guide, v) / np.maximum(np.linalg.norm(v, axis=1), 1e-300)
-    n_piece, piece = smooth_pieces(points, guide, parent)
+    n_piece, piece = smooth_pieces(points, guide, parent) if pieces is None else pieces
     size = np.bincount(piece, minlength=n_piece)
     mask = np.ones(P, dtype=bool) if count is None else np.asarray(count, dtype=bool)
     clear = mask & (np.abs(c) >= CLEAR_COS)

@@ -124,21 +124,23 @@ def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_piec
     tied = tied[np.argsort(-share[tied], kind="stable")[:_MAX_TIED]]
     holes = np.array([_holes(p, cand[i], centre) for i in tied])
     # the grid of candidates is coarse: walk the few with the fewest holes downhill
-    for i in tied[np.argsort(holes, kind="stable")[:_REFINE]]:
-        v, h = cand[i], float(holes[tied == i][0])
+    walked = []
+    for j in np.argsort(holes, kind="stable")[:_REFINE]:
+        v, h = cand[tied[j]], float(holes[j])
         for step in (0.25, 0.1):
             near = _around(v, centre, step)
-            ok = _scores(p, g, pc, lab, near)[0] >= top
-            for u in near[ok]:
+            for u in near[_scores(p, g, pc, lab, near)[0] >= top]:
                 hu = _holes(p, u, centre)
                 if hu < h:
                     v, h = u, hu
-        cand = np.vstack([cand, v])
-        share, kept = np.r_[share, _scores(p, g, pc, lab, v[None])[0]], \
-            np.r_[kept, _scores(p, g, pc, lab, v[None])[1]]
-        tied, holes = np.r_[tied, len(cand) - 1], np.r_[holes, h]
-    tied = tied[holes <= holes.min() + HOLE_TIE]
-    best = int(tied[np.argmax(kept[tied])])
+        walked.append((v, h))
+    extra = np.array([v for v, _ in walked]).reshape(-1, 3)
+    more_share, more_kept = _scores(p, g, pc, lab, extra)
+    cand = np.vstack([cand[tied], extra])
+    share, kept = np.r_[share[tied], more_share], np.r_[kept[tied], more_kept]
+    holes = np.r_[holes, [h for _, h in walked]]
+    whole = np.flatnonzero(holes <= holes.min() + HOLE_TIE)
+    best = int(whole[np.argmax(kept[whole])])
     return View(cand[best], float(share[best]), other)
 
 
