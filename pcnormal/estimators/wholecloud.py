@@ -26,6 +26,12 @@ spends the network where it changes the answer and carries its accuracy to every
    cloud, the plane through the point decides). Where it is noise-limited (large ``k*``), a
    choice by fit would chase the noise; the point's own wide-scale normal takes the network's
    correction of that normal at its network neighbours instead.
+   **Face planes** (noisy clouds, ``Settings.face_planes``): the planes of flat wide
+   neighbourhoods nearby decide the normal of every point they explain, weighted by how well
+   the point's position fits each (:mod:`pcnormal.estimators.faceplanes`): beside a noisy sharp
+   edge the face the point lies on, a blend where its position cannot tell; on flat faces the
+   mean of several wide fits. The network is not run where they decide (not by score, not for
+   refinement, not for the time budget): it would change little there.
 
 6. **Time budget** (``Settings.min_patches``: a time budget times the network's rate, converted
    once before the run by :func:`budget_patches`): where it buys more patches than the plan
@@ -91,6 +97,8 @@ class Settings:
     inlier_k: int = 16          # neighbours that score each candidate
     wide_fit: bool = True       # noise-limited k*: the k*-scale fit from centre moments
     #                             (:class:`WideFit`: several times cheaper at k* = 448)
+    face_planes: bool = True    # noisy clouds: flat wide neighbourhoods' planes decide the
+    #                             normals near them (:mod:`pcnormal.estimators.faceplanes`)
     min_patches: Optional[int] = None   # at least this many network patches in all (a time
     #                             budget x the network's rate: :func:`with_budget`); the points
     #                             beyond the plan go by score, highest first; of the whole cloud
@@ -416,7 +424,11 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     wide = WideFit(index, ks, spacing, workers) \
         if settings.wide_fit and SCALES[ks] >= NOISE_LIMITED_K else None
     rep.wide_centres = 0 if wide is None else len(wide.centres)
+    planes = _face_planes(settings, index, ks, spacing, min(sigma, _noise_height(s_h2, n)),
+                          wide, workers)
     s_score = _features(index, scored, ks, workers, wide=wide)[1]
+    if planes is not None:                    # the network would change little there
+        s_score[_explained(planes, index, scored)] = 0.0
     thr = _upper_quantile(s_score, budget)
     thr_refine = _upper_quantile(s_score, budget + refine)
     is_seed = np.zeros(n, dtype=bool)
@@ -434,7 +446,10 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
             thr_top = -np.inf
         else:
             r_score = s_score[~fixed[scored]]
-            thr_top = _top_up_threshold(_order_key(r_score, rest), r_score > thr,
+            r_key = _order_key(r_score, rest)
+            if planes is not None:
+                r_key[_explained(planes, index, rest)] = -np.inf
+            thr_top = _top_up_threshold(r_key, r_score > thr,
                                         (top * n - n_fixed) / (n - n_fixed))
 
     # 2. the points the targets depend on, their features, the network at the chosen ----------
@@ -449,6 +464,9 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     o_idx = np.arange(n, dtype=np.int64) if outer is None else outer
     o_nks, o_score = _features(index, o_idx, ks, workers, tick("features", len(o_idx)),
                                wide=wide)
+    o_explained = None if planes is None else _explained(planes, index, o_idx)
+    if o_explained is not None:
+        o_score[o_explained] = 0.0
     clock("features")
     run_network(o_idx[(o_score > thr) | is_seed[o_idx]], "network")
 
@@ -468,7 +486,10 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     rep.n_budget = 0
     planned = have[o_idx]
     if thr_top is not None:
-        o_top = _order_key(o_score, o_idx) > thr_top
+        o_key = _order_key(o_score, o_idx)
+        if o_explained is not None:
+            o_key[o_explained] = -np.inf
+        o_top = o_key > thr_top
         planned = planned | o_top
         if full:
             rep.n_budget = run_network(o_idx[o_top], "budget")
@@ -490,6 +511,12 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         own = have[rows]
         res = netn[rows]
         rest = np.flatnonzero(~own)
+        if o_explained is not None and len(rest):
+            # the face planes decide these: their own k*-scale normal is the prior
+            pos = rows[rest] if outer is None else np.searchsorted(outer, rows[rest])
+            decided = o_explained[pos]
+            res[rest[decided]] = o_nks[pos[decided]]
+            rest = rest[~decided]
         if len(rest):
             pos = rows[rest] if outer is None else np.searchsorted(outer, rows[rest])
             res[rest] = _transfer(index, rows[rest], o_nks[pos], have, netn, nks_of, kt, ki,
@@ -498,7 +525,54 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         if bar is not None:
             bar(len(rows))
     clock("transfer")
+
+    # 6. face planes: under noise, the planes of flat wide neighbourhoods near a point --------
+    if planes is not None:
+        out = planes.normals(index.local_points[index.rank[tg]], _unit(out), nks_of(tg))
+        clock("face planes")
     return _unit(out)
+
+
+def _noise_height(h2: np.ndarray, n_points: int) -> float:
+    """The noise alone in the mean squared plane heights ``h2`` (S, Q) of
+    :func:`multiscale_pca` at a sample of a cloud of ``n_points``: at two wide scales (160 and
+    448; at small ones the nearest neighbours of a noisy point are biased towards its own
+    height), with the curvature term, which grows as k² (the radius⁴), taken out; the median
+    over the sample, as a height. Unlike the heights at k*, a smooth curved surface without
+    noise gives about 0."""
+    i1, i2 = SCALES.index(NOISE_LIMITED_K), len(SCALES) - 1
+    k1, k2 = (min(SCALES[i], n_points) for i in (i1, i2))
+    a = h2[i1]
+    if k2 > k1:
+        a = a - (h2[i2] - a) * k1 ** 2 / (k2 ** 2 - k1 ** 2)
+    return float(np.sqrt(max(float(np.median(a)), 0.0)))
+
+
+def _face_planes(settings: Settings, index: KNNIndex, ks: int, spacing: float, sigma: float,
+                 wide: Optional["WideFit"], workers: int):
+    """The :class:`~pcnormal.estimators.faceplanes.FacePlanes` of a noisy cloud (None for a
+    clean one, or without ``settings.face_planes``). Noisy: the network agrees best with a
+    classical fit wider than the smallest (k* > 12), and the crease choice's width
+    (:data:`CREASE_WIDTH` × the transfer's neighbourhood radius) is below twice the noise
+    height ``sigma``, i.e. a point's position cannot pick its face by the plane through it."""
+    from .faceplanes import FacePlanes
+
+    ki = min(max(settings.inlier_k, SCALES[ks]), index.n_points)
+    if (not settings.face_planes or ks == 0
+            or 2.0 * sigma <= CREASE_WIDTH * 2.0 * spacing * np.sqrt(ki / 16)):
+        return None
+    top = len(SCALES) - 1
+    planes = wide if wide is not None and wide.scales[-1] == SCALES[top] \
+        else WideFit(index, top, spacing, workers)
+    return FacePlanes(planes, sigma, planes.edge / WIDE_EDGE, workers)
+
+
+def _explained(planes, index: KNNIndex, idx: np.ndarray) -> np.ndarray:
+    """Where the face planes decide the normal (support at least
+    :data:`~pcnormal.estimators.faceplanes.EXPLAINED`): no network there."""
+    from .faceplanes import EXPLAINED
+
+    return planes.support(index.local_points[index.rank[idx]]) >= EXPLAINED
 
 
 REFINE_NEIGHBOURS = 8   # neighbours whose network normals decide whether a point is refined
@@ -625,12 +699,13 @@ class WideFit:
         self.centres = _voxel_seeds(index, self.edge)
         self.tree = cKDTree(index.local_points[index.rank[self.centres]])
         c, s = len(self.centres), len(self.scales)
-        self.mean = np.zeros((c, 3))               # of the k*-neighbourhoods
+        self.means = np.zeros((s, c, 3))           # of each scale's neighbourhoods
+        self.mean = self.means[-1]                 # of the k*-neighbourhoods (a view)
         self.cov = np.zeros((s, c, 3, 3))
         self.done = np.zeros(c, dtype=bool)
 
     def _moments(self, j: np.ndarray) -> None:
-        """Covariance of each scale's neighbourhood (and the k*-one's mean) at centres ``j``."""
+        """Covariance and mean of each scale's neighbourhood at centres ``j``."""
         j = j[~self.done[j]]
         index = self.index
         j = j[np.argsort(index.rank[self.centres[j]])]                 # compact batches
@@ -641,7 +716,7 @@ class WideFit:
             for i, (k, (s1, s2)) in enumerate(zip(self.scales, sums)):
                 mu = s1 / k
                 self.cov[i, jj] = s2 / k - mu[:, :, None] * mu[:, None, :]
-            self.mean[jj] = mu + origin
+                self.means[i, jj] = mu + origin
         self.done[j] = True
 
     def fit(self, idx: np.ndarray):

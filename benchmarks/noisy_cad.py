@@ -1,0 +1,137 @@
+"""Noise at sharp edges (issue 53, part 2): a noisy cube, the default against PCA and the network.
+
+    python benchmarks/noisy_cad.py [--points 200000] [--noise 0.003] [--queries 400]
+        [--quality balanced] [--cache DIR] [--threads 2] [--json out.json]
+
+The cloud: ``--points`` area-uniform samples of a unit cube's surface (each with its face's exact
+normal), moved by isotropic Gaussian noise of ``--noise`` × the diagonal (0.003: the issue's
+0.3 %). In one process, one after the other: PCA at k = 150 over every point (the timing
+baseline) and at k = 12 … 448 (tuned PCA: the best k for the cloud, chosen on the truth), the
+default whole-cloud MambaH-Fit over every point (``pcnormal.estimate(..., quality=Q)`` with the
+time budget ``pcnormal estimate`` buys), and the network at ``--queries`` random points (per-point
+inference: what the default is meant to match). Printed, unoriented, in degrees:
+
+- at the random points: RMSE of PCA, the default and the network (the issue: default <= network
+  + 0.5);
+- over every point: RMSE; on the flat faces (farther than 8 % of the side from an edge) median and
+  RMSE of PCA and the default (the issue: no worse than PCA); the share more than 80° off
+  (the issue: <= 0.05 %);
+- wall seconds of PCA and of the default, and their ratio (the issue: <= 40).
+
+``--cache DIR`` keeps the cloud's network normals (:class:`pcnormal.estimators.netcache.NetworkCache`)
+so that repeated runs (design variants) compute each patch once; timings of a run that read
+patches from the cache are not the default's cost (the script says so).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pcnormal import estimate  # noqa: E402
+from pcnormal.data.evaluate import angle_errors, rmse  # noqa: E402
+from pcnormal.data.synthetic import box  # noqa: E402
+from pcnormal.estimators import wholecloud as wc  # noqa: E402
+from pcnormal.estimators.classical import pca_normals  # noqa: E402
+from pcnormal.neighbours import build_tree  # noqa: E402
+
+TUNED_K = (12, 24, 48, 96, 150, 224, 320, 448)
+FLAT = 0.08          # farther than this share of the side from every edge: a flat face
+FAR = 80.0           # degrees: a point that took the other face's normal
+
+
+def noisy_cube(points: int, noise: float, seed: int):
+    """(points, exact normals, distance to the nearest edge) of the noisy unit cube."""
+    pts, nrm = box(points, size=(1.0, 1.0, 1.0), seed=seed)
+    gap = np.sort(0.5 - np.abs(pts), axis=1)[:, 1]          # to the nearest edge (before noise)
+    rng = np.random.default_rng(seed + 1)
+    pts = pts + rng.normal(0.0, noise * np.sqrt(3.0), pts.shape)
+    return pts, nrm, gap
+
+
+def stats(err: np.ndarray, flat: np.ndarray, q: np.ndarray) -> dict:
+    return {"rmse": rmse(err), "at_queries": rmse(err[q]), "flat_median": float(np.median(err[flat])),
+            "flat_rmse": rmse(err[flat]), "far_share": float(np.mean(err > FAR)),
+            "far_sq_share": float(np.sum(err[err > FAR] ** 2) / max(np.sum(err ** 2), 1e-300))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--points", type=int, default=200_000)
+    ap.add_argument("--noise", type=float, default=0.003)
+    ap.add_argument("--queries", type=int, default=400)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--quality", default="balanced")
+    ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--rate", type=float, default=None,
+                    help="patches/s for the time budget (default: this machine's stored rate)")
+    ap.add_argument("--no-tuned", action="store_true", help="skip the PCA k sweep")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+
+    pts, nrm, gap = noisy_cube(a.points, a.noise, a.seed)
+    q = np.sort(np.random.default_rng(a.seed + 2).choice(len(pts), a.queries, replace=False))
+    flat = gap > FLAT
+    out = {"points": a.points, "noise": a.noise, "queries": a.queries, "seed": a.seed}
+
+    t0 = time.perf_counter()
+    pca = estimate(pts, "pca", k=150, threads=a.threads)
+    out["pca_seconds"] = time.perf_counter() - t0
+    out["pca"] = stats(angle_errors(pca, nrm), flat, q)
+    if not a.no_tuned:
+        index = build_tree(pts)
+        tuned = {k: rmse(angle_errors(pca_normals(pts, k=k, index=index), nrm)) for k in TUNED_K}
+        out["pca_k"] = tuned
+        out["tuned_pca_k"] = min(tuned, key=tuned.get)
+
+    cache = None if a.cache is None else a.cache / f"cube-{a.points}-{a.noise}-{a.seed}.npz"
+    rep = wc.WholeCloudReport()
+    t0 = time.perf_counter()
+    dflt = estimate(pts, "mambahfit", quality=a.quality, threads=a.threads, report=rep,
+                    network_cache=cache, network_rate=a.rate,
+                    time_budget=wc.DEFAULT_TIME_BUDGET.get(a.quality))
+    out["default_seconds"] = time.perf_counter() - t0
+    derr = angle_errors(dflt, nrm)
+    out["default"] = stats(derr, flat, q)
+    out["default"].update(network=rep.n_network, k_star=rep.k_star,
+                          phases={k: round(v, 1) for k, v in rep.phases.items()})
+
+    net_cache = None if a.cache is None else a.cache / f"cube-{a.points}-{a.noise}-{a.seed}-q.npz"
+    t0 = time.perf_counter()
+    net = estimate(pts, "mambahfit", query_indices=q, threads=a.threads, network_cache=net_cache)
+    out["network_seconds"] = time.perf_counter() - t0
+    out["network_at_queries"] = rmse(angle_errors(net, nrm[q]))
+    out["ratio"] = out["default_seconds"] / out["pca_seconds"]
+    out["cached"] = cache is not None
+
+    p, d = out["pca"], out["default"]
+    print(f"noisy cube: {a.points} points, noise {a.noise:.2%} of the diagonal, seed {a.seed}, "
+          f"{a.queries} random points")
+    print(f"  at the random points: PCA(150) {p['at_queries']:.2f}  default {d['at_queries']:.2f}"
+          f"  network {out['network_at_queries']:.2f}  (default - network "
+          f"{d['at_queries'] - out['network_at_queries']:+.2f})")
+    if "pca_k" in out:
+        print("  PCA over every point by k: " + "  ".join(f"{k}: {v:.2f}"
+                                                        for k, v in out["pca_k"].items()))
+    for name, s in (("PCA(150)", p), ("default", d)):
+        print(f"  {name:9s} every point {s['rmse']:.2f}; flat faces median {s['flat_median']:.2f}"
+              f" RMSE {s['flat_rmse']:.2f}; > {FAR:.0f} deg: {s['far_share']:.3%} of the points "
+              f"({s['far_sq_share']:.0%} of the squared error)")
+    print(f"  default: network at {d['network']} points ({d['network'] / a.points:.1%}), "
+          f"k* {d['k_star']}, phases {d['phases']}")
+    print(f"  time: PCA {out['pca_seconds']:.1f} s, default {out['default_seconds']:.1f} s "
+          f"= {out['ratio']:.0f}x" + ("  (network read from the cache: not the default's cost)"
+                                      if cache is not None else ""))
+    if a.json is not None:
+        a.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
