@@ -59,7 +59,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
              cloud_points: Optional[int] = None,
              network_cache: Optional[str | Path] = None,
              time_budget: Optional[float | str] = None,
-             network_rate: Optional[float] = None) -> np.ndarray:
+             network_rate: Optional[float] = None,
+             face_planes: bool = False) -> np.ndarray:
     """Estimate unit normals for a point cloud.
 
     Args:
@@ -114,6 +115,10 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
             is then reproducible); default :func:`budget_rate`: the rate measured on this machine
             (:mod:`pcnormal.estimators.rates`), else its conservative default; for a tile of a
             larger cloud (``cloud_points``) the budget is the whole cloud's.
+        face_planes: with the whole-cloud pipeline, experimental: on a noisy cloud the planes
+            of flat wide neighbourhoods decide the normals beside sharp edges and on flat faces
+            (:mod:`pcnormal.estimators.faceplanes`; for noisy man-made objects; it takes the two
+            sides of a thin plate for noise and can give its rim their normal).
         phase: optional ``phase(name, total) -> progress`` callable: the whole-cloud pipeline
             announces each phase (calibrate, network, refine, transfer) with its size; when
             given, it is used instead of ``progress`` for that pipeline.
@@ -169,6 +174,10 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
             from .estimators.wholecloud import settings_for, with_budget
 
             settings = settings_for(quality)
+            if face_planes:
+                from dataclasses import replace
+
+                settings = replace(settings, face_planes=True)
             seconds = _budget_seconds(time_budget)
             if seconds and network_rate is None:
                 rate = budget_rate(seconds, views, model, weights, device, precision, threads)

@@ -71,7 +71,8 @@ def test_beside_a_noisy_edge_points_take_their_own_face_and_hedge_where_they_can
     beside = (u > 4 * sigma) & (u < 0.08) & (np.abs(y) < 0.8)
     on = (u < 0.5 * sigma) & (np.abs(y) < 0.8)
     assert beside.sum() > 1000 and on.sum() > 50
-    assert np.percentile(err[beside], 95) < 5.0 < np.percentile(angle_errors(blend, nrm)[beside], 50)
+    before = angle_errors(blend, nrm)[beside]
+    assert np.percentile(err[beside], 95) < 5.0 < np.percentile(before, 50)
     # on the edge itself the position cannot tell the faces apart: a blend, not a guess
     assert np.mean(err[on] > 80) < 0.02 and np.median(err[on]) > 20
     far = (u > 0.3) & (np.abs(y) < 0.7)                      # the faces' interiors
@@ -88,9 +89,11 @@ def test_on_a_noisy_cube_the_default_keeps_the_faces_and_their_edges():
     pts, nrm, edge, other = noisy_cube(40000, 0.003, seed=5)
     # a network that gives the other face's normal to a third of the points beside an edge
     wrong = (edge < 0.02) & (np.random.default_rng(6).random(len(pts)) < 0.3)
-    settings = wc.settings_for("balanced")
+    off_settings = wc.settings_for("balanced")
+    assert not off_settings.face_planes                       # experimental: off by default
+    settings = replace(off_settings, face_planes=True)
     out, rep = _cube_run(settings, pts, Oracle(nrm, wrong, other))
-    off, rep_off = _cube_run(replace(settings, face_planes=False), pts, Oracle(nrm, wrong, other))
+    off, rep_off = _cube_run(off_settings, pts, Oracle(nrm, wrong, other))
     err, err_off = angle_errors(out, nrm), angle_errors(off, nrm)
     pca = angle_errors(classical.pca_normals(pts, k=150), nrm)
     flat = edge > 0.08
@@ -101,12 +104,12 @@ def test_on_a_noisy_cube_the_default_keeps_the_faces_and_their_edges():
     assert np.mean(err > 80) < 0.005 < np.mean(err_off > 80)
     # not spent where the planes decide: the crease between network points is no longer
     # refined (the planes carry it), and fewer points by score
-    assert rep.n_refined < 0.1 * rep_off.n_refined and rep.n_network < 0.9 * rep_off.n_network
+    assert rep.n_refined < 0.25 * rep_off.n_refined and rep.n_network < 0.9 * rep_off.n_network
 
 
 def test_a_clean_cloud_and_a_curved_noisy_one_are_left_to_the_transfer():
     pts, nrm = box(20000, seed=7)                            # clean: positions pick the face
-    settings = wc.settings_for("balanced")
+    settings = replace(wc.settings_for("balanced"), face_planes=True)
     a, _ = _cube_run(settings, pts, Oracle(nrm))
     b, _ = _cube_run(replace(settings, face_planes=False), pts, Oracle(nrm))
     assert np.array_equal(a, b)

@@ -1,25 +1,29 @@
 """Face planes: under noise, the planes of flat wide neighbourhoods decide the normals near them.
 
 On a noisy man-made object the answer at a point beside a sharp edge is the normal of the face it
-lies on, and which face that is can only be told from where the point lies: within the noise of
-one face's plane and off the other's. Neither a fit around the point (its neighbourhood straddles
-the edge and blurs the two faces over a zone a neighbourhood wide) nor the network (which, at 0.3 %
-noise, gives 5 % of the points within 0.02 of a cube's edge the other face's normal) says that
-reliably. The planes that do are those of *flat* wide neighbourhoods nearby, which lie on one face
-each: a neighbourhood that contains the point and does not cross the edge (neighbourhood
+lies on, and which face that is can only be told from where the point lies: within the noise of one
+face's plane and off the other's. Neither a fit around the point (its neighbourhood straddles the
+edge and blurs the two faces over a zone a neighbourhood wide) nor the network (which, at 0.3 %
+noise, gives a tenth of the points it runs at beside a cube's edges the other face's normal) says
+that reliably. The planes that do are those of *flat* wide neighbourhoods nearby, which lie on one
+face each: a neighbourhood that contains the point and does not cross the edge (neighbourhood
 shifting).
 
-:class:`FacePlanes` takes the centres of a :class:`~pcnormal.estimators.wholecloud.WideFit`
-at the two widest scales; a centre's neighbourhood is *flat* when its mean squared height above
-its plane is what noise alone leaves on a plane (within :data:`FLAT` standard deviations). Each
-point weighs the flat neighbourhoods of the centres within :data:`REACH` neighbourhood radii by
-how well its own position fits their plane (a Gaussian of its height over
-it, width :data:`WIDTH` × the noise height), and its normal becomes the weighted mean of their
-normals and of its current answer (weight :data:`PRIOR`): in a face's interior the mean of several
-wide fits (far below one fit's noise), beside an edge the face the point lies on, and where its
-position cannot tell the faces apart (within about the noise of both planes) a blend of them
-rather than a guess (a guess is 90° off half the time there). Where no flat neighbourhood is near
-(curved surfaces) the current answer stands.
+:class:`FacePlanes` takes the centres of a :class:`~pcnormal.estimators.wholecloud.WideFit` at the
+two widest scales; a centre's neighbourhood is *flat* when its mean squared height above its plane
+is what noise alone leaves on a plane (within :data:`FLAT` standard deviations). Each point weighs
+the flat neighbourhoods of the centres within :data:`REACH` neighbourhood radii by how well its own
+position fits their plane (a Gaussian of its height over it, width :data:`WIDTH` × the noise
+height), and its normal becomes the weighted mean of their normals and of its current answer
+(weight :data:`PRIOR`): in a face's interior the mean of several wide fits (far below one fit's
+noise), beside an edge the face the point lies on, and where its position cannot tell the faces
+apart (within about the noise of both planes) a blend of them rather than a guess (a guess is 90°
+off half the time there). Where no flat neighbourhood is near (curved surfaces) the current answer
+stands.
+
+Experimental: off in the shipped qualities (``Settings.face_planes``; ``pcnormal.estimate(...,
+face_planes=True)``). A plate a few point spacings thick reads as noise about one plane, and its
+rim then takes its sides' normal (docs/wholecloud.md, "Noisy sharp edges").
 """
 from __future__ import annotations
 

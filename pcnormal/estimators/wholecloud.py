@@ -26,11 +26,12 @@ spends the network where it changes the answer and carries its accuracy to every
    cloud, the plane through the point decides). Where it is noise-limited (large ``k*``), a
    choice by fit would chase the noise; the point's own wide-scale normal takes the network's
    correction of that normal at its network neighbours instead.
-   **Face planes** (noisy clouds, ``Settings.face_planes``): the planes of flat wide
-   neighbourhoods nearby decide the normal of every point they explain, weighted by how well
+   **Face planes** (noisy clouds, ``Settings.face_planes``; experimental, off in the shipped
+   qualities: they take a thin plate's two sides for noise about one plane): the planes of flat
+   wide neighbourhoods nearby decide the normal of every point they explain, weighted by how well
    the point's position fits each (:mod:`pcnormal.estimators.faceplanes`): beside a noisy sharp
-   edge the face the point lies on, a blend where its position cannot tell; on flat faces the
-   mean of several wide fits. The network is not run where they decide (not by score, not for
+   edge the face the point lies on, a blend where its position cannot tell; on flat faces the mean
+   of several wide fits. The network is not run where they decide (not by score, not for
    refinement, not for the time budget): it would change little there.
 
 6. **Time budget** (``Settings.min_patches``: a time budget times the network's rate, converted
@@ -97,8 +98,9 @@ class Settings:
     inlier_k: int = 16          # neighbours that score each candidate
     wide_fit: bool = True       # noise-limited k*: the k*-scale fit from centre moments
     #                             (:class:`WideFit`: several times cheaper at k* = 448)
-    face_planes: bool = True    # noisy clouds: flat wide neighbourhoods' planes decide the
-    #                             normals near them (:mod:`pcnormal.estimators.faceplanes`)
+    face_planes: bool = False   # noisy clouds: flat wide neighbourhoods' planes decide the
+    #                             normals near them (:mod:`pcnormal.estimators.faceplanes`;
+    #                             experimental: off by default, see docs/wholecloud.md)
     min_patches: Optional[int] = None   # at least this many network patches in all (a time
     #                             budget x the network's rate: :func:`with_budget`); the points
     #                             beyond the plan go by score, highest first; of the whole cloud
@@ -141,6 +143,7 @@ class WholeCloudReport:
     planned: int = 0                 # patches planned for the cloud: max(plan, time budget)
     k_star: int = 0
     wide_centres: int = 0            # centres of the k*-scale fit (0: each point's own fit)
+    face_planes: bool = False        # whether the face planes decided the points they explain
     phases: dict = field(default_factory=dict)    # phase -> seconds
     refined: Optional[np.ndarray] = None           # cloud indices the refinement added
 
@@ -425,7 +428,8 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         if settings.wide_fit and SCALES[ks] >= NOISE_LIMITED_K else None
     rep.wide_centres = 0 if wide is None else len(wide.centres)
     planes = _face_planes(settings, index, ks, spacing, min(sigma, _noise_height(s_h2, n)),
-                          wide, workers)
+                          wide, workers, cal, netn[cal], c_normals[ks])
+    rep.face_planes = planes is not None
     s_score = _features(index, scored, ks, workers, wide=wide)[1]
     if planes is not None:                    # the network would change little there
         s_score[_explained(planes, index, scored)] = 0.0
@@ -533,28 +537,47 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     return _unit(out)
 
 
+#: the noise height is this quantile over the sample (edges and corners only add to a point's
+#: heights: on a clean CAD cloud most points' wide neighbourhoods lie on one face)
+NOISE_QUANTILE = 0.25
+
+
 def _noise_height(h2: np.ndarray, n_points: int) -> float:
     """The noise alone in the mean squared plane heights ``h2`` (S, Q) of
     :func:`multiscale_pca` at a sample of a cloud of ``n_points``: at two wide scales (160 and
     448; at small ones the nearest neighbours of a noisy point are biased towards its own
-    height), with the curvature term, which grows as k² (the radius⁴), taken out; the median
-    over the sample, as a height. Unlike the heights at k*, a smooth curved surface without
-    noise gives about 0."""
+    height), with the curvature term, which grows as k² (the radius⁴), taken out; the lower
+    quantile :data:`NOISE_QUANTILE` over the sample (so that a clean cloud's edges do not pass
+    for noise), as a height. Unlike the heights at k*, a smooth curved surface without noise
+    gives about 0."""
     i1, i2 = SCALES.index(NOISE_LIMITED_K), len(SCALES) - 1
     k1, k2 = (min(SCALES[i], n_points) for i in (i1, i2))
     a = h2[i1]
     if k2 > k1:
         a = a - (h2[i2] - a) * k1 ** 2 / (k2 ** 2 - k1 ** 2)
-    return float(np.sqrt(max(float(np.median(a)), 0.0)))
+    return float(np.sqrt(max(float(np.quantile(a, NOISE_QUANTILE)), 0.0)))
+
+
+#: face planes are used where, at the calibration seeds they would decide (at least
+#: PLANES_SEEDS of them), they agree with the network better than this share of the k*-scale
+#: fit's disagreement (the median sin² of the angle)
+PLANES_MARGIN = 0.5
+PLANES_SEEDS = 16
 
 
 def _face_planes(settings: Settings, index: KNNIndex, ks: int, spacing: float, sigma: float,
-                 wide: Optional["WideFit"], workers: int):
-    """The :class:`~pcnormal.estimators.faceplanes.FacePlanes` of a noisy cloud (None for a
-    clean one, or without ``settings.face_planes``). Noisy: the network agrees best with a
-    classical fit wider than the smallest (k* > 12), and the crease choice's width
-    (:data:`CREASE_WIDTH` × the transfer's neighbourhood radius) is below twice the noise
-    height ``sigma``, i.e. a point's position cannot pick its face by the plane through it."""
+                 wide: Optional["WideFit"], workers: int, cal: np.ndarray, net: np.ndarray,
+                 fit: np.ndarray):
+    """The :class:`~pcnormal.estimators.faceplanes.FacePlanes` of a noisy cloud whose network
+    confirms them, else None (a clean cloud, a curved one, or ``settings.face_planes`` off).
+
+    Noisy: the network agrees best with a classical fit wider than the smallest (k* > 12), and
+    the crease choice's width (:data:`CREASE_WIDTH` × the transfer's neighbourhood radius) is
+    below twice the noise height ``sigma``: a point's position cannot pick its face by the plane
+    through it. Confirmed: at the calibration seeds ``cal`` the planes would decide, their
+    normals are closer to the network's ``net`` than :data:`PLANES_MARGIN` times the k*-scale
+    fit's ``fit`` (on a curved noisy surface the noise hides the curvature of a wide
+    neighbourhood, and the planes' mean blurs what the network gets right)."""
     from .faceplanes import FacePlanes
 
     ki = min(max(settings.inlier_k, SCALES[ks]), index.n_points)
@@ -562,9 +585,21 @@ def _face_planes(settings: Settings, index: KNNIndex, ks: int, spacing: float, s
             or 2.0 * sigma <= CREASE_WIDTH * 2.0 * spacing * np.sqrt(ki / 16)):
         return None
     top = len(SCALES) - 1
-    planes = wide if wide is not None and wide.scales[-1] == SCALES[top] \
+    wide = wide if wide is not None and wide.scales[-1] == SCALES[top] \
         else WideFit(index, top, spacing, workers)
-    return FacePlanes(planes, sigma, planes.edge / WIDE_EDGE, workers)
+    planes = FacePlanes(wide, sigma, wide.edge / WIDE_EDGE, workers)
+    decided = _explained(planes, index, cal)
+    if np.count_nonzero(decided) < PLANES_SEEDS:
+        return None
+    at = index.local_points[index.rank[cal[decided]]]
+    own = fit[decided]
+
+    def disagreement(normals):       # the median: seeds on an edge, where the network is
+        return float(np.median(1.0 - _abs_cos(normals, net[decided]) ** 2))   # wrong, aside
+
+    if disagreement(planes.normals(at, own, own)) >= PLANES_MARGIN * disagreement(own):
+        return None
+    return planes
 
 
 def _explained(planes, index: KNNIndex, idx: np.ndarray) -> np.ndarray:
