@@ -427,12 +427,13 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     wide = WideFit(index, ks, spacing, workers) \
         if settings.wide_fit and SCALES[ks] >= NOISE_LIMITED_K else None
     rep.wide_centres = 0 if wide is None else len(wide.centres)
-    planes = _face_planes(settings, index, ks, spacing, min(sigma, _noise_height(s_h2, n)),
-                          wide, workers, cal, netn[cal], c_normals[ks])
+    planes = _face_planes(settings, index, ks, spacing, sigma, s_h2, wide, workers, cal,
+                          netn[cal], c_normals[ks])
     rep.face_planes = planes is not None
     s_score = _features(index, scored, ks, workers, wide=wide)[1]
-    if planes is not None:                    # the network would change little there
-        s_score[_explained(planes, index, scored)] = 0.0
+    s_explained = None if planes is None else _explained(planes, index, scored)
+    if s_explained is not None:               # the network would change little there
+        s_score[s_explained] = 0.0
     thr = _upper_quantile(s_score, budget)
     thr_refine = _upper_quantile(s_score, budget + refine)
     is_seed = np.zeros(n, dtype=bool)
@@ -451,8 +452,8 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         else:
             r_score = s_score[~fixed[scored]]
             r_key = _order_key(r_score, rest)
-            if planes is not None:
-                r_key[_explained(planes, index, rest)] = -np.inf
+            if s_explained is not None:
+                r_key[s_explained[~fixed[scored]]] = -np.inf
             thr_top = _top_up_threshold(r_key, r_score > thr,
                                         (top * n - n_fixed) / (n - n_fixed))
 
@@ -566,23 +567,26 @@ PLANES_SEEDS = 16
 
 
 def _face_planes(settings: Settings, index: KNNIndex, ks: int, spacing: float, sigma: float,
-                 wide: Optional["WideFit"], workers: int, cal: np.ndarray, net: np.ndarray,
-                 fit: np.ndarray):
+                 h2: np.ndarray, wide: Optional["WideFit"], workers: int, cal: np.ndarray,
+                 net: np.ndarray, fit: np.ndarray):
     """The :class:`~pcnormal.estimators.faceplanes.FacePlanes` of a noisy cloud whose network
     confirms them, else None (a clean cloud, a curved one, or ``settings.face_planes`` off).
 
     Noisy: the network agrees best with a classical fit wider than the smallest (k* > 12), and
     the crease choice's width (:data:`CREASE_WIDTH` × the transfer's neighbourhood radius) is
-    below twice the noise height ``sigma``: a point's position cannot pick its face by the plane
+    below twice the noise height (:func:`_noise_height` of the sample's heights ``h2``, at most
+    the k*-scale height ``sigma``): a point's position cannot pick its face by the plane
     through it. Confirmed: at the calibration seeds ``cal`` the planes would decide, their
     normals are closer to the network's ``net`` than :data:`PLANES_MARGIN` times the k*-scale
     fit's ``fit`` (on a curved noisy surface the noise hides the curvature of a wide
     neighbourhood, and the planes' mean blurs what the network gets right)."""
     from .faceplanes import FacePlanes
 
+    if not settings.face_planes or ks == 0:
+        return None
+    sigma = min(sigma, _noise_height(h2, index.n_points))
     ki = min(max(settings.inlier_k, SCALES[ks]), index.n_points)
-    if (not settings.face_planes or ks == 0
-            or 2.0 * sigma <= CREASE_WIDTH * 2.0 * spacing * np.sqrt(ki / 16)):
+    if 2.0 * sigma <= CREASE_WIDTH * 2.0 * spacing * np.sqrt(ki / 16):
         return None
     top = len(SCALES) - 1
     wide = wide if wide is not None and wide.scales[-1] == SCALES[top] \
