@@ -7,12 +7,15 @@ Clouds, each with an exact orientation truth:
              cars, posts, bushes) from sensor position N, in the sensor's frame (60 m range);
              truth: the ray-cast surface normal, facing the sensor
   MESH-vN    a depth-camera view (320 x 240, 60 x 45 degrees) of a mesh from --meshes standing on
-             a floor, in the camera's frame (z-buffer of a dense surface sample); truth as above
-  MESH-vN-centre, MESH-vN-base
+             a floor, in the camera's frame: the exact first hit of each ray on the mesh and
+             its exact (crease-aware) normal; truth as above
+  MESH-vN-centre, MESH-vN-base, MESH-vN-above
              the same view in an object-centred frame (a turntable or photogrammetry scan, a CAD
-             export): the origin at the centre of the mesh's bounding box, or just below its
-             base (BELOW_BASE x its height under the floor, at the box's centre in x and y);
-             the sensor-frame rule must not take that origin for the sensor
+             export): the origin at the centre of the mesh's bounding box, just below its
+             base (BELOW_BASE x its height under the floor, at the box's centre in x and y), or
+             above the centre (ABOVE_CENTRE x its height); the sensor-frame rule must not take
+             that origin for the sensor. The normals are estimated once per view (in the
+             camera's frame) and oriented in each frame
   REAL       real depth frames (--real: PCD files with the sensor at the origin, e.g. the PCL
              sample frames); truth: a correct normal faces the sensor, n . (0 - p) > 0
 Orientations: ``outward`` (every part outward: what ``--orient mst`` did before parts) and
@@ -50,36 +53,46 @@ STREET_SENSORS = [(3.0, 0.5, 1.8), (-20.0, -2.0, 1.8), (25.0, 3.0, 1.8)]
 VIEW_AZIMUTHS = (0.3, 2.2)
 #: the object-centred frame "-base": the origin this far below the base (x the object's height)
 BELOW_BASE = 0.02
+#: the object-centred frame "-above": the origin this far above the centre (x the height)
+ABOVE_CENTRE = 0.3
 
 
 def street_scans():
     scene = scans.street_scene(0)
     for i, s in enumerate(STREET_SENSORS):
         p, n = scans.raycast(scene, s, scans.lidar_rays(), max_range=60.0)
-        yield f"street-{i}", p - np.asarray(s), n
+        yield f"street-{i}", p - np.asarray(s), n, {"": np.zeros(3)}
 
 
-def mesh_scans(mesh: Path, rng: np.random.Generator):
-    v, f = read_mesh(mesh)
-    pts, nrm = MeshSampler(v, f).sample(1_500_000, rng)
-    z0 = pts[:, 2].min()
-    floor = np.c_[rng.uniform(-1, 1, (400_000, 2)), np.full(400_000, z0)]
-    P = np.r_[pts, floor]
-    N = np.r_[nrm, np.tile([0.0, 0.0, 1.0], (len(floor), 1))]
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    frames = {"": None, "-centre": (lo + hi) / 2,
-              "-base": np.r_[(lo[:2] + hi[:2]) / 2, z0 - BELOW_BASE * (hi[2] - lo[2])]}
+def mesh_scans(mesh: Path):
+    """Two camera views of ``mesh`` (normalised) on a 2 x 2 floor: the exact first hit of each
+    ray (:func:`pcnormal.data.scans.mesh_raycast`) with its exact normal (crease-aware), and the
+    frames to orient it in (offsets subtracted from the points, in the camera's frame)."""
+    sampler = MeshSampler(*read_mesh(mesh))
+    v, f = sampler.vertices, sampler.faces
+    z0 = v[:, 2].min()
+    floor = np.array([[-1.0, -1.0, z0], [1.0, -1.0, z0], [1.0, 1.0, z0], [-1.0, 1.0, z0]])
+    verts = np.r_[v, floor]
+    faces = np.r_[f, np.array([[0, 1, 2], [0, 2, 3]]) + len(v)]
+    corner = np.r_[sampler.corner_n, np.tile([0.0, 0.0, 1.0], (2, 3, 1))]
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    height = hi[2] - lo[2]
+    origins = {"-centre": (lo + hi) / 2,
+               "-base": np.r_[(lo[:2] + hi[:2]) / 2, z0 - BELOW_BASE * height],
+               "-above": (lo + hi) / 2 + [0.0, 0.0, ABOVE_CENTRE * height]}
     for j, az in enumerate(VIEW_AZIMUTHS):
         cam = np.array([1.3 * np.cos(az), 1.3 * np.sin(az), z0 + 0.6])
-        p, n = scans.zbuffer_scan(P, N, cam, scans.camera_rays(-cam + [0, 0, 0.3 * z0]))
-        for suffix, origin in frames.items():
-            yield f"{mesh.stem}-v{j}{suffix}", p - (cam if origin is None else origin), n
+        camera = scans.Camera(tuple(cam), tuple(-cam + [0.0, 0.0, 0.3 * z0]),
+                              fov_deg=(60.0, 45.0), pixels=(320, 240))
+        hits = scans.mesh_raycast(verts, faces, camera, corner_normals=corner)
+        frames = {"": np.zeros(3), **{k: o - cam for k, o in origins.items()}}
+        yield f"{mesh.stem}-v{j}", hits.points - cam, hits.normals, frames
 
 
 def real_frames(folder: Path):
     for f in sorted(folder.glob("*.pcd")):
         c = io.read(f, drop_invalid=True)
-        yield f.stem, c.points, None
+        yield f.stem, c.points, None, {"": np.zeros(3)}
 
 
 def _normals(points, method, quality):
@@ -92,19 +105,25 @@ def _score(points, oriented, truth):
 
 
 def run_scans(clouds, estimators, quality, rows):
-    for name, p, truth in clouds:
-        row = {"cloud": name, "points": len(p)}
+    for name, p, truth, frames in clouds:
+        normals = {}
+        times = {}
         for method in estimators:
             t = time.perf_counter()
-            n = _normals(p, method, quality)
-            row[f"{method} s"] = round(time.perf_counter() - t, 1)
-            for mode in ("outward", "mst"):
-                got = orient(p, n, mode)
-                row[f"{method} {mode}"] = round(_score(p, got, truth), 2)
-                if truth is not None:        # the real frames' criterion, for comparison
-                    row[f"{method} {mode} facing"] = round(_score(p, got, None), 2)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+            normals[method] = _normals(p, method, quality)
+            times[method] = round(time.perf_counter() - t, 1)
+        for suffix, offset in frames.items():
+            q = p - offset
+            row = {"cloud": name + suffix, "points": len(p)}
+            for method in estimators:
+                row[f"{method} s"] = times[method]
+                for mode in ("outward", "mst"):
+                    got = orient(q, normals[method], mode)
+                    row[f"{method} {mode}"] = round(_score(q, got, truth), 2)
+                    if truth is not None:        # the real frames' criterion, for comparison
+                        row[f"{method} {mode} facing"] = round(_score(q, got, None), 2)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
 
 
 def run_queries(meshes, estimators, quality, rows, seed=0):
@@ -143,9 +162,8 @@ def main() -> None:
     rows, qrows = [], []
     if not args.no_scans:
         clouds = list(street_scans())
-        rng = np.random.default_rng(0)
         for m in args.meshes:
-            clouds += list(mesh_scans(m, rng))
+            clouds += list(mesh_scans(m))
         if args.real is not None:
             clouds += list(real_frames(args.real))
         run_scans(clouds, estimators, args.quality, rows)

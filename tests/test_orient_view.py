@@ -111,3 +111,77 @@ def test_a_cloud_seen_all_round_is_no_single_view():
     rep = PartReport()
     got = orient(p, n * -1, "mst", report=rep)
     assert rep.view is None and _agree(got, n) > 0.99
+
+
+def _camera_scan(scene, cam, frame_up=None, fov=(50, 38)):
+    """A 200 x 150 view of ``scene`` from ``cam`` towards (0, 0, 0.3), PCA normals; the origin
+    at the centre of the objects' box, ``frame_up`` x their height above it."""
+    cam = np.asarray(cam, dtype=np.float64)
+    p, truth = scans.raycast(scene, cam, scans.camera_rays(np.array([0.0, 0.0, 0.3]) - cam,
+                                                           pixels=(200, 150), fov_deg=fov))
+    obj = p[:, 2] > 1e-6
+    lo, hi = p[obj].min(axis=0), p[obj].max(axis=0)
+    origin = (lo + hi) / 2 + [0.0, 0.0, (frame_up or 0.0) * (hi[2] - lo[2])]
+    return p - origin, pca_normals(p, k=30), truth
+
+
+def test_an_origin_a_little_above_the_centre_is_rejected(monkeypatch):
+    # two balls on a floor, the origin inside the larger one: every piece is one-sided from
+    # there (seen from behind), but a position found from the cloud sees slightly more head-on
+    scene = scans.Scene(boxes=[FLOOR], spheres=[((-0.4, 0.0, 0.4), 0.4), ((0.45, 0.1, 0.3), 0.3)])
+    p, n, truth = _camera_scan(scene, (1.5, -2.0, 1.2), frame_up=0.2)
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert rep.sensor is None and rep.rejected is not None and "head-on" in rep.why
+    assert _agree(got, truth) >= 0.99
+    monkeypatch.setattr(view, "MAX_SHARE_GAP", 0.1)    # a looser test takes it
+    rep = PartReport()
+    assert _agree(orient(p, n, "mst", report=rep), truth) < 0.9
+    assert rep.sensor is not None
+
+
+def test_a_view_in_front_signs_an_open_object_that_outward_would_turn_inside_out(monkeypatch):
+    # a big ball on a floor seen close: most points are the ball, so the part's rule is the
+    # outward guess, and the open floor votes "inward" from below
+    scene = scans.Scene(boxes=[FLOOR], spheres=[((0.0, 0.0, 0.6), 0.7)])
+    p, n, truth = _camera_scan(scene, (1.5, -2.0, 1.4), fov=(40, 30))
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert rep.rules == ["view"] and rep.view is not None and rep.view.front
+    assert "facing the single view" in rep.summary()
+    assert _agree(got, truth) >= 0.99
+    monkeypatch.setattr(view, "FRONT_HOLES", np.inf)   # the view never counts as in front
+    assert _agree(orient(p, n, "mst"), truth) < 0.1
+
+
+def test_resign_turns_clear_points_of_unsure_pieces_to_the_view():
+    rng = np.random.default_rng(3)
+    p = np.c_[rng.uniform(-1, 1, (4000, 2)), np.zeros(4000)]
+    g = np.tile([0.0, 0.0, 1.0], (4000, 1))
+    piece = (p[:, 0] > 0).astype(np.int64)           # 0: left half, 1: right half
+    wrong = (piece == 1) & (rng.random(4000) < 0.3)  # the right half is 70 / 30: not sure
+    slip = (piece == 0) & (rng.random(4000) < 0.03)  # the left half is 97 / 3: sure
+    g[wrong | slip] *= -1
+    found = view.View(np.array([0.0, 0.0, 5.0]), 1.0)
+    sign = view.resign(g, p, piece, 2, np.zeros(4000, dtype=np.int64), 1, found)
+    faces = (g * sign[:, None])[:, 2] > 0
+    assert faces[piece == 1].all()                   # every clear point of the unsure piece
+    assert not faces[slip].any() and faces[(piece == 0) & ~slip].all()   # a sure one as a whole
+
+
+def test_small_parts_of_one_view_face_it_as_the_largest_does():
+    rng = np.random.default_rng(4)
+    big = np.c_[rng.uniform(-1, 1, (3000, 2)), np.zeros(3000)]
+    small = np.c_[rng.uniform(2, 2.2, (200, 2)), np.full(200, 0.5)]
+    pts = np.r_[big, small]
+    guide = np.tile([0.0, 0.0, 1.0], (3200, 1))
+    labels = np.r_[np.zeros(3000, np.int64), np.ones(200, np.int64)]
+    guessed = np.array([True, True])
+    guide[3000:] *= -1                                # the small part faces away from the view
+    for anchor_vote in (1.0, -1.0):
+        vote = np.array([anchor_vote, 1.0])           # its own rule says "keep"
+        orient_module._follow_view(pts, guide, labels, 2, guessed, np.array([False, True]),
+                                   vote, view.View(np.array([0.0, 0.0, 4.0]), 1.0))
+        # the large part keeps its sign; the small one ends facing the view as the large one
+        assert vote[0] == anchor_vote
+        assert np.sign(vote[1]) * guide[3000, 2] == np.sign(vote[0]) * guide[0, 2]

@@ -85,7 +85,7 @@ from scipy.sparse.csgraph import (
 
 from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
-from .sensor import GUESSED, Sensor, confirms, find_sensor, sensor_evidence, smooth_pieces
+from .sensor import CLEAR_COS, GUESSED, Sensor, confirms, find_sensor, sensor_evidence, smooth_pieces
 from .view import MIN_VIEW_SHARE, View, confirms_view, resign, single_view
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
@@ -305,12 +305,13 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
         part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
                                    report, evidence, verdict))
         guessed = np.isin(part, ("up", "outward (guess)"))
+        found = None
         if guessed.any():  # no sensor: if the cloud is a single view, its pieces face one way
             if pieces is None:
                 pieces = smooth_pieces(pts, guide, parent)
-            changed = _single_view_signs(pts, guide, pieces, labels, n_comp, guessed[labels],
-                                         index.centre, report)
-            if changed:
+            found = _single_view_signs(pts, guide, pieces, labels, n_comp, guessed[labels],
+                                       index.centre, report)
+            if found is not None:
                 outward = _outward_votes(pts, guide, labels, n_comp)
         vote = outward.copy()
         towards = np.isin(part, ("inward", "sensor"))
@@ -322,6 +323,11 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
         up = part == "up"
         if up.any():
             vote[up] = np.bincount(labels, weights=guide[:, 2], minlength=n_comp)[up]
+        if found is not None:   # every part of one view faces it as the largest one does
+            by_view = _follow_view(pts, guide, labels, n_comp, guessed,
+                                   part == "outward (guess)", vote, found)
+            if report is not None:
+                report.rules = ["view" if v else r for r, v in zip(report.rules, by_view)]
         face = (part == "sensor")[labels]
     guide[(vote < 0)[labels]] *= -1.0
     oriented = np.empty_like(guide)
@@ -333,24 +339,52 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
 
 def _single_view_signs(pts: np.ndarray, guide: np.ndarray, pieces, labels: np.ndarray,
                        n_comp: int, eligible: np.ndarray, centre: np.ndarray,
-                       report: Optional[PartReport]) -> bool:
+                       report: Optional[PartReport]) -> Optional[View]:
     """Sign the smooth pieces (``pieces``: :func:`pcnormal.orientation.sensor.smooth_pieces`)
     of the ``eligible`` points (parts with no sensor) to face the single view they look seen
-    from (:mod:`pcnormal.orientation.view`), in place in ``guide``; whether any sign changed.
-    ``pts`` in the index's local frame (``centre`` added back for the report)."""
+    from (:mod:`pcnormal.orientation.view`), in place in ``guide``. ``pts`` in the index's local
+    frame (``centre`` added back for the report). Returns the view (in ``pts``' frame), or
+    ``None`` when the cloud does not look like one."""
     n_pieces, piece = pieces
     found = single_view(pts, guide, piece, n_pieces, labels, eligible)
     if found is None or found.share < MIN_VIEW_SHARE:
-        return False
+        return None
     sign = resign(guide, pts, piece, n_pieces, labels, n_comp, found, eligible)
     flipped = sign < 0
     if report is not None:
-        report.view = View(found.position + centre, found.share)
+        report.view = View(found.position + centre, found.share, front=found.front)
         report.view_flipped = int(flipped.sum())
-    if not flipped.any():
-        return False
     guide[flipped] *= -1.0
-    return True
+    return found
+
+
+def _follow_view(pts: np.ndarray, guide: np.ndarray, labels: np.ndarray, n_comp: int,
+                 guessed: np.ndarray, outward_guess: np.ndarray, vote: np.ndarray,
+                 found: View) -> np.ndarray:
+    """The global signs (``vote``, in place) of the ``guessed`` parts of a cloud seen from one
+    view ``found``: the largest keeps its rule's sign, unless that rule is the outward guess
+    and the view is known to be in front (``found.front``: then it faces the view); the others
+    face the view as it does (a small part's own rule is a guess from a few points). Returns
+    (n_comp,) bool: the parts whose sign the view decided."""
+    by_view = np.zeros(n_comp, dtype=bool)
+    size = np.bincount(labels, minlength=n_comp)
+    anchor = int(np.argmax(np.where(guessed, size, -1)))
+    w = found.position - pts
+    c = np.einsum("ij,ij->i", guide, w) / np.maximum(np.linalg.norm(w, axis=1), 1e-300)
+    facing = np.bincount(labels, weights=np.where(np.abs(c) >= CLEAR_COS, np.sign(c), 0.0),
+                         minlength=n_comp)
+    if facing[anchor] == 0:
+        return by_view
+    if found.front and outward_guess[anchor]:
+        vote[anchor] = facing[anchor]
+        by_view[anchor] = True
+    if vote[anchor] == 0:
+        return by_view
+    way = np.sign(vote[anchor]) * np.sign(facing[anchor])
+    follow = guessed & (facing != 0)
+    follow[anchor] = False
+    vote[follow] = way * facing[follow]
+    return by_view | follow
 
 
 def _propagate(index: KNNIndex, unit: np.ndarray, *, k: int, smooth, progress: Progress,

@@ -52,7 +52,7 @@ __all__ = ["MAX_SHARE_GAP", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS", "VIEW_RADII", "
 
 #: a guessed sensor is not taken when a view found from the cloud sees more than this share of
 #: its points head-on and one-sided beyond what the sensor does
-MAX_SHARE_GAP = 0.1
+MAX_SHARE_GAP = 0.01
 #: a cloud is a single view when at least this share of its points face the best position with
 #: their piece's majority, at a clear angle
 MIN_VIEW_SHARE = 0.95
@@ -70,6 +70,8 @@ SURE_POINTS = 20
 #: views whose hole share is within HOLE_TIE of the least count as equally whole
 HOLE_POINTS = 8
 HOLE_TIE = 0.0005
+POINT_COS = 0.3
+FRONT_HOLES = 0.01
 _SAMPLE = 20_000
 _MAX_TIED = 256
 _REFINE = 4
@@ -83,6 +85,9 @@ class View:
     position: np.ndarray
     share: float
     also: Optional[float] = None   # the share of another position asked for, on the same sample
+    #: the view is in front: its mirror image through the cloud's centre sees clearly more holes
+    #: (what the object hid from it), so the normals face the view, not away from it
+    front: bool = False
 
 
 def _facing(points: np.ndarray, guide: np.ndarray, position: np.ndarray):
@@ -140,8 +145,10 @@ def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_piec
     share, kept = np.r_[share[tied], more_share], np.r_[kept[tied], more_kept]
     holes = np.r_[holes, [h for _, h in walked]]
     whole = np.flatnonzero(holes <= holes.min() + HOLE_TIE)
-    best = int(whole[np.argmax(kept[whole])])
-    return View(cand[best], float(share[best]), other)
+    best = int(whole[np.lexsort((kept[whole], share[whole]))[-1]])
+    mirror = _holes(p, 2 * centre - cand[best], centre)
+    return View(cand[best], float(share[best]), other,
+                front=bool(mirror > holes[best] + FRONT_HOLES))
 
 
 def confirms_view(view: Optional[View]) -> Tuple[bool, str]:
@@ -263,6 +270,12 @@ def resign(guide: np.ndarray, points: np.ndarray, piece: np.ndarray, n_pieces: i
     bulk = np.bincount(part, weights=np.where(sure, size * sign, 0.0), minlength=n_comp)
     sign = np.where(sure, sign, np.where(bulk >= 0, 1.0, -1.0)[part])
     out = np.where(ok, sign[piece], 1.0)
+    if POINT_COS is not None:
+        # here every sure piece faces the view; a point of another piece seen clearly faces it too
+        c = np.einsum("ij,ij->i", guide, view.position - points)
+        c /= np.maximum(np.linalg.norm(view.position - points, axis=1), 1e-300)
+        scope = ok & ~sure[piece] & (np.abs(c) >= POINT_COS)
+        out = np.where(scope, np.sign(c), out)
     # the global sign is the part's rule's: keep the propagated sign of most of each part
     keep = np.bincount(labels, weights=out, minlength=n_comp) >= 0
     return np.where(keep[labels], out, -out)
