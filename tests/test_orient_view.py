@@ -13,7 +13,7 @@ from pcnormal.orientation import orient as orient_module
 from pcnormal.orientation import view
 from pcnormal.orientation.orient import consistent_guide, orient
 from pcnormal.orientation.parts import PartReport
-from pcnormal.orientation.sensor import smooth_pieces
+from pcnormal.orientation.sensor import opposite_cones, smooth_pieces
 
 FLOOR = ((-4.0, -4.0, -0.2), (4.0, 4.0, 0.0))
 SCENES = {
@@ -71,6 +71,7 @@ def test_an_origin_below_a_convex_object_is_rejected_by_a_better_view(monkeypatc
     assert rep.rejected is not None and "head-on" in rep.why
     # the older checks alone take it (every piece is one-sided from below, the floor is small)
     monkeypatch.setattr(view, "MAX_SHARE_GAP", 1.0)
+    monkeypatch.setattr(view, "MAX_SHARE_GAP_AROUND", 1.0)
     rep = PartReport()
     assert _agree(orient(p, n, "mst", report=rep), truth) < 0.1
     assert rep.sensor is not None and rep.sensor.source == "sensor frame"
@@ -79,6 +80,7 @@ def test_an_origin_below_a_convex_object_is_rejected_by_a_better_view(monkeypatc
 @pytest.mark.parametrize("name", ["ball", "box"])
 def test_the_real_camera_in_its_own_frame_is_still_the_sensor(name):
     p, n, truth = _scan(name, "camera")
+    assert opposite_cones(p)        # nothing behind the camera or beside it
     rep = PartReport()
     got = orient(p, n, "mst", report=rep)
     assert rep.sensor is not None and rep.sensor.source == "sensor frame" and not rep.why
@@ -134,7 +136,8 @@ def test_an_origin_a_little_above_the_centre_is_rejected(monkeypatch):
     got = orient(p, n, "mst", report=rep)
     assert rep.sensor is None and rep.rejected is not None and "head-on" in rep.why
     assert _agree(got, truth) >= 0.99
-    monkeypatch.setattr(view, "MAX_SHARE_GAP", 0.1)    # a looser test takes it
+    assert not opposite_cones(p)    # the cloud lies around the origin: the strict gap applies
+    monkeypatch.setattr(view, "MAX_SHARE_GAP_AROUND", view.MAX_SHARE_GAP)   # the loose one takes it
     rep = PartReport()
     assert _agree(orient(p, n, "mst", report=rep), truth) < 0.9
     assert rep.sensor is not None
@@ -185,3 +188,10 @@ def test_small_parts_of_one_view_face_it_as_the_largest_does():
         # the large part keeps its sign; the small one ends facing the view as the large one
         assert vote[0] == anchor_vote
         assert np.sign(vote[1]) * guide[3000, 2] == np.sign(vote[0]) * guide[0, 2]
+
+
+def test_a_lidar_sweep_lies_in_a_band_around_its_sensor():
+    sensor = np.array([3.0, 0.5, 1.8])
+    p, _ = scans.raycast(scans.street_scene(0), sensor, scans.lidar_rays(rings=16),
+                         max_range=60.0)
+    assert opposite_cones(p - sensor)               # nothing straight up or down

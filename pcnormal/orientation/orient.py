@@ -85,7 +85,8 @@ from scipy.sparse.csgraph import (
 
 from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
-from .sensor import CLEAR_COS, GUESSED, Sensor, confirms, find_sensor, sensor_evidence, smooth_pieces
+from .sensor import (CLEAR_COS, GUESSED, Sensor, confirms, find_sensor, opposite_cones,
+                     sensor_evidence, smooth_pieces)
 from .view import MIN_VIEW_SHARE, View, confirms_view, resign, single_view
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
@@ -301,7 +302,8 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
             verdict = confirms(evidence)
             if verdict[0]:   # and no other position may see the cloud much better
                 verdict = confirms_view(single_view(pts, guide, pieces[1], pieces[0], labels,
-                                                    also=at, rank=False))
+                                                    also=at, rank=False),
+                                        around=not opposite_cones(pts - at))
         part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
                                    report, evidence, verdict))
         guessed = np.isin(part, ("up", "outward (guess)"))

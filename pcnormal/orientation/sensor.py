@@ -47,7 +47,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 __all__ = ["Sensor", "find_sensor", "file_viewpoint", "sensor_evidence", "confirms",
-           "fibonacci_sphere", "smooth_pieces",
+           "fibonacci_sphere", "smooth_pieces", "opposite_cones",
            "EMPTY_CONE_DEG", "GUESSED", "CLEAR_COS", "MIN_CLEAR", "MIN_ONE_SIDED", "TANGENT_CUT"]
 
 #: half-angle of the cone of directions from the origin that must hold no point for the origin
@@ -65,8 +65,11 @@ MIN_ONE_SIDED = 0.95
 TANGENT_CUT = 0.7
 #: pieces smaller than this do not count (as pcnormal.orientation.parts.MIN_PART)
 MIN_PIECE = 64
+#: two empty directions count as opposite when their cosine is below minus this
+OPPOSITE_COS = 0.9
 _SAMPLE = 20_000
 _N_DIRECTIONS = 200
+_N_OPPOSITE = 2000
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,26 @@ def fibonacci_sphere(n: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
+def _empty_directions(points: np.ndarray, n_directions: int = None) -> np.ndarray:
+    """The directions (of ``n_directions``, default :data:`_N_DIRECTIONS`, evenly spread) from
+    the origin whose cone of :data:`EMPTY_CONE_DEG` half-angle holds none of (a sample of)
+    ``points``."""
+    n_directions = _N_DIRECTIONS if n_directions is None else n_directions
+    step = max(1, len(points) // _SAMPLE)
+    p = points[::step]
+    r = np.linalg.norm(p, axis=1)
+    scale = max(float(r.max()), 1e-300) if len(r) else 1.0
+    u = p[r > 1e-9 * scale] / r[r > 1e-9 * scale, None]
+    dirs = fibonacci_sphere(n_directions)
+    if len(u) == 0:
+        return dirs[:0]
+    cos_cone = np.cos(np.radians(EMPTY_CONE_DEG))
+    nearest = np.full(n_directions, -np.inf)
+    for s in range(0, len(u), 4096):
+        nearest = np.maximum(nearest, (u[s:s + 4096] @ dirs.T).max(axis=0))
+    return dirs[nearest < cos_cone]
+
+
 def in_sensor_frame(points: np.ndarray) -> bool:
     """Whether the origin looks like the sensor of ``points`` (rule 3 of the module doc)."""
     lo, hi = points.min(axis=0), points.max(axis=0)
@@ -114,18 +137,17 @@ def in_sensor_frame(points: np.ndarray) -> bool:
     outside = np.maximum(np.maximum(lo, 0.0), np.maximum(-hi, 0.0))  # origin to the box
     if not diag > 0 or float(np.linalg.norm(outside)) > diag:
         return False
-    step = max(1, len(points) // _SAMPLE)
-    p = points[::step]
-    r = np.linalg.norm(p, axis=1)
-    u = p[r > 1e-9 * diag] / r[r > 1e-9 * diag, None]
-    if len(u) == 0:
-        return False
-    cos_cone = np.cos(np.radians(EMPTY_CONE_DEG))
-    nearest = np.full(_N_DIRECTIONS, -np.inf)
-    dirs = fibonacci_sphere(_N_DIRECTIONS)
-    for s in range(0, len(u), 4096):
-        nearest = np.maximum(nearest, (u[s:s + 4096] @ dirs.T).max(axis=0))
-    return bool(np.any(nearest < cos_cone))
+    return len(_empty_directions(points)) > 0
+
+
+def opposite_cones(points: np.ndarray) -> bool:
+    """Whether two opposite directions from the origin both see none of ``points`` within
+    :data:`EMPTY_CONE_DEG`: the cloud lies in a cone in front of the origin (a camera: nothing
+    behind it or beside it) or in a band around it (a spinning LiDAR: nothing straight up or
+    down). From inside or just beside an object in an object-centred frame, the object and its
+    floor fill every such pair but for the side the scanner never saw."""
+    e = _empty_directions(points, _N_OPPOSITE)   # finer: a LiDAR's band nearly fills 60 degrees
+    return bool(len(e) > 1 and float((e @ e.T).min()) < -OPPOSITE_COS)
 
 
 def find_sensor(points: np.ndarray, viewpoint: Optional[Sequence[float]] = None,

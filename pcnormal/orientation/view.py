@@ -46,13 +46,16 @@ from scipy.ndimage import binary_fill_holes
 
 from .sensor import CLEAR_COS, MIN_PIECE, fibonacci_sphere
 
-__all__ = ["MAX_SHARE_GAP", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS", "VIEW_RADII", "SURE_SHARE",
+__all__ = ["MAX_SHARE_GAP", "MAX_SHARE_GAP_AROUND", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS", "VIEW_RADII", "SURE_SHARE",
            "SURE_POINTS", "VIEW_TIE", "HOLE_POINTS", "HOLE_TIE", "View", "confirms_view",
            "resign", "single_view"]
 
 #: a guessed sensor is not taken when a view found from the cloud sees more than this share of
-#: its points head-on and one-sided beyond what the sensor does
-MAX_SHARE_GAP = 0.01
+#: its points head-on and one-sided beyond what the sensor does; MAX_SHARE_GAP_AROUND where the
+#: cloud lies around the guessed sensor on more sides than a camera's cone or a LiDAR's band
+#: (:func:`pcnormal.orientation.sensor.opposite_cones` is false)
+MAX_SHARE_GAP = 0.1
+MAX_SHARE_GAP_AROUND = 0.01
 #: a cloud is a single view when at least this share of its points face the best position with
 #: their piece's majority, at a clear angle
 MIN_VIEW_SHARE = 0.95
@@ -151,10 +154,12 @@ def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_piec
                 front=bool(mirror > holes[best] + FRONT_HOLES))
 
 
-def confirms_view(view: Optional[View]) -> Tuple[bool, str]:
+def confirms_view(view: Optional[View], around: bool = False) -> Tuple[bool, str]:
     """Whether a guessed sensor whose share is ``view.also`` (:func:`single_view` with
-    ``also``) stands up to the best view found, and why not (a phrase for the report)."""
-    if view is None or view.also is None or view.also >= view.share - MAX_SHARE_GAP:
+    ``also``) stands up to the best view found, and why not (a phrase for the report);
+    ``around``: the cloud lies around the sensor (:data:`MAX_SHARE_GAP_AROUND` applies)."""
+    gap = MAX_SHARE_GAP_AROUND if around else MAX_SHARE_GAP
+    if view is None or view.also is None or view.also >= view.share - gap:
         return True, ""
     return False, (f"from it {100 * view.also:.0f} % of the normals are seen head-on and "
                    f"one-sided, from another position {100 * view.share:.0f} % (a sensor sees "
