@@ -18,22 +18,29 @@ orthographic view). Many positions tie (a ball's visible cap is one-sided from i
 from behind it), so of those within :data:`VIEW_TIE` of the best share it takes the one whose
 image of the cloud has the fewest holes (:func:`_holes`, after a short local search: the
 scanner's own image has none, while from behind an object its shadow on the floor shows up as
-a hole), then the one the propagated signs already agree with most (re-signing only what the
-view demands).
+a hole), then the one with the largest share, then the one the propagated signs already agree
+with most (re-signing only what the view demands). The view is **in front**
+(:attr:`View.front`) when its mirror image through the cloud's centre sees at least
+:data:`FRONT_HOLES` more of its image as holes: then the normals face it, not away from it.
 
 Two uses:
 
 - **No sensor.** When the best share is at least :data:`MIN_VIEW_SHARE`, the cloud is taken for
   a single view and :func:`resign` signs each piece that is one-sided from there
   (:data:`SURE_SHARE` of at least :data:`SURE_POINTS` clear points) to face it; the other
-  pieces follow the sign the sure ones needed, size-weighted, within their part. Relative signs
-  only: each part's global sign is still its rule's (:mod:`pcnormal.orientation.parts`), since
-  a position's mirror image behind the object sees the same pieces one-sided.
+  pieces follow the sign the sure ones needed, size-weighted, within their part, except their
+  points seen at :data:`POINT_COS` or more from the view, which face it one by one (a small
+  piece cut off at a crease, a piece the propagation split). Relative signs only: each part's
+  global sign is still its rule's (:mod:`pcnormal.orientation.parts`), since a position's
+  mirror image behind the object sees the same pieces one-sided, unless the view is in front.
 - **A guessed sensor** (the origin of a cloud that looks like it is in its sensor's frame):
   :func:`confirms_view` rejects it when a position found from the cloud sees more than
-  :data:`MAX_SHARE_GAP` more of the points head-on and one-sided than it does. An origin just
-  below a convex object on a small floor sees every piece one-sided (from behind) and the floor
-  edge-on; a real sensor sees its cloud head-on as well as any position can.
+  :data:`MAX_SHARE_GAP` more of the points head-on and one-sided than it does
+  (:data:`MAX_SHARE_GAP_AROUND` where the cloud lies around the origin on more sides than a
+  camera's cone or a LiDAR's band). An origin just below a convex object on a small floor sees
+  every piece one-sided (from behind) and the floor edge-on; an origin inside an object, a
+  little above its centre, sees every piece from behind; a real sensor sees its cloud head-on
+  as well as any position can.
 """
 
 from __future__ import annotations
@@ -46,9 +53,9 @@ from scipy.ndimage import binary_fill_holes
 
 from .sensor import CLEAR_COS, MIN_PIECE, fibonacci_sphere
 
-__all__ = ["MAX_SHARE_GAP", "MAX_SHARE_GAP_AROUND", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS", "VIEW_RADII", "SURE_SHARE",
-           "SURE_POINTS", "VIEW_TIE", "HOLE_POINTS", "HOLE_TIE", "View", "confirms_view",
-           "resign", "single_view"]
+__all__ = ["MAX_SHARE_GAP", "MAX_SHARE_GAP_AROUND", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS",
+           "VIEW_RADII", "SURE_SHARE", "SURE_POINTS", "VIEW_TIE", "HOLE_POINTS", "HOLE_TIE",
+           "POINT_COS", "FRONT_HOLES", "View", "confirms_view", "resign", "single_view"]
 
 #: a guessed sensor is not taken when a view found from the cloud sees more than this share of
 #: its points head-on and one-sided beyond what the sensor does; MAX_SHARE_GAP_AROUND where the
@@ -73,7 +80,10 @@ SURE_POINTS = 20
 #: views whose hole share is within HOLE_TIE of the least count as equally whole
 HOLE_POINTS = 8
 HOLE_TIE = 0.0005
+#: points of unsure pieces seen at |cos| of at least this from the view face it one by one (the
+#: view is only near the sensor: 15-35 degrees off as seen from the points)
 POINT_COS = 0.3
+#: the view is in front when its mirror image has at least this much more of its image as holes
 FRONT_HOLES = 0.01
 _SAMPLE = 20_000
 _MAX_TIED = 256
