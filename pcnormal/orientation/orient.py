@@ -50,7 +50,9 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    just below an object is no sensor, and the parts get the rules without one. Parts without a
    sensor (up, outward as a guess) that look like a single view first have their smooth pieces
    re-signed to face it (:mod:`pcnormal.orientation.view`): an object the propagation flipped
-   against the floor it rests on comes back.
+   against the floor it rests on comes back. The largest such part keeps its rule's sign (or,
+   under the outward guess, faces a view known to be in front); the others face the view as it
+   does (``view``).
 6. **Output.** Each *input* normal keeps its direction and takes the sign that agrees with its
    oriented guide normal; in an open part with a sensor, each normal then faces the sensor
    unless it is within 2.9 degrees of perpendicular to its line of sight (``GRAZING_COS``),
