@@ -52,7 +52,7 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    re-signed to face it (:mod:`pcnormal.orientation.view`): an object the propagation flipped
    against the floor it rests on comes back. The largest such part keeps its rule's sign (or,
    under the outward guess, faces a view known to be in front); the others face the view as it
-   does (``view``).
+   does (``view``, ``view (follows)``).
 6. **Output.** Each *input* normal keeps its direction and takes the sign that agrees with its
    oriented guide normal; in an open part with a sensor, each normal then faces the sensor
    unless it is within 2.9 degrees of perpendicular to its line of sight (``GRAZING_COS``),
@@ -331,7 +331,8 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
             by_view = _follow_view(pts, guide, labels, n_comp, guessed,
                                    part == "outward (guess)", vote, found)
             if report is not None:
-                report.rules = ["view" if v else r for r, v in zip(report.rules, by_view)]
+                report.rules = [("view", "view (follows)")[v - 1] if v else r
+                                for r, v in zip(report.rules, by_view)]
         face = (part == "sensor")[labels]
     guide[(vote < 0)[labels]] *= -1.0
     oriented = np.empty_like(guide)
@@ -369,8 +370,9 @@ def _follow_view(pts: np.ndarray, guide: np.ndarray, labels: np.ndarray, n_comp:
     view ``found``: the largest keeps its rule's sign, unless that rule is the outward guess
     and the view is known to be in front (``found.front``: then it faces the view); the others
     face the view as it does (a small part's own rule is a guess from a few points). Returns
-    (n_comp,) bool: the parts whose sign the view decided."""
-    by_view = np.zeros(n_comp, dtype=bool)
+    (n_comp,) int: 1 where the view in front decided the sign, 2 where a part followed the
+    largest, 0 elsewhere."""
+    by_view = np.zeros(n_comp, dtype=np.int64)
     size = np.bincount(labels, minlength=n_comp)
     anchor = int(np.argmax(np.where(guessed, size, -1)))
     w = found.position - pts
@@ -381,14 +383,15 @@ def _follow_view(pts: np.ndarray, guide: np.ndarray, labels: np.ndarray, n_comp:
         return by_view
     if found.front and outward_guess[anchor]:
         vote[anchor] = facing[anchor]
-        by_view[anchor] = True
+        by_view[anchor] = 1
     if vote[anchor] == 0:
         return by_view
     way = np.sign(vote[anchor]) * np.sign(facing[anchor])
     follow = guessed & (facing != 0)
     follow[anchor] = False
     vote[follow] = way * facing[follow]
-    return by_view | follow
+    by_view[follow] = 2
+    return by_view
 
 
 def _propagate(index: KNNIndex, unit: np.ndarray, *, k: int, smooth, progress: Progress,

@@ -30,7 +30,7 @@ confirms it,
 Before the last two vote, :mod:`pcnormal.orientation.view` may re-sign the smooth pieces of a
 cloud that looks like a single view (:attr:`PartReport.view`). Then the largest of those parts
 keeps its rule's sign (or, under the outward guess, faces the view when the view is known to be
-in front of it), and the other parts face the view as it does: ``view``.
+in front of it: ``view``), and the other parts face the view as it does: ``view (follows)``.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ GRAZING_COS = 0.05
 MIN_AGREEMENT = 0.7
 #: points tested for the boundary per cloud (a spatially even subsample above this)
 BOUNDARY_SAMPLE = 200_000
-RULES = ("outward", "inward", "sensor", "up", "outward (guess)", "view")
+RULES = ("outward", "inward", "sensor", "up", "outward (guess)", "view", "view (follows)")
 
 
 @dataclass
@@ -93,8 +93,10 @@ class PartReport:
                         "up": "open and terrain-like, up (+z)",
                         "outward (guess)": "open with no sensor known, outward as a guess "
                         "(give --viewpoint)",
-                        "view": "open, facing the single view (as the largest part does)"
-                        }[rule]
+                        "view": "open, facing the single view (in front: from its mirror "
+                        "image the object's shadow shows)",
+                        "view (follows)": "open, facing the single view as the largest part "
+                        "does"}[rule]
                 bits.append(f"{len(n)} part{'s' if len(n) > 1 else ''} "
                             f"({100 * sum(n) / total:.1f} % of points) {what}")
         return "; ".join(bits)
