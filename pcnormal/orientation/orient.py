@@ -89,7 +89,7 @@ from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
 from .sensor import (CLEAR_COS, GUESSED, Sensor, confirms, find_sensor, opposite_cones,
                      sensor_evidence, smooth_pieces)
-from .view import MIN_VIEW_SHARE, View, confirms_view, resign, single_view
+from .view import MIN_VIEW_SHARE, View, confirms_view, cosines, resign, single_view
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
            "orient_mst"]
@@ -375,8 +375,7 @@ def _follow_view(pts: np.ndarray, guide: np.ndarray, labels: np.ndarray, n_comp:
     by_view = np.zeros(n_comp, dtype=np.int64)
     size = np.bincount(labels, minlength=n_comp)
     anchor = int(np.argmax(np.where(guessed, size, -1)))
-    w = found.position - pts
-    c = np.einsum("ij,ij->i", guide, w) / np.maximum(np.linalg.norm(w, axis=1), 1e-300)
+    c = cosines(pts, guide, found.position)
     facing = np.bincount(labels, weights=np.where(np.abs(c) >= CLEAR_COS, np.sign(c), 0.0),
                          minlength=n_comp)
     if facing[anchor] == 0:

@@ -110,7 +110,7 @@ def fibonacci_sphere(n: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-def _empty_directions(points: np.ndarray, n_directions: int = None) -> np.ndarray:
+def _empty_directions(points: np.ndarray, n_directions: Optional[int] = None) -> np.ndarray:
     """The directions (of ``n_directions``, default :data:`_N_DIRECTIONS`, evenly spread) from
     the origin whose cone of :data:`EMPTY_CONE_DEG` half-angle holds none of (a sample of)
     ``points``."""

@@ -55,7 +55,8 @@ from .sensor import CLEAR_COS, MIN_PIECE, fibonacci_sphere
 
 __all__ = ["MAX_SHARE_GAP", "MAX_SHARE_GAP_AROUND", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS",
            "VIEW_RADII", "SURE_SHARE", "SURE_POINTS", "VIEW_TIE", "HOLE_POINTS", "HOLE_TIE",
-           "POINT_COS", "FRONT_HOLES", "View", "confirms_view", "resign", "single_view"]
+           "POINT_COS", "FRONT_HOLES", "View", "confirms_view", "cosines", "resign",
+           "single_view"]
 
 #: a guessed sensor is not taken when a view found from the cloud sees more than this share of
 #: its points head-on and one-sided beyond what the sensor does; MAX_SHARE_GAP_AROUND where the
@@ -103,13 +104,12 @@ class View:
     front: bool = False
 
 
-def _facing(points: np.ndarray, guide: np.ndarray, position: np.ndarray):
-    """(clear, faces): which points are seen from ``position`` at a clear angle, and which of
-    those face it with their signed ``guide``."""
+def cosines(points: np.ndarray, guide: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """(P,) the cosine between each signed ``guide`` normal and its line of sight to
+    ``position`` (> 0: it faces the position; at least :data:`CLEAR_COS` in magnitude: seen
+    at a clear angle)."""
     w = position - points
-    c = np.einsum("ij,ij->i", guide, w) / np.maximum(np.linalg.norm(w, axis=1), 1e-300)
-    clear = np.abs(c) >= CLEAR_COS
-    return clear, clear & (c > 0)
+    return np.einsum("ij,ij->i", guide, w) / np.maximum(np.linalg.norm(w, axis=1), 1e-300)
 
 
 def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_pieces: int,
@@ -271,9 +271,9 @@ def resign(guide: np.ndarray, points: np.ndarray, piece: np.ndarray, n_pieces: i
     part (the pieces lie within parts)."""
     P = len(points)
     ok = np.ones(P, dtype=bool) if eligible is None else np.asarray(eligible, dtype=bool)
-    clear, faces = _facing(points, guide, view.position)
-    clear &= ok
-    faces &= ok
+    c = cosines(points, guide, view.position)
+    clear = ok & (np.abs(c) >= CLEAR_COS)
+    faces = clear & (c > 0)
     f = np.bincount(piece, weights=faces, minlength=n_pieces)
     t = np.bincount(piece, weights=clear, minlength=n_pieces)
     sure = (t >= SURE_POINTS) & (np.maximum(f, t - f) >= SURE_SHARE * t)
@@ -285,12 +285,9 @@ def resign(guide: np.ndarray, points: np.ndarray, piece: np.ndarray, n_pieces: i
     bulk = np.bincount(part, weights=np.where(sure, size * sign, 0.0), minlength=n_comp)
     sign = np.where(sure, sign, np.where(bulk >= 0, 1.0, -1.0)[part])
     out = np.where(ok, sign[piece], 1.0)
-    if POINT_COS is not None:
-        # here every sure piece faces the view; a point of another piece seen clearly faces it too
-        c = np.einsum("ij,ij->i", guide, view.position - points)
-        c /= np.maximum(np.linalg.norm(view.position - points, axis=1), 1e-300)
-        scope = ok & ~sure[piece] & (np.abs(c) >= POINT_COS)
-        out = np.where(scope, np.sign(c), out)
+    # here every sure piece faces the view; a point of another piece seen clearly faces it too
+    one_by_one = ok & ~sure[piece] & (np.abs(c) >= POINT_COS)
+    out = np.where(one_by_one, np.sign(c), out)
     # the global sign is the part's rule's: keep the propagated sign of most of each part
     keep = np.bincount(labels, weights=out, minlength=n_comp) >= 0
     return np.where(keep[labels], out, -out)
