@@ -6,11 +6,12 @@ scrambled; truth: every visible surface faces the real camera.
 """
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from pcnormal.data import scans, synthetic
 from pcnormal.estimators.classical import pca_normals
 from pcnormal.orientation import orient as orient_module
-from pcnormal.orientation import view
+from pcnormal.orientation import sensor, view
 from pcnormal.orientation.orient import consistent_guide, orient
 from pcnormal.orientation.parts import PartReport
 from pcnormal.orientation.sensor import opposite_cones, smooth_pieces
@@ -31,7 +32,7 @@ SCENES = {
 }
 
 
-def _scan(name, frame):
+def _scan(name, frame, normals="pca"):
     scene, cam, aim = SCENES[name]
     cam = np.asarray(cam, dtype=np.float64)
     p, truth = scans.raycast(scene, cam, scans.camera_rays(np.asarray(aim) - cam,
@@ -40,7 +41,7 @@ def _scan(name, frame):
     lo, hi = p[obj].min(axis=0), p[obj].max(axis=0)
     origin = {"camera": cam, "centre": (lo + hi) / 2,
               "base": np.r_[(lo[:2] + hi[:2]) / 2, -0.02]}[frame]
-    n = pca_normals(p, k=30)
+    n = pca_normals(p, k=30) if normals == "pca" else truth.copy()
     n[np.random.default_rng(0).random(len(n)) < 0.5] *= -1
     return p - origin, n, truth
 
@@ -65,6 +66,7 @@ def test_an_object_on_a_floor_is_not_flipped_against_it(name, frame, monkeypatch
 
 def test_an_origin_below_a_convex_object_is_rejected_by_a_better_view(monkeypatch):
     p, n, truth = _scan("box", "base")
+    monkeypatch.setattr(sensor, "MAX_HIDDEN", 1.0)   # the view alone (the hidden test: below)
     rep = PartReport()
     got = orient(p, n, "mst", report=rep)
     assert _agree(got, truth) >= 0.99
@@ -85,6 +87,78 @@ def test_the_real_camera_in_its_own_frame_is_still_the_sensor(name):
     got = orient(p, n, "mst", report=rep)
     assert rep.sensor is not None and rep.sensor.source == "sensor frame" and not rep.why
     assert _agree(got, truth) >= 0.999
+
+
+@pytest.mark.parametrize("name", ["snowman", "box"])
+@pytest.mark.parametrize("frame", ["camera", "centre"])
+def test_sharp_normals_at_a_wedge_do_not_hide_the_view(name, frame):
+    # exact normals: where a ball meets what it stands on (an acute wedge) the sign-free guide
+    # blends the two sides the short way round and the propagation flips the ball; the pieces
+    # are cut at that fold, so the camera is still confirmed (its own frame) or found (centred)
+    p, n, truth = _scan(name, frame, normals="exact")
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert (rep.sensor is not None) == (frame == "camera") and not rep.why
+    assert _agree(got, truth) >= 0.99
+
+
+def test_a_sensor_sees_every_point_it_returns():
+    hidden = {frame: sensor.hidden_share(p, np.zeros(3), tree=cKDTree(p))
+              for frame in ("camera", "centre", "base")
+              for p in [_scan("snowman", frame)[0]]}
+    assert hidden["camera"] <= sensor.MAX_HIDDEN / 2       # a ray stops at the first surface
+    assert hidden["centre"] > 4 * sensor.MAX_HIDDEN        # from inside the ball: the floor
+    assert hidden["base"] > 4 * sensor.MAX_HIDDEN          # below it: the floor edge-on
+    # two views merged in the first camera's frame: the second view's far side is behind
+    scene, cam, aim = SCENES["snowman"]
+    views = [scans.raycast(scene, np.asarray(c, dtype=np.float64),
+                           scans.camera_rays(np.asarray(aim) - c, pixels=(200, 150),
+                                             fov_deg=(40, 30)))[0]
+             for c in (cam, (-1.5, 2.0, 1.0))]
+    merged = np.concatenate(views) - np.asarray(cam)
+    assert sensor.hidden_share(merged, np.zeros(3), tree=cKDTree(merged)) > 4 * sensor.MAX_HIDDEN
+    # the same, given each point's spacing instead of a tree
+    p = _scan("snowman", "centre")[0]
+    spacing = cKDTree(p).query(p, 2)[0][:, 1]
+    assert sensor.hidden_share(p, np.zeros(3), spacing) == pytest.approx(hidden["centre"])
+
+
+def test_an_origin_that_sees_points_behind_others_is_no_sensor():
+    # just below the box, lines of sight cross the floor edge-on and the box's far side is
+    # behind its near one; the view test sees it too (its own test switches this one off)
+    p, n, truth = _scan("box", "base")
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert rep.sensor is None and rep.rejected is not None
+    assert "behind others on their line of sight" in rep.why
+    assert _agree(got, truth) >= 0.99
+    camera = _scan("snowman", "camera")[0]
+    assert sensor.sees_all(camera, cKDTree(camera), np.zeros(3)) == (True, "")
+
+
+def test_views_that_see_the_object_through_the_floor_are_out():
+    # of equally one-sided positions, one close below the floor sees the box through it (22 %
+    # hidden); the camera and a position a little in front of it see (nearly) everything
+    p = _scan("box", "centre")[0]
+    cam = p[0] - _scan("box", "camera")[0][0]
+    floor = p[:, 2].min()
+    positions = np.array([cam, 0.9 * cam, [cam[0] / 2, cam[1] / 2, floor - 0.5]])
+    spacing = cKDTree(p).query(p, 2)[0][:, 1]
+    seeing, limit = view._seeing(p, positions, spacing)
+    assert seeing.tolist() == [True, True, False]
+    assert limit == pytest.approx(sensor.hidden_share(p, cam, spacing) + view.VIEW_HIDDEN_GAP)
+
+
+def test_the_pieces_are_cut_where_the_input_normals_fold():
+    p, _, truth = _scan("snowman", "camera")
+    g, _, _, parent = consistent_guide(p, truth, with_parent=True)
+    child = np.nonzero(parent != np.arange(len(p)))[0]
+    fold = child[np.abs(np.einsum("ij,ij->i", truth[child], truth[parent[child]])) < 0.7]
+    assert len(fold)
+    _, smooth = smooth_pieces(p, g, parent)
+    _, cut = smooth_pieces(p, g, parent, truth * 3.0)      # unnormalised normals are fine
+    assert np.any(smooth[fold] == smooth[parent[fold]])
+    assert np.all(cut[fold] != cut[parent[fold]])
 
 
 def test_resign_makes_a_flipped_object_agree_with_its_floor():
@@ -132,6 +206,7 @@ def test_an_origin_a_little_above_the_centre_is_rejected(monkeypatch):
     # there (seen from behind), but a position found from the cloud sees slightly more head-on
     scene = scans.Scene(boxes=[FLOOR], spheres=[((-0.4, 0.0, 0.4), 0.4), ((0.45, 0.1, 0.3), 0.3)])
     p, n, truth = _camera_scan(scene, (1.5, -2.0, 1.2), frame_up=0.2)
+    monkeypatch.setattr(sensor, "MAX_HIDDEN", 1.0)   # the view alone (the hidden test: below)
     rep = PartReport()
     got = orient(p, n, "mst", report=rep)
     assert rep.sensor is None and rep.rejected is not None and "head-on" in rep.why

@@ -45,9 +45,11 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    boundary points and its 26 votes agree; closed parts take the outward vote (or, around a given
    sensor, face it), open parts with a sensor the vote of facing it, open terrain-like parts that of
    n_z. A sensor guessed from the sensor frame is checked first, over the spanning tree
-   (:func:`pcnormal.orientation.sensor.sensor_evidence`, and no position found from the cloud
-   may see it much better, :func:`pcnormal.orientation.view.confirms_view`): an origin inside or
-   just below an object is no sensor, and the parts get the rules without one. Parts without a
+   (:func:`pcnormal.orientation.sensor.sensor_evidence`), for what it sees (no point behind
+   another on its line of sight, :func:`pcnormal.orientation.sensor.sees_all`), and no position
+   found from the cloud may see it much better (:func:`pcnormal.orientation.view.confirms_view`):
+   an origin inside or just below an object is no sensor, and the parts get the rules without
+   one. Parts without a
    sensor (up, outward as a guess) that look like a single view first have their smooth pieces
    re-signed to face it (:mod:`pcnormal.orientation.view`): an object the propagation flipped
    against the floor it rests on comes back. The largest such part keeps its rule's sign (or,
@@ -88,7 +90,7 @@ from scipy.sparse.csgraph import (
 from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
 from .sensor import (CLEAR_COS, GUESSED, Sensor, confirms, find_sensor, opposite_cones,
-                     sensor_evidence, smooth_pieces)
+                     sees_all, sensor_evidence, smooth_pieces)
 from .view import MIN_VIEW_SHARE, View, confirms_view, cosines, resign, single_view
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
@@ -282,7 +284,8 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     # shuffled clouds.
     perm = index.order
     pts = index.local_points
-    got = _propagate(index, unit[perm], k=k, smooth=smooth, progress=progress, workers=workers,
+    u = unit[perm]   # the input normals in the index's order, as pts
+    got = _propagate(index, u, k=k, smooth=smooth, progress=progress, workers=workers,
                      allow_duplicates=allow_duplicates)
     if got is None:
         return None
@@ -299,9 +302,11 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
         evidence = verdict = pieces = None   # pieces: (n, piece) of smooth_pieces, once
         if sensor is not None and sensor.source in GUESSED:   # the cloud must confirm it
             at = np.asarray(sensor.position, dtype=np.float64) - index.centre
-            pieces = smooth_pieces(pts, guide, parent)
+            pieces = smooth_pieces(pts, guide, parent, u)
             evidence = sensor_evidence(pts, guide, parent, at, pieces=pieces)
             verdict = confirms(evidence)
+            if verdict[0]:   # it sees every point it returns
+                verdict = sees_all(pts, index.tree, at)
             if verdict[0]:   # and no other position may see the cloud much better
                 verdict = confirms_view(single_view(pts, guide, pieces[1], pieces[0], labels,
                                                     also=at, rank=False),
@@ -312,7 +317,7 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
         found = None
         if guessed.any():  # no sensor: if the cloud is a single view, its pieces face one way
             if pieces is None:
-                pieces = smooth_pieces(pts, guide, parent)
+                pieces = smooth_pieces(pts, guide, parent, u)
             found = _single_view_signs(pts, guide, pieces, labels, n_comp, guessed[labels],
                                        index.centre, report)
             if found is not None:

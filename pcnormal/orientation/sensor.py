@@ -32,7 +32,23 @@ the empty-cone test too. A sensor sees the front of every surface it returns, fr
   the spanning tree cut where an edge leaves either end's tangent plane by more than
   asin(:data:`TANGENT_CUT`): there the propagation may cross between two sheets (an object
   resting on the floor, a thin gap) and flip a whole subtree, which says nothing about the
-  sensor (the whole parts of a real frame are only 82-95 % one-sided for that reason).
+  sensor (the whole parts of a real frame are only 82-95 % one-sided for that reason); and
+  where the input normals of an edge's ends are more than acos(:data:`FOLD_COS`) apart: a fold
+  that the sign-free guide smoothing may have turned the short way round. At an acute wedge
+  (the underside of a ball or an overhanging face meeting the floor) the blended guide crosses
+  with the wrong relative sign; sharp normals (exact, or the network's) show such folds where
+  a wide PCA blurs them (measured: with exact normals the camera's own frame of a ball on a
+  ball, or of a ball on a box, was 90-93 % one-sided and the camera was rejected).
+
+- it sees every point it returns: a ray stops at the first surface, so no point of a single view
+  lies behind another on its line of sight (:func:`hidden_share`: at most :data:`MAX_HIDDEN`
+  of them; measured on exact camera views, LiDAR sweeps and the real frames: 0.04-0.69 %).
+  From inside a hollow part (the bore of a coupling), from beside an object or below its base,
+  lines of sight cross two surfaces, or the floor edge-on (measured on the dev views:
+  4.4-87 %; on 11 held-out meshes' views the true sensors 0.42 % at most, the object-centred
+  origins 3.8 % at least). A cloud merged from several views fails it too, and is then
+  oriented by the rules without a sensor; so does a LiDAR sweep that keeps second returns (pass
+  ``--viewpoint 0,0,0``).
 
 The decision is for the whole cloud, not per part: the origin is the sensor of all of it or of
 none. A ``given`` viewpoint is never checked (the user's word), nor a ``file`` one (a
@@ -48,7 +64,8 @@ import numpy as np
 
 __all__ = ["Sensor", "find_sensor", "file_viewpoint", "sensor_evidence", "confirms",
            "fibonacci_sphere", "smooth_pieces", "opposite_cones",
-           "EMPTY_CONE_DEG", "GUESSED", "CLEAR_COS", "MIN_CLEAR", "MIN_ONE_SIDED", "TANGENT_CUT"]
+           "EMPTY_CONE_DEG", "GUESSED", "CLEAR_COS", "MIN_CLEAR", "MIN_ONE_SIDED", "TANGENT_CUT",
+           "FOLD_COS", "hidden_share", "sees_all", "MAX_HIDDEN"]
 
 #: half-angle of the cone of directions from the origin that must hold no point for the origin
 #: to count as the sensor of a cloud in its sensor frame
@@ -63,6 +80,14 @@ MIN_CLEAR = 0.5
 MIN_ONE_SIDED = 0.95
 #: the pieces: tree edges leaving either end's tangent plane by more than asin(this) are cut
 TANGENT_CUT = 0.7
+#: ... and where the input normals of its two ends are more than acos(this) (45 degrees) apart
+FOLD_COS = 0.7
+#: at most this share of the points may lie behind another one on their line of sight ...
+MAX_HIDDEN = 0.02
+#: ... behind: farther by HIDDEN_GAP of the nearer one's range and by HIDDEN_SPACINGS times the
+#: point's distance to its nearest neighbour, within one bin of directions HIDDEN_BIN times the
+#: median angular spacing of the points wide
+HIDDEN_GAP, HIDDEN_SPACINGS, HIDDEN_BIN = 0.1, 5.0, 2.0
 #: pieces smaller than this do not count (as pcnormal.orientation.parts.MIN_PART)
 MIN_PIECE = 64
 #: two empty directions count as opposite when their cosine is below minus this
@@ -163,10 +188,14 @@ def find_sensor(points: np.ndarray, viewpoint: Optional[Sequence[float]] = None,
     return None
 
 
-def smooth_pieces(points: np.ndarray, guide: np.ndarray, parent: np.ndarray):
+def smooth_pieces(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
+                  normals: Optional[np.ndarray] = None):
     """``(n_pieces, piece)``: the spanning forest cut where an edge leaves either end's tangent
     plane by more than 44 degrees (|g . e| > :data:`TANGENT_CUT`), where the propagation can
-    cross between two sheets; ``parent``: each point's parent (a root is its own)."""
+    cross between two sheets, and (given the input ``normals``, sign-free, before the guide's
+    smoothing) where they are more than 45 degrees apart (|n_i . n_j| < :data:`FOLD_COS`), a
+    fold the smoothing may have turned the short way round; ``parent``: each point's parent (a
+    root is its own)."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -175,14 +204,18 @@ def smooth_pieces(points: np.ndarray, guide: np.ndarray, parent: np.ndarray):
     e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-300)
     off = np.maximum(np.abs(np.einsum("ij,ij->i", guide, e)),
                      np.abs(np.einsum("ij,ij->i", guide[parent], e)))
-    i = np.nonzero((off <= TANGENT_CUT) & (parent != np.arange(P)))[0]
+    keep = (off <= TANGENT_CUT) & (parent != np.arange(P))
+    if normals is not None:
+        n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+        keep &= np.abs(np.einsum("ij,ij->i", n, n[parent])) >= FOLD_COS
+    i = np.nonzero(keep)[0]
     return connected_components(csr_matrix((np.ones(len(i)), (i, parent[i])), shape=(P, P)),
                                 directed=False)
 
 
 def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
                     position: np.ndarray, count: Optional[np.ndarray] = None,
-                    pieces=None) -> np.ndarray:
+                    pieces=None, normals: Optional[np.ndarray] = None) -> np.ndarray:
     """What the cloud says about a sensor at ``position``: ``[points, seen at a clear angle,
     of those in smooth pieces, of those the one-sided share of their piece]`` (counts, summable
     over tiles; :func:`confirms` decides).
@@ -190,14 +223,16 @@ def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
     ``points``, ``guide`` (consistently signed along the spanning tree) and ``position`` in one
     frame; ``parent``: each point's parent in the spanning forest (a root is its own parent).
     ``count``: bool mask of the points to count (a tile's own points); the pieces are found
-    over all points (``pieces``: :func:`smooth_pieces` of these, when the caller has them).
+    over all points (``pieces``: :func:`smooth_pieces` of these, when the caller has them;
+    else found here, with the fold cut when the input ``normals`` are given).
     """
     P = len(points)
     if P == 0:
         return np.zeros(4)
     v = np.asarray(position, dtype=np.float64) - points
     c = np.einsum("ij,ij->i", guide, v) / np.maximum(np.linalg.norm(v, axis=1), 1e-300)
-    n_piece, piece = smooth_pieces(points, guide, parent) if pieces is None else pieces
+    n_piece, piece = (smooth_pieces(points, guide, parent, normals) if pieces is None
+                      else pieces)
     size = np.bincount(piece, minlength=n_piece)
     mask = np.ones(P, dtype=bool) if count is None else np.asarray(count, dtype=bool)
     clear = mask & (np.abs(c) >= CLEAR_COS)
@@ -221,4 +256,50 @@ def confirms(evidence: np.ndarray) -> Tuple[bool, str]:
         share = one_sided / seen
         return False, (f"from it the normals split {100 * share:.0f} % / {100 * (1 - share):.0f} %"
                        " (a sensor sees the front of every surface)")
+    return True, ""
+
+
+def hidden_share(points: np.ndarray, position: np.ndarray, spacing: Optional[np.ndarray] = None,
+                 tree=None, sample: int = _SAMPLE) -> float:
+    """The share of ``points`` (an even sample of at most ``sample`` of them) that lie behind
+    another point on their line of sight from ``position``: in the same bin of directions
+    (about :data:`HIDDEN_BIN` times the median angular spacing of the points wide), farther than
+    the nearest point of the bin by :data:`HIDDEN_GAP` of its range and by
+    :data:`HIDDEN_SPACINGS` times the point's ``spacing`` (its distance to its nearest
+    neighbour; else found for the sample with ``tree``, a ``cKDTree`` over ``points``): the same
+    surface seen at a grazing angle spans a range of depths within a bin, too little for both."""
+    v = np.asarray(points, dtype=np.float64) - np.asarray(position, dtype=np.float64)
+    r = np.linalg.norm(v, axis=1)
+    ok = r > 1e-9 * max(float(r.max(initial=0.0)), 1e-300)
+    if ok.sum() < 2:
+        return 0.0
+    k = np.arange(0, int(ok.sum()), max(1, int(ok.sum()) // sample))   # the sample, among ok
+    at = np.nonzero(ok)[0][k]
+    d = (tree.query(points[at], 2)[0][:, 1] if spacing is None
+         else np.asarray(spacing, dtype=np.float64)[at])
+    delta = HIDDEN_BIN * float(np.median(d / r[at]))
+    if not delta > 0:
+        return 0.0
+    u = v[ok] / r[ok, None]
+    row = np.floor((np.arcsin(np.clip(u[:, 2], -1.0, 1.0)) + np.pi / 2) / delta).astype(np.int64)
+    per_row = np.maximum(1, np.floor(2 * np.pi * np.cos((row + 0.5) * delta - np.pi / 2)
+                                     / delta)).astype(np.int64)   # bins about square
+    col = np.floor((np.arctan2(u[:, 1], u[:, 0]) + np.pi) / (2 * np.pi) * per_row)
+    col = col.astype(np.int64) % per_row
+    _, bin_of = np.unique(row * (int(per_row.max()) + 1) + col, return_inverse=True)
+    nearest = np.full(int(bin_of.max()) + 1, np.inf)
+    np.minimum.at(nearest, bin_of, r[ok])
+    front = nearest[bin_of[k]]
+    behind = (r[at] > front * (1 + HIDDEN_GAP)) & (r[at] - front > HIDDEN_SPACINGS * d)
+    return float(np.mean(behind))
+
+
+def sees_all(points: np.ndarray, tree, position: np.ndarray) -> Tuple[bool, str]:
+    """Whether a guessed sensor at ``position`` sees every point of ``points`` (at most
+    :data:`MAX_HIDDEN` of them hidden, :func:`hidden_share`; ``tree``: a ``cKDTree`` over
+    ``points``), and why not (a phrase for the report; empty when it does)."""
+    h = hidden_share(points, position, tree=tree)
+    if h > MAX_HIDDEN:
+        return False, (f"from it {100 * h:.0f} % of the points lie behind others on their line "
+                       "of sight (a sensor sees every point it returns)")
     return True, ""

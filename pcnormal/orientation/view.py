@@ -15,7 +15,9 @@ positions by the share of the points seen at a clear angle (:data:`CLEAR_COS`) t
 with their piece's majority (sign-free per piece), over :data:`VIEW_DIRECTIONS` directions at
 :data:`VIEW_RADII` times the cloud's diagonal from its centre (the last one far away: an
 orthographic view). Many positions tie (a ball's visible cap is one-sided from in front and
-from behind it), so of those within :data:`VIEW_TIE` of the best share it takes the one whose
+from behind it), so of those within :data:`VIEW_TIE` of the best share (less those that see
+:data:`VIEW_HIDDEN_GAP` more of the points hidden behind others than the least of them: from
+close below a floor the object is seen through it) it takes the one whose
 image of the cloud has the fewest holes (:func:`_holes`, after a short local search: the
 scanner's own image has none, while from behind an object its shadow on the floor shows up as
 a hole), then the one with the largest share, then the one the propagated signs already agree
@@ -50,13 +52,14 @@ from typing import Optional, Tuple
 
 import numpy as np
 from scipy.ndimage import binary_fill_holes
+from scipy.spatial import cKDTree
 
-from .sensor import CLEAR_COS, MIN_PIECE, fibonacci_sphere
+from .sensor import CLEAR_COS, MIN_PIECE, fibonacci_sphere, hidden_share
 
 __all__ = ["MAX_SHARE_GAP", "MAX_SHARE_GAP_AROUND", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS",
            "VIEW_RADII", "SURE_SHARE", "SURE_POINTS", "VIEW_TIE", "HOLE_POINTS", "HOLE_TIE",
-           "POINT_COS", "FRONT_HOLES", "View", "confirms_view", "cosines", "resign",
-           "single_view"]
+           "POINT_COS", "FRONT_HOLES", "VIEW_HIDDEN_GAP", "View", "confirms_view", "cosines",
+           "resign", "single_view"]
 
 #: a guessed sensor is not taken when a view found from the cloud sees more than this share of
 #: its points head-on and one-sided beyond what the sensor does; MAX_SHARE_GAP_AROUND where the
@@ -86,6 +89,13 @@ HOLE_TIE = 0.0005
 POINT_COS = 0.3
 #: the view is in front when its mirror image has at least this much more of its image as holes
 FRONT_HOLES = 0.01
+#: of the equally good views, those from which more than this share of the points beyond the
+#: least of them lie behind others on their line of sight
+#: (:func:`pcnormal.orientation.sensor.hidden_share`) are out: from below a floor the object is
+#: behind it (13-22 % on a held-out CAD part whose view was taken there), while the coarse
+#: grid's positions near a camera but not at it see a few per cent hidden (2-7 % in the tests'
+#: two-ball scene, the camera itself 0.4 %)
+VIEW_HIDDEN_GAP = 0.05
 _SAMPLE = 20_000
 _MAX_TIED = 256
 _REFINE = 4
@@ -140,6 +150,11 @@ def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_piec
     top = share.max() - VIEW_TIE
     tied = np.nonzero(share >= top)[0]
     tied = tied[np.argsort(-share[tied], kind="stable")[:_MAX_TIED]]
+    # a sensor sees every point it returns: positions that see clearly more of them hidden
+    # behind others than the best of the tied do are out (a floor between them and the object)
+    spacing = cKDTree(p).query(p, 2)[0][:, 1]
+    seeing, limit = _seeing(p, cand[tied], spacing)
+    tied = tied[seeing]
     holes = np.array([_holes(p, cand[i], centre) for i in tied])
     # the grid of candidates is coarse: walk the few with the fewest holes downhill
     walked = []
@@ -149,7 +164,7 @@ def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_piec
             near = _around(v, centre, step)
             for u in near[_scores(p, g, pc, lab, near)[0] >= top]:
                 hu = _holes(p, u, centre)
-                if hu < h:
+                if hu < h and hidden_share(p, u, spacing) <= limit:
                     v, h = u, hu
         walked.append((v, h))
     extra = np.array([v for v, _ in walked]).reshape(-1, 3)
@@ -192,6 +207,15 @@ def _sample(points, guide, piece, n_pieces, labels, eligible, rng):
     _, lab = np.unique(np.zeros(len(idx), np.int64) if labels is None else labels[idx],
                        return_inverse=True)
     return points[idx], guide[idx], pc, lab
+
+
+def _seeing(p: np.ndarray, positions: np.ndarray, spacing: np.ndarray):
+    """(mask, limit): which ``positions`` (C, 3) see at most ``limit`` of the points ``p``
+    hidden behind others (:func:`pcnormal.orientation.sensor.hidden_share`, ``spacing``: each
+    point's distance to its nearest neighbour), the least of them plus :data:`VIEW_HIDDEN_GAP`."""
+    hidden = np.array([hidden_share(p, v, spacing) for v in positions])
+    limit = float(hidden.min()) + VIEW_HIDDEN_GAP
+    return hidden <= limit, limit
 
 
 def _around(v: np.ndarray, centre: np.ndarray, step: float) -> np.ndarray:

@@ -95,7 +95,8 @@ def orient_tile(points: np.ndarray, normals: np.ndarray, n_own: int, centre: np.
         own = np.zeros(len(points), dtype=bool)
         own[:n_own] = True
         out["evidence"] = sensor_evidence(points - centre, guide, parent,
-                                          np.asarray(sensor) - centre, count=own)
+                                          np.asarray(sensor) - centre, count=own,
+                                          normals=normals)
     dirs = _directions()
     hi = np.full((len(dirs), n_comp), -np.inf)
     lo = np.full((len(dirs), n_comp), np.inf)
