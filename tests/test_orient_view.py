@@ -270,3 +270,23 @@ def test_a_lidar_sweep_lies_in_a_band_around_its_sensor():
     p, _ = scans.raycast(scans.street_scene(0), sensor, scans.lidar_rays(rings=16),
                          max_range=60.0)
     assert opposite_cones(p - sensor)               # nothing straight up or down
+
+
+def test_tiles_reject_an_origin_that_sees_points_behind_others_as_untiled(monkeypatch):
+    from pcnormal.tiles import orient_tiled
+
+    p, n, truth = _scan("box", "base")
+    rep = PartReport()
+    orient_tiled(p, n, orient="mst", tile_points=len(p) // 6, orient_report=rep)
+    assert rep.sensor is None and rep.rejected is not None
+    assert "behind others on their line of sight" in rep.why
+    monkeypatch.setattr(sensor, "MAX_HIDDEN", 1.0)   # the tiles' evidence alone takes it
+    rep = PartReport()
+    orient_tiled(p, n, orient="mst", tile_points=len(p) // 6, orient_report=rep)
+    assert rep.sensor is not None
+    monkeypatch.undo()
+    p, n, truth = _scan("box", "camera")   # the camera itself sees every point
+    rep = PartReport()
+    got = orient_tiled(p, n, orient="mst", tile_points=len(p) // 6, orient_report=rep)
+    assert rep.sensor is not None and not rep.why
+    assert _agree(got, truth) >= 0.99

@@ -320,17 +320,21 @@ def _orient_phase(engine: Engine, cells: Cells, sample, get, put, orient, viewpo
                   report, threads, tile_done: TileDone, info: dict, arrays) -> None:
     from ..orientation.orient import DEFAULT_MST_K
     from ..orientation.parts import BOUNDARY_SAMPLE
-    from ..orientation.sensor import find_sensor
+    from ..orientation.sensor import GUESSED, find_sensor, sees_all
 
     tiling = cells.tiling
     n_tiles = len(tiling.tiles)
-    sensor = None
+    sensor = seen = None
     if orient == "mst":
         sensor = find_sensor(sample, viewpoint, meta)
+    if sensor is not None and sensor.source in GUESSED:   # it must see every point it returns
+        from scipy.spatial import cKDTree
+        seen = sees_all(sample, cKDTree(sample), np.asarray(sensor.position, dtype=np.float64))
     halo = first_halo(sample, cells.n, ORIENT_HALO_K)
     step = max(1, math.ceil(cells.n / BOUNDARY_SAMPLE))
     sign, node = arrays()
-    stitcher = Stitcher(sign, node, sensor, rules="parts" if orient == "mst" else "outward")
+    stitcher = Stitcher(sign, node, sensor, rules="parts" if orient == "mst" else "outward",
+                        seen=seen)
     pos = None if sensor is None else np.asarray(sensor.position, dtype=np.float64)
 
     def jobs():

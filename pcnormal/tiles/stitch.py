@@ -18,7 +18,9 @@ Parts and rules
     Its rule (closed: outward; open: towards the sensor; terrain: up) is decided from per-node
     counts summed over the part (:func:`pcnormal.orientation.parts.decide_rules`), a guessed sensor
     (:data:`pcnormal.orientation.sensor.GUESSED`) only where the tiles' evidence, summed over the
-    cloud, confirms it (:func:`pcnormal.orientation.sensor.confirms`); the outward votes need each
+    cloud, confirms it (:func:`pcnormal.orientation.sensor.confirms`) and it sees every point of
+    the cloud's sample (``seen``: :func:`pcnormal.orientation.sensor.sees_all`, decided by the
+    caller before the tiles); the outward votes need each
     part's extent along the 26 directions first, then one more pass over the tiles
     (:func:`pcnormal.tiles.tasks.vote_tile`) to sum the normals in each part's hull bands.
 
@@ -37,7 +39,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 
 from ..orientation.orient import _path_products, tree_parents
 from ..orientation.parts import GRAZING_COS, PartReport, decide_rules
-from ..orientation.sensor import GUESSED
+from ..orientation.sensor import GUESSED, confirms
 
 BAND = 0.02                      # as pcnormal.orientation.orient._outward_votes: 2 % of the extent
 PENDING = 4_000_000              # overlap records kept before they are reduced
@@ -49,13 +51,17 @@ class Stitcher:
     """Collects the tiles' orientation results and chooses every point's final sign.
 
     ``sign``: (P,) int8 and ``node``: (P,) int64 arrays (writable; in memory or memory-mapped),
-    filled at each tile's own points by :meth:`add`.
+    filled at each tile's own points by :meth:`add`. ``seen``: whether a guessed ``sensor``
+    sees every point it returns and why not (:func:`pcnormal.orientation.sensor.sees_all`, on
+    the cloud's sample), checked after the tiles' summed evidence; None: not checked.
     """
 
-    def __init__(self, sign: np.ndarray, node: np.ndarray, sensor=None, rules: str = "parts"):
+    def __init__(self, sign: np.ndarray, node: np.ndarray, sensor=None, rules: str = "parts",
+                 seen: Optional[tuple] = None):
         self.sign, self.node = sign, node
         self.node[:] = -1
         self.sensor = sensor
+        self.seen = seen
         self.rules = rules
         self.n_nodes = 0
         self.stats: dict = {k: [] for k in _SUMS + _SIGNED + ("facing", "proj_hi", "proj_lo")}
@@ -173,9 +179,14 @@ class Stitcher:
             sensor = self.sensor
             facing = (self.sums["facing"] if sensor is not None
                       and sensor.source not in GUESSED else None)
+            verdict = None
+            if sensor is not None and sensor.source in GUESSED:   # as orientation.orient
+                verdict = confirms(self.evidence)
+                if verdict[0] and self.seen is not None:
+                    verdict = self.seen
             part = np.array(decide_rules(self.sums["size"], self.sums["tested"],
                                          self.sums["hits"], agreement, self.sums["vertical"],
-                                         facing, sensor, report, self.evidence))
+                                         facing, sensor, report, self.evidence, verdict))
             vote = outward.copy()
             towards = np.isin(part, ("inward", "sensor"))
             vote[towards] = self.sums["facing_sum"][towards]
