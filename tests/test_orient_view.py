@@ -161,6 +161,33 @@ def test_the_pieces_are_cut_where_the_input_normals_fold():
     assert np.all(cut[fold] != cut[parent[fold]])
 
 
+def test_the_view_of_an_object_on_terrain_is_above_the_terrain(monkeypatch):
+    # a low tray on a floor seen from a low camera, exact normals: from a position far below
+    # the floor the pieces are as one-sided (sign-free) and the image has no more holes, but
+    # facing it the floor would point down, and the up rule then turns the tray inside out
+    scene = scans.Scene(boxes=[FLOOR, ((-0.6, -0.4, 0.0), (0.6, 0.4, 0.12))])
+    cam = np.array([1.5, -2.0, 0.6])
+    p, truth = scans.raycast(scene, cam, scans.camera_rays(np.array([0.0, 0.0, 0.1]) - cam,
+                                                           pixels=(200, 150), fov_deg=(40, 30)))
+    obj = p[:, 2] > 1e-6
+    p = p - (p[obj].min(axis=0) + p[obj].max(axis=0)) / 2
+    n = truth.copy()
+    n[np.random.default_rng(0).random(len(n)) < 0.5] *= -1
+    floor = p[:, 2].min()
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert rep.sensor is None and rep.view is not None and rep.view.position[2] > floor
+    assert rep.rules[0] == "up" and _agree(got, truth) >= 0.999
+    plain = orient_module.single_view      # without the terrain's side: the view below
+
+    def below(*args, up=None, **kwargs):
+        return plain(*args, **kwargs)
+    monkeypatch.setattr(orient_module, "single_view", below)
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert rep.view.position[2] < floor and _agree(got, truth) < 0.95
+
+
 def test_resign_makes_a_flipped_object_agree_with_its_floor():
     p, _, truth = _scan("box", "centre")
     flipped = truth.copy()

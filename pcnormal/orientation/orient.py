@@ -319,7 +319,7 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
             if pieces is None:
                 pieces = smooth_pieces(pts, guide, parent, u)
             found = _single_view_signs(pts, guide, pieces, labels, n_comp, guessed[labels],
-                                       index.centre, report)
+                                       index.centre, report, up=(part == "up")[labels])
             if found is not None:
                 outward = _outward_votes(pts, guide, labels, n_comp)
         vote = outward.copy()
@@ -349,14 +349,15 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
 
 def _single_view_signs(pts: np.ndarray, guide: np.ndarray, pieces, labels: np.ndarray,
                        n_comp: int, eligible: np.ndarray, centre: np.ndarray,
-                       report: Optional[PartReport]) -> Optional[View]:
+                       report: Optional[PartReport],
+                       up: Optional[np.ndarray] = None) -> Optional[View]:
     """Sign the smooth pieces (``pieces``: :func:`pcnormal.orientation.sensor.smooth_pieces`)
     of the ``eligible`` points (parts with no sensor) to face the single view they look seen
     from (:mod:`pcnormal.orientation.view`), in place in ``guide``. ``pts`` in the index's local
     frame (``centre`` added back for the report). Returns the view (in ``pts``' frame), or
     ``None`` when the cloud does not look like one."""
     n_pieces, piece = pieces
-    found = single_view(pts, guide, piece, n_pieces, labels, eligible)
+    found = single_view(pts, guide, piece, n_pieces, labels, eligible, up=up)
     if found is None or found.share < MIN_VIEW_SHARE:
         return None
     sign = resign(guide, pts, piece, n_pieces, labels, n_comp, found, eligible)

@@ -125,17 +125,24 @@ def cosines(points: np.ndarray, guide: np.ndarray, position: np.ndarray) -> np.n
 def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_pieces: int,
                 labels: Optional[np.ndarray] = None, eligible: Optional[np.ndarray] = None,
                 rng: Optional[np.random.Generator] = None,
-                also: Optional[np.ndarray] = None, rank: bool = True) -> Optional[View]:
+                also: Optional[np.ndarray] = None, rank: bool = True,
+                up: Optional[np.ndarray] = None) -> Optional[View]:
     """The best position of the module doc for the ``eligible`` points (bool mask, default all)
     in pieces of at least :data:`~pcnormal.orientation.sensor.MIN_PIECE` points, or ``None``
     when none is left. ``rng`` draws the evenly spread sample the candidates are scored on.
     ``also``: a position (3,) scored on the same sample, its share in ``View.also``;
     ``rank=False``: the first candidate with the best share, without the holes and the
-    refinement that choose among equally good ones (enough when only the share matters)."""
+    refinement that choose among equally good ones (enough when only the share matters).
+    ``up``: (P,) bool, the points of parts whose global sign is up (terrain-like: the floor an
+    object stands on): positions those points would face downwards from, on the whole, are out
+    when any are left (:func:`_above`)."""
     got = _sample(points, guide, piece, n_pieces, labels, eligible, rng)
     if got is None:
         return None
-    p, g, pc, lab = got
+    p, g, pc, lab, idx = got
+    on_up = None if up is None else np.asarray(up, dtype=bool)[idx]
+    if on_up is not None and not on_up.any():
+        on_up = None
     lo, hi = p.min(axis=0), p.max(axis=0)
     centre, diag = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)), 1e-300)
     cand = np.concatenate([centre + r * diag * fibonacci_sphere(VIEW_DIRECTIONS)
@@ -155,6 +162,12 @@ def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_piec
     spacing = cKDTree(p).query(p, 2)[0][:, 1]
     seeing, limit = _seeing(p, cand[tied], spacing)
     tied = tied[seeing]
+    if on_up is not None:   # a scanner sees the top of the terrain it stands over
+        above = np.array([_above(p[on_up], g[on_up], cand[i]) for i in tied])
+        if above.any():
+            tied = tied[above]
+        else:
+            on_up = None
     holes = np.array([_holes(p, cand[i], centre) for i in tied])
     # the grid of candidates is coarse: walk the few with the fewest holes downhill
     walked = []
@@ -164,7 +177,8 @@ def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_piec
             near = _around(v, centre, step)
             for u in near[_scores(p, g, pc, lab, near)[0] >= top]:
                 hu = _holes(p, u, centre)
-                if hu < h and hidden_share(p, u, spacing) <= limit:
+                if (hu < h and hidden_share(p, u, spacing) <= limit
+                        and (on_up is None or _above(p[on_up], g[on_up], u))):
                     v, h = u, hu
         walked.append((v, h))
     extra = np.array([v for v, _ in walked]).reshape(-1, 3)
@@ -192,7 +206,7 @@ def confirms_view(view: Optional[View], around: bool = False) -> Tuple[bool, str
 
 
 def _sample(points, guide, piece, n_pieces, labels, eligible, rng):
-    """(points, guide, piece, part) of the eligible points in large pieces, at most
+    """(points, guide, piece, part, index) of the eligible points in large pieces, at most
     :data:`_SAMPLE` of them drawn by ``rng``, pieces and parts renumbered from 0; or None."""
     idx = np.arange(len(points)) if eligible is None else np.nonzero(eligible)[0]
     size = np.bincount(piece, minlength=n_pieces)
@@ -206,7 +220,15 @@ def _sample(points, guide, piece, n_pieces, labels, eligible, rng):
     _, pc = np.unique(piece[idx], return_inverse=True)
     _, lab = np.unique(np.zeros(len(idx), np.int64) if labels is None else labels[idx],
                        return_inverse=True)
-    return points[idx], guide[idx], pc, lab
+    return points[idx], guide[idx], pc, lab, idx
+
+
+def _above(p: np.ndarray, g: np.ndarray, v: np.ndarray) -> bool:
+    """Whether the normals ``g`` at ``p``, each signed to face the position ``v`` (those seen
+    at a clear angle), point up on the whole: ``v`` is above the terrain they make."""
+    c = cosines(p, g, v)
+    clear = np.abs(c) >= CLEAR_COS
+    return float(np.sum(np.sign(c[clear]) * g[clear, 2])) > 0
 
 
 def _seeing(p: np.ndarray, positions: np.ndarray, spacing: np.ndarray):
