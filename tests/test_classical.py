@@ -11,6 +11,7 @@ from pcnormal.estimators.classical import (
     jet_normals,
     jet_order_for,
     pca_normals,
+    surface_variation,
 )
 from pcnormal.neighbours import build_tree
 from pcnormal.data.synthetic import sphere
@@ -131,6 +132,21 @@ def test_plane_exact():
     for method, estimate in ESTIMATORS.items():
         err = angle_deg(estimate(p, k=20), gt)
         assert err.max() < 1e-6, method
+
+
+def test_surface_variation_is_zero_on_a_plane_and_large_at_a_crease():
+    # two half-planes meeting at a right angle along the y axis (z = 0 for x < 0, x = 0 above)
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(-1, 1, (2, 4000, 2))
+    p = np.r_[np.c_[-np.abs(a[:, 0]), a[:, 1], np.zeros(4000)],
+              np.c_[np.zeros(4000), b[:, 1], np.abs(b[:, 0])]]
+    v = surface_variation(p, 16)
+    dist = np.minimum(np.abs(p[:, 0]) + p[:, 2], 2.0)   # to the crease line
+    far, near = v[dist > 0.2], v[dist < 0.01]
+    assert far.max() < 1e-12                             # every far neighbourhood is flat
+    assert np.median(near) > 0.05                        # the crease's are not
+    q = np.arange(0, len(p), 7)                          # queries and a prebuilt index: the same
+    np.testing.assert_allclose(surface_variation(None, 16, q, build_tree(p)), v[q], atol=1e-12)
 
 
 def test_jet_beats_pca_on_curved_sphere():

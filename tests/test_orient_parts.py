@@ -200,8 +200,11 @@ def test_object_centred_scan_faces_the_real_scanner(floor, frame):
         assert rep.rejected is not None and rep.rejected.source == "sensor frame"
         line = rep.summary()
         assert line.startswith("the origin is not taken as the sensor: from it ")
-        reason = "seen edge-on" if floor else "the normals split"
-        assert reason in line, line
+        # without a floor: the U's walls hide the ball's far side from below; cut at the
+        # creases (pcnormal.orientation.sensor.creases) its pieces look one-sided from there
+        reasons = (("seen edge-on",) if floor
+                   else ("the normals split", "behind others on their line of sight"))
+        assert any(r in line for r in reasons), line
         # facing the origin (the rule before the check, or the origin given) turns it inside out
         assert _agree(orient(p, normals, "mst", viewpoint=(0, 0, 0)), truth) < 0.5
 

@@ -188,6 +188,36 @@ def test_the_view_of_an_object_on_terrain_is_above_the_terrain(monkeypatch):
     assert rep.view.position[2] < floor and _agree(got, truth) < 0.95
 
 
+def test_a_crease_blurred_by_a_wide_fit_does_not_hide_the_camera(monkeypatch):
+    # a ball sunk into the floor, in the camera's own frame: PCA at k = 30 turns the normals
+    # smoothly the short way round the wedge where it meets the floor, so one smooth piece
+    # holds the floor and the ball flipped against it, and the true camera looks two-sided;
+    # the points there are far from a plane at 16 neighbours, and the pieces are cut there
+    scene = scans.Scene(boxes=[FLOOR], spheres=[((0.0, 0.0, 0.2), 0.3)])
+    cam = np.array([1.2, 0.4, 0.5])
+    p, truth = scans.raycast(scene, cam, scans.camera_rays(np.array([0.0, 0.0, 0.1]) - cam,
+                                                           pixels=(200, 150), fov_deg=(40, 30)))
+    p = p - cam
+    n = pca_normals(p, k=30)
+    n[np.random.default_rng(0).random(len(n)) < 0.5] *= -1
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert rep.sensor is not None and not rep.why
+    assert _agree(got, truth) >= 0.99
+    monkeypatch.setattr(sensor, "CREASE_VARIATION", np.inf)   # no crease cut
+    rep = PartReport()
+    got = orient(p, n, "mst", report=rep)
+    assert rep.sensor is None and _agree(got, truth) < 0.9
+
+
+def test_creases_stand_above_the_noise():
+    v = np.r_[np.full(900, 0.02), np.full(100, 0.07), [0.2]]   # a noisy frame: median 0.02
+    assert sensor.creases(v).tolist() == [False] * 1000 + [True]
+    v = np.r_[np.zeros(900), np.full(101, 0.07)]                # exact: the absolute floor
+    assert sensor.creases(v).sum() == 101
+    assert sensor.creases(np.zeros(0)).shape == (0,)
+
+
 def test_resign_makes_a_flipped_object_agree_with_its_floor():
     p, _, truth = _scan("box", "centre")
     flipped = truth.copy()

@@ -356,7 +356,7 @@ def test_unreachable_scheduler_is_one_line(torus, monkeypatch):
 
 @pytest.mark.parametrize("floor", [False, True])
 def test_tiles_reject_an_object_centred_origin_as_untiled(floor):
-    """The sensor check (pcnormal.orientation.sensor.confirms) on the tiles' summed evidence: a
+    """The sensor checks (pcnormal.orientation.sensor) on the tiles' summed evidence: a
     single view of an object with the origin just below its base is not in its sensor's frame, tiled
     or not (the orientation of test_orient_parts' object-centred scans)."""
     from pcnormal.data import scans
@@ -377,7 +377,9 @@ def test_tiles_reject_an_object_centred_origin_as_untiled(floor):
     tiled = orient_tiled(p, n, orient="mst", tile_points=len(p) // 6, orient_report=rep_t)
     assert rep_u.rejected is not None and rep_t.rejected is not None
     assert rep_t.sensor is None and "sensor" not in rep_t.rules
-    reason = "seen edge-on" if floor else "the normals split"       # the same reason
+    # the same reason (without the floor: points hidden from there, pcnormal.orientation.sensor
+    # .sees_all, on the whole cloud untiled and on the cloud's sample tiled)
+    reason = "seen edge-on" if floor else "behind others on their line of sight"
     assert reason in rep_u.why and reason in rep_t.why, (rep_u.why, rep_t.why)
     assert np.mean(np.einsum("ij,ij->i", tiled, untiled) > 0) > 0.995
     assert np.mean(np.einsum("ij,ij->i", tiled, truth) > 0) > 0.99

@@ -53,6 +53,8 @@ __all__ = [
     "jet_normals",
     "pca_frames",
     "pca_normals",
+    "surface_variation",
+    "variation_of",
 ]
 
 DEFAULT_PCA_K = 150
@@ -164,6 +166,30 @@ def pca_normals(
         out[rows] = _finish(frame[:, :, 2].copy(), degenerate)
         if progress is not None:
             progress(len(rows))
+    return out
+
+
+def variation_of(val: np.ndarray) -> np.ndarray:
+    """Surface variation lambda_min / sum(lambda) from ascending eigenvalues (B, 3); 0 where
+    the sum is 0."""
+    tot = val.sum(axis=1)
+    lam = np.clip(val[:, 0], 0, None)
+    return np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), 0.0)
+
+
+def surface_variation(points: np.ndarray, k: int, query_idx: Optional[np.ndarray] = None,
+                      index: Optional[KNNIndex] = None, workers: int = -1) -> np.ndarray:
+    """(Q,) surface variation lambda_min / sum(lambda) of the ``k``-neighbourhood of each query
+    (arguments as :func:`pca_normals`'): 0 on a plane, several hundredths or more at a crease
+    or a corner, the noise's share of the spread elsewhere."""
+    index, q = _prepare(points, query_idx, index)
+    out = np.empty(q.size, dtype=np.float64)
+    for rows, _, idx in index.query_batches(q, k, workers=workers, local=True):
+        local = _local_neighbourhoods(index, idx)
+        mean = local.mean(axis=1)
+        cov = (np.matmul(local.transpose(0, 2, 1), local)
+               - local.shape[1] * mean[:, :, None] * mean[:, None, :])
+        out[rows] = variation_of(np.linalg.eigvalsh(cov))
     return out
 
 

@@ -60,6 +60,7 @@ import numpy as np
 
 from ..errors import PcnormalError
 from ..neighbours import KNNIndex, batch_slices
+from .classical import variation_of
 
 __all__ = ["QUALITIES", "Settings", "WholeCloudReport", "settings_for", "whole_cloud_normals",
            "DEFAULT_TIME_BUDGET", "budget_patches", "plan_patches", "with_budget"]
@@ -191,14 +192,6 @@ def _neighbour_sums(index: KNNIndex, rows: np.ndarray, scales: Sequence[int], wo
     return origin[:, 0], sums
 
 
-def _variation(val: np.ndarray) -> np.ndarray:
-    """Surface variation lambda_min / sum(lambda) from ascending eigenvalues (B, 3); 0 where
-    the sum is 0."""
-    tot = val.sum(axis=1)
-    lam = np.clip(val[:, 0], 0, None)
-    return np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), 0.0)
-
-
 def multiscale_pca(index: KNNIndex, idx: np.ndarray, scales: Sequence[int] = SCALES,
                    workers: int = -1):
     """PCA normals and surface variation at each scale for ``idx`` (cloud indices).
@@ -225,7 +218,7 @@ def multiscale_pca(index: KNNIndex, idx: np.ndarray, scales: Sequence[int] = SCA
             val, vec = np.linalg.eigh(cov)
             normals[i, sl] = vec[:, :, 0]
             height2[i, sl] = np.clip(val[:, 0], 0, None) / k
-            variation[i, sl] = _variation(val)
+            variation[i, sl] = variation_of(val)
     return normals, variation, height2
 
 
@@ -776,7 +769,7 @@ class WideFit:
         for i in range(len(self.scales)):
             val, vec = _blend(w, self.cov[i][j])
             normals[i] = vec[:, :, 0]
-            variation[i] = _variation(val)
+            variation[i] = variation_of(val)
         return normals, variation
 
 

@@ -44,8 +44,9 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    rule (:func:`pcnormal.orientation.parts.part_rules`): a part is closed when it has (nearly) no
    boundary points and its 26 votes agree; closed parts take the outward vote (or, around a given
    sensor, face it), open parts with a sensor the vote of facing it, open terrain-like parts that of
-   n_z. A sensor guessed from the sensor frame is checked first, over the spanning tree
-   (:func:`pcnormal.orientation.sensor.sensor_evidence`), for what it sees (no point behind
+   n_z. A sensor guessed from the sensor frame is checked first, over the spanning tree cut
+   into smooth pieces at folds and creases (:func:`pcnormal.orientation.sensor.sensor_evidence`,
+   :func:`pcnormal.orientation.sensor.creases`), for what it sees (no point behind
    another on its line of sight, :func:`pcnormal.orientation.sensor.sees_all`), and no position
    found from the cloud may see it much better (:func:`pcnormal.orientation.view.confirms_view`):
    an origin inside or just below an object is no sensor, and the parts get the rules without
@@ -89,8 +90,9 @@ from scipy.sparse.csgraph import (
 
 from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
-from .sensor import (CLEAR_COS, GUESSED, Sensor, confirms, find_sensor, opposite_cones,
-                     sees_all, sensor_evidence, smooth_pieces)
+from ..estimators.classical import surface_variation
+from .sensor import (CLEAR_COS, CREASE_K, GUESSED, Sensor, confirms, creases, find_sensor,
+                     opposite_cones, sees_all, sensor_evidence, smooth_pieces)
 from .view import MIN_VIEW_SHARE, View, confirms_view, cosines, resign, single_view
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
@@ -303,12 +305,13 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
         if sensor is not None and sensor.source in GUESSED:   # the cloud must confirm it
             at = np.asarray(sensor.position, dtype=np.float64) - index.centre
             pieces = smooth_pieces(pts, guide, parent, u)
-            evidence = sensor_evidence(pts, guide, parent, at, pieces=pieces)
+            cut = _crease_pieces(index, guide, parent, u, workers)
+            evidence = sensor_evidence(pts, guide, parent, at, pieces=cut)
             verdict = confirms(evidence)
             if verdict[0]:   # it sees every point it returns
                 verdict = sees_all(pts, index.tree, at)
             if verdict[0]:   # and no other position may see the cloud much better
-                verdict = confirms_view(single_view(pts, guide, pieces[1], pieces[0], labels,
+                verdict = confirms_view(single_view(pts, guide, cut[1], cut[0], labels,
                                                     also=at, rank=False),
                                         around=not opposite_cones(pts - at))
         part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
@@ -345,6 +348,17 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     face_out = np.empty_like(face)
     face_out[perm] = face
     return oriented, face_out
+
+
+def _crease_pieces(index: KNNIndex, guide: np.ndarray, parent: np.ndarray, unit: np.ndarray,
+                   workers: int):
+    """:func:`pcnormal.orientation.sensor.smooth_pieces` of the index's points (local order),
+    cut at the input normals' folds and at the creases, for the sensor's evidence (the view
+    search keeps the pieces whole across creases: cut there, a box's faces are one-sided from
+    nearly anywhere)."""
+    variation = surface_variation(None, CREASE_K, query_idx=index.order, index=index,
+                                  workers=workers)   # local order
+    return smooth_pieces(index.local_points, guide, parent, unit, creases(variation))
 
 
 def _single_view_signs(pts: np.ndarray, guide: np.ndarray, pieces, labels: np.ndarray,

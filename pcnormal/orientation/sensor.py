@@ -38,7 +38,11 @@ the empty-cone test too. A sensor sees the front of every surface it returns, fr
   (the underside of a ball or an overhanging face meeting the floor) the blended guide crosses
   with the wrong relative sign; sharp normals (exact, or the network's) show such folds where
   a wide PCA blurs them (measured: with exact normals the camera's own frame of a ball on a
-  ball, or of a ball on a box, was 90-93 % one-sided and the camera was rejected).
+  ball, or of a ball on a box, was 90-93 % one-sided and the camera was rejected); and at
+  creases, points whose neighbourhood is far from a plane (:func:`creases`): a wide PCA or jet
+  fit blurs the fold where an object meets its floor, so that its normals turn smoothly the
+  short way round and show no fold, while the points there are still far from a plane at a
+  small scale.
 
 - it sees every point it returns: a ray stops at the first surface, so no point of a single view
   lies behind another on its line of sight (:func:`hidden_share`: at most :data:`MAX_HIDDEN`
@@ -65,7 +69,8 @@ import numpy as np
 __all__ = ["Sensor", "find_sensor", "file_viewpoint", "sensor_evidence", "confirms",
            "fibonacci_sphere", "smooth_pieces", "opposite_cones",
            "EMPTY_CONE_DEG", "GUESSED", "CLEAR_COS", "MIN_CLEAR", "MIN_ONE_SIDED", "TANGENT_CUT",
-           "FOLD_COS", "hidden_share", "sees_all", "MAX_HIDDEN"]
+           "FOLD_COS", "hidden_share", "sees_all", "MAX_HIDDEN", "creases", "CREASE_K",
+           "CREASE_VARIATION", "CREASE_NOISE"]
 
 #: half-angle of the cone of directions from the origin that must hold no point for the origin
 #: to count as the sensor of a cloud in its sensor frame
@@ -82,6 +87,10 @@ MIN_ONE_SIDED = 0.95
 TANGENT_CUT = 0.7
 #: ... and where the input normals of its two ends are more than acos(this) (45 degrees) apart
 FOLD_COS = 0.7
+#: ... and at creases: points whose CREASE_K-neighbourhood has a surface variation above
+#: CREASE_VARIATION, or above CREASE_NOISE times the cloud's median (noise spreads every
+#: neighbourhood off its plane: a real depth frame's median is 0.01-0.03)
+CREASE_K, CREASE_VARIATION, CREASE_NOISE = 16, 0.05, 4.0
 #: at most this share of the points may lie behind another one on their line of sight ...
 MAX_HIDDEN = 0.02
 #: ... behind: farther by HIDDEN_GAP of the nearer one's range and by HIDDEN_SPACINGS times the
@@ -189,13 +198,14 @@ def find_sensor(points: np.ndarray, viewpoint: Optional[Sequence[float]] = None,
 
 
 def smooth_pieces(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
-                  normals: Optional[np.ndarray] = None):
+                  normals: Optional[np.ndarray] = None, crease: Optional[np.ndarray] = None):
     """``(n_pieces, piece)``: the spanning forest cut where an edge leaves either end's tangent
     plane by more than 44 degrees (|g . e| > :data:`TANGENT_CUT`), where the propagation can
     cross between two sheets, and (given the input ``normals``, sign-free, before the guide's
     smoothing) where they are more than 45 degrees apart (|n_i . n_j| < :data:`FOLD_COS`), a
-    fold the smoothing may have turned the short way round; ``parent``: each point's parent (a
-    root is its own)."""
+    fold the smoothing may have turned the short way round, and (given ``crease``, (P,) bool,
+    :func:`creases`) at either end's crease; ``parent``: each point's parent (a root is its
+    own)."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -208,14 +218,27 @@ def smooth_pieces(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
     if normals is not None:
         n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
         keep &= np.abs(np.einsum("ij,ij->i", n, n[parent])) >= FOLD_COS
+    if crease is not None:
+        keep &= ~(crease | crease[parent])
     i = np.nonzero(keep)[0]
     return connected_components(csr_matrix((np.ones(len(i)), (i, parent[i])), shape=(P, P)),
                                 directed=False)
 
 
+def creases(variation: np.ndarray) -> np.ndarray:
+    """(P,) bool: the points at a crease, from each point's surface ``variation`` at
+    :data:`CREASE_K` neighbours (:func:`pcnormal.estimators.classical.surface_variation`): above
+    :data:`CREASE_VARIATION`, and above :data:`CREASE_NOISE` times the median (the noise's)."""
+    v = np.asarray(variation, dtype=np.float64)
+    if v.size == 0:
+        return np.zeros(0, dtype=bool)
+    return v > max(CREASE_VARIATION, CREASE_NOISE * float(np.median(v)))
+
+
 def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
                     position: np.ndarray, count: Optional[np.ndarray] = None,
-                    pieces=None, normals: Optional[np.ndarray] = None) -> np.ndarray:
+                    pieces=None, normals: Optional[np.ndarray] = None,
+                    crease: Optional[np.ndarray] = None) -> np.ndarray:
     """What the cloud says about a sensor at ``position``: ``[points, seen at a clear angle,
     of those in smooth pieces, of those the one-sided share of their piece]`` (counts, summable
     over tiles; :func:`confirms` decides).
@@ -224,14 +247,15 @@ def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,
     frame; ``parent``: each point's parent in the spanning forest (a root is its own parent).
     ``count``: bool mask of the points to count (a tile's own points); the pieces are found
     over all points (``pieces``: :func:`smooth_pieces` of these, when the caller has them;
-    else found here, with the fold cut when the input ``normals`` are given).
+    else found here, with the fold cut when the input ``normals`` are given and the crease cut
+    when ``crease`` is).
     """
     P = len(points)
     if P == 0:
         return np.zeros(4)
     v = np.asarray(position, dtype=np.float64) - points
     c = np.einsum("ij,ij->i", guide, v) / np.maximum(np.linalg.norm(v, axis=1), 1e-300)
-    n_piece, piece = (smooth_pieces(points, guide, parent, normals) if pieces is None
+    n_piece, piece = (smooth_pieces(points, guide, parent, normals, crease) if pieces is None
                       else pieces)
     size = np.bincount(piece, minlength=n_piece)
     mask = np.ones(P, dtype=bool) if count is None else np.asarray(count, dtype=bool)

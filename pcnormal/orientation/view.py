@@ -17,7 +17,8 @@ with their piece's majority (sign-free per piece), over :data:`VIEW_DIRECTIONS` 
 orthographic view). Many positions tie (a ball's visible cap is one-sided from in front and
 from behind it), so of those within :data:`VIEW_TIE` of the best share (less those that see
 :data:`VIEW_HIDDEN_GAP` more of the points hidden behind others than the least of them: from
-close below a floor the object is seen through it) it takes the one whose
+close below a floor the object is seen through it, and those the terrain-like parts would face
+downwards from: a scanner sees the top of the floor it stands over) it takes the one whose
 image of the cloud has the fewest holes (:func:`_holes`, after a short local search: the
 scanner's own image has none, while from behind an object its shadow on the floor shows up as
 a hole), then the one with the largest share, then the one the propagated signs already agree
