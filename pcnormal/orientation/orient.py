@@ -88,9 +88,9 @@ from scipy.sparse.csgraph import (
     minimum_spanning_tree,
 )
 
+from ..estimators.classical import surface_variation
 from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
-from ..estimators.classical import surface_variation
 from .sensor import (CLEAR_COS, CREASE_K, GUESSED, Sensor, confirms, creases, find_sensor,
                      opposite_cones, sees_all, sensor_evidence, smooth_pieces)
 from .view import MIN_VIEW_SHARE, View, confirms_view, cosines, resign, single_view
@@ -301,10 +301,9 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     else:
         agreement = np.divide(np.abs(outward), np.abs(votes).sum(axis=0),
                               out=np.zeros(n_comp), where=outward != 0)
-        evidence = verdict = pieces = None   # pieces: (n, piece) of smooth_pieces, once
+        evidence = verdict = None
         if sensor is not None and sensor.source in GUESSED:   # the cloud must confirm it
             at = np.asarray(sensor.position, dtype=np.float64) - index.centre
-            pieces = smooth_pieces(pts, guide, parent, u)
             cut = _crease_pieces(index, guide, parent, u, workers)
             evidence = sensor_evidence(pts, guide, parent, at, pieces=cut)
             verdict = confirms(evidence)
@@ -319,8 +318,7 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
         guessed = np.isin(part, ("up", "outward (guess)"))
         found = None
         if guessed.any():  # no sensor: if the cloud is a single view, its pieces face one way
-            if pieces is None:
-                pieces = smooth_pieces(pts, guide, parent, u)
+            pieces = smooth_pieces(pts, guide, parent, u)   # whole across creases
             found = _single_view_signs(pts, guide, pieces, labels, n_comp, guessed[labels],
                                        index.centre, report, up=(part == "up")[labels])
             if found is not None:
