@@ -97,6 +97,15 @@ def _local_neighbourhoods(index: KNNIndex, idx: np.ndarray) -> np.ndarray:
     return nb
 
 
+def _scatter(local: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) scatter of each neighbourhood ``local`` (B, k, 3) about its mean, without a
+    (B, k, 3) temporary; exact enough because ``local`` is relative to a point of the
+    neighbourhood (coordinates of the order of the radius)."""
+    mean = local.mean(axis=1)  # (B, 3)
+    return (np.matmul(local.transpose(0, 2, 1), local)
+            - local.shape[1] * mean[:, :, None] * mean[:, None, :])
+
+
 def pca_frames(local: np.ndarray):
     """Batched PCA of neighbourhoods.
 
@@ -110,11 +119,7 @@ def pca_frames(local: np.ndarray):
         variance (column 2 is the PCA normal).
     degenerate : (B,) bool, True where all points coincide (no direction is defined).
     """
-    k = local.shape[1]
-    mean = local.mean(axis=1)  # (B, 3)
-    # scatter about the mean without a (B, k, 3) temporary; exact enough because ``local`` is
-    # relative to a point of the neighbourhood (coordinates of the order of the radius)
-    cov = np.matmul(local.transpose(0, 2, 1), local) - k * mean[:, :, None] * mean[:, None, :]
+    cov = _scatter(local)
     _, vec = np.linalg.eigh(cov)  # ascending eigenvalues; columns are eigenvectors
     frame = vec[:, :, ::-1]  # (B, 3, 3) decreasing variance
     scale = np.einsum("bii->b", cov)
@@ -185,11 +190,7 @@ def surface_variation(points: np.ndarray, k: int, query_idx: Optional[np.ndarray
     index, q = _prepare(points, query_idx, index)
     out = np.empty(q.size, dtype=np.float64)
     for rows, _, idx in index.query_batches(q, k, workers=workers, local=True):
-        local = _local_neighbourhoods(index, idx)
-        mean = local.mean(axis=1)
-        cov = (np.matmul(local.transpose(0, 2, 1), local)
-               - local.shape[1] * mean[:, :, None] * mean[:, None, :])
-        out[rows] = variation_of(np.linalg.eigvalsh(cov))
+        out[rows] = variation_of(np.linalg.eigvalsh(_scatter(_local_neighbourhoods(index, idx))))
     return out
 
 
