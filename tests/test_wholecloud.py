@@ -205,6 +205,27 @@ def test_calibration_counts_a_wrong_seed_once_however_wrong():
     assert wc._choose_scale(noisy, net) == 1
 
 
+def _thin_shell(n: int, gap: float, seed: int):
+    """Half a cylinder (radius 1, length 1) as two layers ``gap`` apart, with its normals."""
+    rng = np.random.default_rng(seed)
+    angle, z = rng.uniform(0, np.pi, n), rng.uniform(0, 1, n)
+    r = np.where(rng.random(n) < 0.5, 1.0, 1.0 + gap)
+    normals = np.stack([np.cos(angle), np.sin(angle), np.zeros(n)], axis=1)
+    return normals * r[:, None] + np.stack([0 * z, 0 * z, z], axis=1), normals
+
+
+def test_a_clean_thin_shell_keeps_the_wide_scale():
+    # two layers about 1.7 spacings apart: the small fits straddle both almost everywhere, so the
+    # calibration's wide scale is right although the cloud is clean (taking the smallest scale
+    # on clean clouds, tried in docs/wholecloud.md, gave 28 deg here)
+    pts, nrm = _thin_shell(20000, 0.03, seed=1)
+    out, rep, _ = run(pts, nrm, wc.settings_for("balanced"))
+    err = angle_errors(out, nrm)
+    small = angle_errors(classical.pca_normals(pts, k=12), nrm)
+    assert rep.k_star >= wc.NOISE_LIMITED_K
+    assert np.sqrt(np.mean(err ** 2)) < 3.0 < np.sqrt(np.mean(small ** 2)) / 3
+
+
 def _noisy_plane(n: int, sigma: float, seed: int):
     rng = np.random.default_rng(seed)
     return np.c_[rng.uniform(-1, 1, (n, 2)), rng.normal(0, sigma, n)]
