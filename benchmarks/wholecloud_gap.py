@@ -152,9 +152,8 @@ def report(results: list) -> str:
                              ("default", cat_d, avg_d)):
         lines.append(f"| {label} | " + " | ".join(f"{cats[c]:.2f}" for c in order)
                      + f" | {avg:.2f} |")
-    lines.append("| default - network | " + " | ".join(f"{cat_d[c] - cat_n[c]:+.2f}"
-                                                     for c in order)
-                 + f" | {avg_d - avg_n:+.2f} |")
+    gaps = " | ".join(f"{cat_d[c] - cat_n[c]:+.2f}" for c in order)
+    lines.append(f"| default - network | {gaps} | {avg_d - avg_n:+.2f} |")
     for key, label in (("oracle_network", "oracle: best of own and network normals"),
                        ("oracle_all", "oracle: best of every candidate")):
         lines.append(f"{label}: Avg {category_avg(results, key)[0]:.2f}")
