@@ -136,6 +136,19 @@ def test_an_origin_that_sees_points_behind_others_is_no_sensor():
     assert sensor.sees_all(camera, cKDTree(camera), np.zeros(3)) == (True, "")
 
 
+def test_a_guessed_sensors_checks_stop_at_the_first_that_fails():
+    asked = []
+
+    def check(verdict):
+        return lambda: asked.append(verdict) or verdict
+
+    fail, later = (False, "first"), (False, "second")
+    assert sensor.first_failing((True, ""), None, check(fail), check(later)) == fail
+    assert asked == [fail]                       # the later check was never computed
+    assert sensor.first_failing((True, ""), check((True, ""))) == (True, "")
+    assert sensor.first_failing(later, check(fail)) == later and asked == [fail, (True, "")]
+
+
 def test_views_that_see_the_object_through_the_floor_are_out():
     # of equally one-sided positions, one close below the floor sees the box through it (22 %
     # hidden); the camera and a position a little in front of it see (nearly) everything

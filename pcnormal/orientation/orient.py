@@ -92,7 +92,7 @@ from ..estimators.classical import surface_variation
 from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
 from .sensor import (CLEAR_COS, CREASE_K, GUESSED, Sensor, confirms, creases, find_sensor,
-                     opposite_cones, sees_all, sensor_evidence, smooth_pieces)
+                     first_failing, opposite_cones, sees_all, sensor_evidence, smooth_pieces)
 from .view import MIN_VIEW_SHARE, View, confirms_view, cosines, resign, single_view
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
@@ -306,13 +306,12 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
             at = np.asarray(sensor.position, dtype=np.float64) - index.centre
             cut = _crease_pieces(index, guide, parent, u, workers)
             evidence = sensor_evidence(pts, guide, parent, at, pieces=cut)
-            verdict = confirms(evidence)
-            if verdict[0]:   # it sees every point it returns
-                verdict = sees_all(pts, index.tree, at)
-            if verdict[0]:   # and no other position may see the cloud much better
-                verdict = confirms_view(single_view(pts, guide, cut[1], cut[0], labels,
-                                                    also=at, rank=False),
-                                        around=not opposite_cones(pts - at))
+            verdict = first_failing(
+                confirms(evidence),
+                lambda: sees_all(pts, index.tree, at),   # it sees every point it returns
+                lambda: confirms_view(                   # and no position sees it much better
+                    single_view(pts, guide, cut[1], cut[0], labels, also=at, rank=False),
+                    around=not opposite_cones(pts - at)))
         part = np.array(part_rules(index, guide, labels, n_comp, sensor, agreement, workers,
                                    report, evidence, verdict))
         guessed = np.isin(part, ("up", "outward (guess)"))

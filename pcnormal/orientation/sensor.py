@@ -283,6 +283,17 @@ def confirms(evidence: np.ndarray) -> Tuple[bool, str]:
     return True, ""
 
 
+def first_failing(*checks) -> Tuple[bool, str]:
+    """A guessed sensor's verdict from its checks in order (each a verdict ``(ok, why)``, a
+    callable that returns one, evaluated only while the earlier ones pass, or None: skipped):
+    the first that fails, else ``(True, "")``."""
+    for check in checks:
+        verdict = check() if callable(check) else check
+        if verdict is not None and not verdict[0]:
+            return verdict
+    return True, ""
+
+
 def hidden_share(points: np.ndarray, position: np.ndarray, spacing: Optional[np.ndarray] = None,
                  tree=None, sample: int = _SAMPLE) -> float:
     """The share of ``points`` (an even sample of at most ``sample`` of them) that lie behind

@@ -39,7 +39,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 
 from ..orientation.orient import _path_products, tree_parents
 from ..orientation.parts import GRAZING_COS, PartReport, decide_rules
-from ..orientation.sensor import GUESSED, confirms
+from ..orientation.sensor import GUESSED, confirms, first_failing
 
 BAND = 0.02                      # as pcnormal.orientation.orient._outward_votes: 2 % of the extent
 PENDING = 4_000_000              # overlap records kept before they are reduced
@@ -181,9 +181,7 @@ class Stitcher:
                       and sensor.source not in GUESSED else None)
             verdict = None
             if sensor is not None and sensor.source in GUESSED:   # as orientation.orient
-                verdict = confirms(self.evidence)
-                if verdict[0] and self.seen is not None:
-                    verdict = self.seen
+                verdict = first_failing(confirms(self.evidence), self.seen)
             part = np.array(decide_rules(self.sums["size"], self.sums["tested"],
                                          self.sums["hits"], agreement, self.sums["vertical"],
                                          facing, sensor, report, self.evidence, verdict))
