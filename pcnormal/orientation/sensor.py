@@ -67,7 +67,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 __all__ = ["Sensor", "find_sensor", "file_viewpoint", "sensor_evidence", "confirms",
-           "fibonacci_sphere", "smooth_pieces", "opposite_cones",
+           "first_failing", "fibonacci_sphere", "smooth_pieces", "opposite_cones",
            "EMPTY_CONE_DEG", "GUESSED", "CLEAR_COS", "MIN_CLEAR", "MIN_ONE_SIDED", "TANGENT_CUT",
            "FOLD_COS", "hidden_share", "sees_all", "MAX_HIDDEN", "creases", "CREASE_K",
            "CREASE_VARIATION", "CREASE_NOISE"]
