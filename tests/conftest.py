@@ -2,6 +2,30 @@
 import pytest
 import torch
 
+#: the compiled caches the suite shares with the user's cache folder (rebuilding them is slow)
+SHARED_CACHES = ("torch_extensions", "inductor")
+
+
+@pytest.fixture(autouse=True, scope="session")
+def own_cache_dir(tmp_path_factory):
+    """The suite's cache folder (``PCNORMAL_CACHE_DIR``) is its own, so that the network speeds
+    its runs store (``pcnormal.estimators.rates``: tiny batches of test models, on a busy
+    machine) never become the rates that later time budgets of the user's runs are converted
+    at. The compiled kernels' and inductor's folders are links to the user's, so that the suite
+    does not rebuild them. Tests that need a cache folder of their own still set their own."""
+    from pcnormal.runtime.cache import cache_dir
+
+    user, own = cache_dir(), tmp_path_factory.mktemp("pcnormal-cache")
+    for name in SHARED_CACHES:
+        try:
+            (user / name).mkdir(parents=True, exist_ok=True)
+            (own / name).symlink_to(user / name, target_is_directory=True)
+        except OSError:          # no user cache to share: the suite builds its own
+            pass
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("PCNORMAL_CACHE_DIR", str(own))
+        yield own
+
 
 @pytest.fixture
 def tiny_weights(tmp_path):
