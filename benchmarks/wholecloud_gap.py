@@ -43,7 +43,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from pcnormal import io  # noqa: E402
-from pcnormal.data.evaluate import CATEGORIES, angle_errors, base_name, category_of  # noqa: E402
+from pcnormal.data.evaluate import (BenchmarkResult, ShapeResult, angle_errors,  # noqa: E402
+                                    base_name, category_of, format_table, rmse,
+                                    table_categories)
 from pcnormal.estimators import wholecloud as wc  # noqa: E402
 from pcnormal.neighbours import build_tree  # noqa: E402
 from wholecloud_sample import CachedNetwork  # noqa: E402
@@ -132,31 +134,25 @@ def measure(directory: Path, name: str, n_queries: int, settings: wc.Settings, c
             "oracle_all": oracle_all.tolist()}
 
 
-def category_avg(results: list, key: str) -> tuple[float, dict]:
-    """The benchmark's Avg: per category the mean of the per-shape RMSE, then their mean."""
-    per = collections.defaultdict(list)
-    for r in results:
-        per[r["category"]].append(float(np.sqrt(np.mean(np.square(r[key])))))
-    cats = {c: float(np.mean(v)) for c, v in per.items()}
-    return float(np.mean(list(cats.values()))), cats
+def as_result(results: list, key: str, method: str) -> BenchmarkResult:
+    """The per-query errors under ``key`` as a :class:`BenchmarkResult` (its category means are
+    the benchmark's table)."""
+    return BenchmarkResult(method, {}, [
+        ShapeResult(r["name"], r["category"], len(r[key]), rmse(np.asarray(r[key])), np.nan,
+                    {}, 0.0) for r in results])
 
 
 def report(results: list) -> str:
-    lines = []
-    avg_n, cat_n = category_avg(results, "network")
-    avg_d, cat_d = category_avg(results, "default")
-    order = [c for c in CATEGORIES if c in cat_n] + sorted(set(cat_n) - set(CATEGORIES))
-    lines.append("| | " + " | ".join(order) + " | Avg |")
-    lines.append("|---" * (len(order) + 2) + "|")
-    for label, cats, avg in (("network, every point", cat_n, avg_n),
-                             ("default", cat_d, avg_d)):
-        lines.append(f"| {label} | " + " | ".join(f"{cats[c]:.2f}" for c in order)
-                     + f" | {avg:.2f} |")
-    gaps = " | ".join(f"{cat_d[c] - cat_n[c]:+.2f}" for c in order)
-    lines.append(f"| default - network | {gaps} | {avg_d - avg_n:+.2f} |")
+    net = as_result(results, "network", "network, every point")
+    default = as_result(results, "default", "default")
+    lines = [format_table([net, default])]
+    m_net, m_def = net.category_means(), default.category_means()
+    gaps = [f"{m_def[c] - m_net[c]:+.2f}" if c in m_net else "—"
+            for c in (*table_categories([net]), "Avg")]
+    lines.append("| default - network | " + " | ".join(gaps) + " |")
     for key, label in (("oracle_network", "oracle: best of own and network normals"),
                        ("oracle_all", "oracle: best of every candidate")):
-        lines.append(f"{label}: Avg {category_avg(results, key)[0]:.2f}")
+        lines.append(f"{label}: Avg {as_result(results, key, key).category_means()['Avg']:.2f}")
     gap = collections.defaultdict(float)
     count = collections.Counter()
     by_nn = collections.defaultdict(float)
