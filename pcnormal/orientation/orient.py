@@ -88,10 +88,9 @@ from scipy.sparse.csgraph import (
     minimum_spanning_tree,
 )
 
-from ..estimators.classical import surface_variation
 from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
-from .sensor import (CLEAR_COS, CREASE_K, GUESSED, Sensor, confirms, creases, find_sensor,
+from .sensor import (CLEAR_COS, GUESSED, Sensor, confirms, crease_points, find_sensor,
                      first_failing, opposite_cones, sees_all, sensor_evidence, smooth_pieces)
 from .view import MIN_VIEW_SHARE, View, confirms_view, cosines, resign, single_view
 
@@ -353,9 +352,8 @@ def _crease_pieces(index: KNNIndex, guide: np.ndarray, parent: np.ndarray, unit:
     cut at the input normals' folds and at the creases, for the sensor's evidence (the view
     search keeps the pieces whole across creases: cut there, a box's faces are one-sided from
     nearly anywhere)."""
-    variation = surface_variation(None, CREASE_K, query_idx=index.order, index=index,
-                                  workers=workers)   # local order
-    return smooth_pieces(index.local_points, guide, parent, unit, creases(variation))
+    crease = crease_points(index, index.order, workers)   # local order
+    return smooth_pieces(index.local_points, guide, parent, unit, crease)
 
 
 def _single_view_signs(pts: np.ndarray, guide: np.ndarray, pieces, labels: np.ndarray,

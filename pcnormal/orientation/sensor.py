@@ -69,7 +69,8 @@ import numpy as np
 __all__ = ["Sensor", "find_sensor", "file_viewpoint", "sensor_evidence", "confirms",
            "first_failing", "fibonacci_sphere", "smooth_pieces", "opposite_cones",
            "EMPTY_CONE_DEG", "GUESSED", "CLEAR_COS", "MIN_CLEAR", "MIN_ONE_SIDED", "TANGENT_CUT",
-           "FOLD_COS", "hidden_share", "sees_all", "MAX_HIDDEN", "creases", "CREASE_K",
+           "FOLD_COS", "hidden_share", "sees_all", "MAX_HIDDEN", "creases", "crease_points",
+           "CREASE_K",
            "CREASE_VARIATION", "CREASE_NOISE"]
 
 #: half-angle of the cone of directions from the origin that must hold no point for the origin
@@ -233,6 +234,16 @@ def creases(variation: np.ndarray) -> np.ndarray:
     if v.size == 0:
         return np.zeros(0, dtype=bool)
     return v > max(CREASE_VARIATION, CREASE_NOISE * float(np.median(v)))
+
+
+def crease_points(index, query_idx: Optional[np.ndarray] = None, workers: int = -1) -> np.ndarray:
+    """:func:`creases` of the points of ``index`` (a :class:`pcnormal.neighbours.KNNIndex`;
+    ``query_idx``: which, in that order, as
+    :func:`pcnormal.estimators.classical.surface_variation` takes them; default all)."""
+    from ..estimators.classical import surface_variation
+
+    return creases(surface_variation(None, CREASE_K, query_idx=query_idx, index=index,
+                                     workers=workers))
 
 
 def sensor_evidence(points: np.ndarray, guide: np.ndarray, parent: np.ndarray,

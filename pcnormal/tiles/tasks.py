@@ -62,8 +62,7 @@ def orient_tile(points: np.ndarray, normals: np.ndarray, n_own: int, centre: np.
     """
     from ..orientation.orient import _directions, consistent_guide
     from ..orientation.parts import boundary_mask
-    from ..estimators.classical import surface_variation
-    from ..orientation.sensor import CREASE_K, creases, sensor_evidence
+    from ..orientation.sensor import crease_points, sensor_evidence
 
     workers = -1 if threads is None else int(threads)
     index = FrameIndex(points, centre)
@@ -95,10 +94,10 @@ def orient_tile(points: np.ndarray, normals: np.ndarray, n_own: int, centre: np.
         out["facing_sum"] = np.bincount(lab, weights=np.sign(f), minlength=n_comp)
         own = np.zeros(len(points), dtype=bool)
         own[:n_own] = True
-        variation = surface_variation(None, CREASE_K, index=index, workers=workers)
         out["evidence"] = sensor_evidence(points - centre, guide, parent,
                                           np.asarray(sensor) - centre, count=own,
-                                          normals=normals, crease=creases(variation))
+                                          normals=normals,
+                                          crease=crease_points(index, workers=workers))
     dirs = _directions()
     hi = np.full((len(dirs), n_comp), -np.inf)
     lo = np.full((len(dirs), n_comp), np.inf)
