@@ -50,9 +50,11 @@ COMPILE_SECONDS = 45.0
 #: A CPU run whose process got less than this share of its threads' CPU time while the network
 #: ran shared the machine with other work: its rate is not recorded (RateMeter.loaded).
 MIN_CPU_SHARE = 0.7
-#: A network call is measured only over at least this many patch-views and seconds.
+#: A network call is measured only over at least this many patch-views and seconds (its first
+#: batch not counted): over a second or so a few batches, one slow one among them, would set
+#: the rate that later time budgets are converted at.
 MIN_SAMPLE_PATCHES = 32
-MIN_SAMPLE_SECONDS = 0.2
+MIN_SAMPLE_SECONDS = 2.0
 #: The instruction-set flags that change the network's arithmetic (bf16, vector width).
 KEY_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "amx_int8")
 #: Model config fields that decide its cost (the loss and initialisation fields do not).
