@@ -29,6 +29,9 @@ SCENES = {
     "box": (scans.Scene(boxes=[FLOOR, ((-0.5, -0.5, 0.0), (0.5, 0.5, 0.8))],
                         spheres=[((0.0, 0.0, 0.95), 0.3)]),
             (1.5, -2.0, 1.4), (0.0, 0.0, 0.5)),
+    # a ball sunk deeper, meeting the floor at an overhang that PCA at k = 30 blurs
+    "sunk": (scans.Scene(boxes=[FLOOR], spheres=[((0.0, 0.0, 0.35), 0.5)]),
+             (1.5, -2.0, 1.2), (0.0, 0.0, 0.1)),
 }
 
 
@@ -221,6 +224,32 @@ def test_a_crease_blurred_by_a_wide_fit_does_not_hide_the_camera(monkeypatch):
     rep = PartReport()
     got = orient(p, n, "mst", report=rep)
     assert rep.sensor is None and _agree(got, truth) < 0.9
+
+
+@pytest.mark.parametrize("frame", ["centre", "base"])
+def test_a_crease_the_propagation_crossed_is_cut_for_the_view(frame, monkeypatch):
+    # object-centred: the spanning tree crosses the blurred overhang, so one smooth piece holds
+    # the floor and the ball flipped against it, which looks one-sided from behind the ball
+    # (where its shadow on the floor shows as holes); the pieces cut at creases too see the
+    # camera, whose image has none
+    p, n, truth = _scan("sunk", frame)
+    rep = PartReport()
+    assert _agree(orient(p, n, "mst", report=rep), truth) >= 0.99
+    assert rep.sensor is None and rep.view is not None
+    monkeypatch.setattr(orient_module, "HOLE_TIE", np.inf)     # the whole pieces only
+    assert _agree(orient(p, n, "mst"), truth) < 0.8
+
+
+def test_image_holes_compare_with_the_views_own():
+    p, n, _ = _scan("snowman", "centre")
+    _, labels, _, parent = consistent_guide(p, n, with_parent=True)
+    n_pieces, piece = smooth_pieces(p, n, parent)
+    found = view.single_view(p, n, piece, n_pieces, labels)
+    assert found.holes == pytest.approx(
+        view.image_holes(p, n, piece, n_pieces, found.position, labels))
+    behind = 2 * (p.min(axis=0) + p.max(axis=0)) / 2 - found.position
+    behind[2] = found.position[2]
+    assert view.image_holes(p, n, piece, n_pieces, behind, labels) > found.holes
 
 
 def test_creases_stand_above_the_noise():

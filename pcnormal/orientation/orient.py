@@ -92,7 +92,8 @@ from ..neighbours import KNNIndex, batch_size_for, build_tree
 from .parts import GRAZING_COS, PartReport, part_rules
 from .sensor import (CLEAR_COS, GUESSED, Sensor, confirms, crease_points, find_sensor,
                      first_failing, opposite_cones, sees_all, sensor_evidence, smooth_pieces)
-from .view import MIN_VIEW_SHARE, View, confirms_view, cosines, resign, single_view
+from .view import (HOLE_TIE, MIN_VIEW_SHARE, View, confirms_view, cosines, image_holes,
+                   resign, single_view)
 
 __all__ = ["DEFAULT_MST_K", "DEFAULT_SMOOTH", "ORIENT_MODES", "consistent_guide", "orient",
            "orient_mst"]
@@ -300,7 +301,7 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
     else:
         agreement = np.divide(np.abs(outward), np.abs(votes).sum(axis=0),
                               out=np.zeros(n_comp), where=outward != 0)
-        evidence = verdict = None
+        evidence = verdict = cut = None
         if sensor is not None and sensor.source in GUESSED:   # the cloud must confirm it
             at = np.asarray(sensor.position, dtype=np.float64) - index.centre
             cut = _crease_pieces(index, guide, parent, u, workers)
@@ -317,8 +318,11 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
         found = None
         if guessed.any():  # no sensor: if the cloud is a single view, its pieces face one way
             pieces = smooth_pieces(pts, guide, parent, u)   # whole across creases
-            found = _single_view_signs(pts, guide, pieces, labels, n_comp, guessed[labels],
-                                       index.centre, report, up=(part == "up")[labels])
+            found = _single_view_signs(
+                pts, guide, pieces, labels, n_comp, guessed[labels], index.centre, report,
+                up=(part == "up")[labels],
+                cut=lambda: cut if cut is not None else _crease_pieces(index, guide, parent, u,
+                                                                       workers))
             if found is not None:
                 outward = _outward_votes(pts, guide, labels, n_comp)
         vote = outward.copy()
@@ -358,17 +362,33 @@ def _crease_pieces(index: KNNIndex, guide: np.ndarray, parent: np.ndarray, unit:
 
 def _single_view_signs(pts: np.ndarray, guide: np.ndarray, pieces, labels: np.ndarray,
                        n_comp: int, eligible: np.ndarray, centre: np.ndarray,
-                       report: Optional[PartReport],
-                       up: Optional[np.ndarray] = None) -> Optional[View]:
+                       report: Optional[PartReport], up: Optional[np.ndarray] = None,
+                       cut: Optional[Callable[[], tuple]] = None) -> Optional[View]:
     """Sign the smooth pieces (``pieces``: :func:`pcnormal.orientation.sensor.smooth_pieces`)
     of the ``eligible`` points (parts with no sensor) to face the single view they look seen
     from (:mod:`pcnormal.orientation.view`), in place in ``guide``. ``pts`` in the index's local
     frame (``centre`` added back for the report). Returns the view (in ``pts``' frame), or
-    ``None`` when the cloud does not look like one."""
+    ``None`` when the cloud does not look like one.
+
+    ``cut()``: the same pieces cut at creases too (:func:`_crease_pieces`). Where the view of
+    the whole pieces shows holes in its image, the propagation may have crossed a crease it
+    cannot see (an object meeting its floor at an overhang, with blurred normals): one piece
+    then holds the floor and the object flipped against it, and the position that sees it
+    one-sided is behind the object, whose shadow on the floor shows up as holes. The cut
+    pieces' view then decides, and its pieces are re-signed, when its image of the same sample
+    has clearly fewer holes (:data:`~pcnormal.orientation.view.HOLE_TIE`); the whole pieces
+    stay first because, cut at creases, a box's faces are one-sided from nearly anywhere."""
     n_pieces, piece = pieces
     found = single_view(pts, guide, piece, n_pieces, labels, eligible, up=up)
     if found is None or found.share < MIN_VIEW_SHARE:
         return None
+    if cut is not None and found.holes is not None and found.holes > HOLE_TIE:
+        c_pieces, c_piece = cut()
+        other = single_view(pts, guide, c_piece, c_pieces, labels, eligible, up=up)
+        if other is not None and other.share >= MIN_VIEW_SHARE:
+            holes = image_holes(pts, guide, piece, n_pieces, other.position, labels, eligible)
+            if holes is not None and holes < found.holes - HOLE_TIE:
+                found, n_pieces, piece = other, c_pieces, c_piece
     sign = resign(guide, pts, piece, n_pieces, labels, n_comp, found, eligible)
     flipped = sign < 0
     if report is not None:

@@ -60,7 +60,7 @@ from .sensor import CLEAR_COS, MIN_PIECE, fibonacci_sphere, hidden_share
 __all__ = ["MAX_SHARE_GAP", "MAX_SHARE_GAP_AROUND", "MIN_VIEW_SHARE", "VIEW_DIRECTIONS",
            "VIEW_RADII", "SURE_SHARE", "SURE_POINTS", "VIEW_TIE", "HOLE_POINTS", "HOLE_TIE",
            "POINT_COS", "FRONT_HOLES", "VIEW_HIDDEN_GAP", "View", "confirms_view", "cosines",
-           "resign", "single_view"]
+           "image_holes", "resign", "single_view"]
 
 #: a guessed sensor is not taken when a view found from the cloud sees more than this share of
 #: its points head-on and one-sided beyond what the sensor does; MAX_SHARE_GAP_AROUND where the
@@ -113,6 +113,8 @@ class View:
     #: the view is in front: its mirror image through the cloud's centre sees clearly more holes
     #: (what the object hid from it), so the normals face the view, not away from it
     front: bool = False
+    #: the share of its image of the sample that is a hole (:func:`_holes`; ranked views only)
+    holes: Optional[float] = None
 
 
 def cosines(points: np.ndarray, guide: np.ndarray, position: np.ndarray) -> np.ndarray:
@@ -191,7 +193,20 @@ def single_view(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_piec
     best = int(whole[np.lexsort((kept[whole], share[whole]))[-1]])
     mirror = _holes(p, 2 * centre - cand[best], centre)
     return View(cand[best], float(share[best]), other,
-                front=bool(mirror > holes[best] + FRONT_HOLES))
+                front=bool(mirror > holes[best] + FRONT_HOLES), holes=float(holes[best]))
+
+
+def image_holes(points: np.ndarray, guide: np.ndarray, piece: np.ndarray, n_pieces: int,
+                position: np.ndarray, labels: Optional[np.ndarray] = None,
+                eligible: Optional[np.ndarray] = None) -> Optional[float]:
+    """The hole share of the image from ``position`` of the sample :func:`single_view` scores
+    with the same arguments (so it compares with that call's ``View.holes``); None when no
+    point is left."""
+    got = _sample(points, guide, piece, n_pieces, labels, eligible, None)
+    if got is None:
+        return None
+    p = got[0]
+    return _holes(p, np.asarray(position, dtype=np.float64), (p.min(axis=0) + p.max(axis=0)) / 2)
 
 
 def confirms_view(view: Optional[View], around: bool = False) -> Tuple[bool, str]:
