@@ -22,7 +22,9 @@ downwards from: a scanner sees the top of the floor it stands over) it takes the
 image of the cloud has the fewest holes (:func:`_holes`, after a short local search: the
 scanner's own image has none, while from behind an object its shadow on the floor shows up as
 a hole), then the one with the largest share, then the one the propagated signs already agree
-with most (re-signing only what the view demands). The view is **in front**
+with most (re-signing only what the view demands); :attr:`View.holes` keeps that image's hole
+share, and :func:`image_holes` gives another position's on the same sample (the caller
+compares the views of two ways of cutting the pieces by it). The view is **in front**
 (:attr:`View.front`) when its mirror image through the cloud's centre sees at least
 :data:`FRONT_HOLES` more of its image as holes: then the normals face it, not away from it.
 
