@@ -54,9 +54,9 @@ How ``mst`` works (all steps vectorised; no Python loop over points):
    sensor (up, outward as a guess) that look like a single view first have their smooth pieces
    re-signed to face it (:mod:`pcnormal.orientation.view`): an object the propagation flipped
    against the floor it rests on comes back (the pieces whole across creases, or cut there
-   too where the whole pieces' view shows the object's shadow as holes). The largest such part keeps its rule's sign (or,
-   under the outward guess, faces a view known to be in front); the others face the view as it
-   does (``view``, ``view (follows)``).
+   too where the whole pieces' view shows the object's shadow as holes). The largest such part
+   keeps its rule's sign (or, under the outward guess, faces a view known to be in front); the
+   others face the view as it does (``view``, ``view (follows)``).
 6. **Output.** Each *input* normal keeps its direction and takes the sign that agrees with its
    oriented guide normal; in an open part with a sensor, each normal then faces the sensor
    unless it is within 2.9 degrees of perpendicular to its line of sight (``GRAZING_COS``),
