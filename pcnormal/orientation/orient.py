@@ -354,9 +354,9 @@ def _oriented_guide(index: KNNIndex, unit: np.ndarray, *, k: int, sensor: Option
 def _crease_pieces(index: KNNIndex, guide: np.ndarray, parent: np.ndarray, unit: np.ndarray,
                    workers: int):
     """:func:`pcnormal.orientation.sensor.smooth_pieces` of the index's points (local order),
-    cut at the input normals' folds and at the creases, for the sensor's evidence (the view
-    search keeps the pieces whole across creases: cut there, a box's faces are one-sided from
-    nearly anywhere)."""
+    cut at the input normals' folds and at the creases: for the sensor's evidence, and for the
+    view search only where its whole pieces' view shows holes (:func:`_single_view_signs`; cut
+    there, a box's faces are one-sided from nearly anywhere)."""
     crease = crease_points(index, index.order, workers)   # local order
     return smooth_pieces(index.local_points, guide, parent, unit, crease)
 
