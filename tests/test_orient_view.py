@@ -236,7 +236,11 @@ def test_a_crease_the_propagation_crossed_is_cut_for_the_view(frame, monkeypatch
     rep = PartReport()
     assert _agree(orient(p, n, "mst", report=rep), truth) >= 0.99
     assert rep.sensor is None and rep.view is not None
-    monkeypatch.setattr(orient_module, "HOLE_TIE", np.inf)     # the whole pieces only
+    # the cut pieces' image has no hole at all: taken however wide the margin that "clearly
+    # fewer holes" asks for (the whole pieces' view may show as little as one cell of shadow)
+    monkeypatch.setattr(orient_module, "HOLE_TIE", np.inf)
+    assert _agree(orient(p, n, "mst"), truth) >= 0.99
+    monkeypatch.setattr(orient_module, "image_holes", lambda *a, **k: None)   # whole pieces only
     assert _agree(orient(p, n, "mst"), truth) < 0.8
 
 

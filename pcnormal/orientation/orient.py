@@ -372,23 +372,24 @@ def _single_view_signs(pts: np.ndarray, guide: np.ndarray, pieces, labels: np.nd
     ``None`` when the cloud does not look like one.
 
     ``cut()``: the same pieces cut at creases too (:func:`_crease_pieces`). Where the view of
-    the whole pieces shows holes in its image, the propagation may have crossed a crease it
+    the whole pieces shows any hole in its image, the propagation may have crossed a crease it
     cannot see (an object meeting its floor at an overhang, with blurred normals): one piece
     then holds the floor and the object flipped against it, and the position that sees it
-    one-sided is behind the object, whose shadow on the floor shows up as holes. The cut
-    pieces' view then decides, and its pieces are re-signed, when its image of the same sample
-    has clearly fewer holes (:data:`~pcnormal.orientation.view.HOLE_TIE`); the whole pieces
-    stay first because, cut at creases, a box's faces are one-sided from nearly anywhere."""
+    one-sided is behind the object, whose shadow on the floor shows up as holes (as little as
+    one cell of the hole grid). The cut pieces' view then decides, and its pieces are
+    re-signed, when its image of the same sample has none, or clearly fewer holes
+    (:data:`~pcnormal.orientation.view.HOLE_TIE`); the whole pieces stay first because, cut at
+    creases, a box's faces are one-sided from nearly anywhere."""
     n_pieces, piece = pieces
     found = single_view(pts, guide, piece, n_pieces, labels, eligible, up=up)
     if found is None or found.share < MIN_VIEW_SHARE:
         return None
-    if cut is not None and found.holes is not None and found.holes > HOLE_TIE:
+    if cut is not None and found.holes is not None and found.holes > 0:
         c_pieces, c_piece = cut()
         other = single_view(pts, guide, c_piece, c_pieces, labels, eligible, up=up)
         if other is not None and other.share >= MIN_VIEW_SHARE:
             holes = image_holes(pts, guide, piece, n_pieces, other.position, labels, eligible)
-            if holes is not None and holes < found.holes - HOLE_TIE:
+            if holes is not None and (holes == 0 or holes < found.holes - HOLE_TIE):
                 found, n_pieces, piece = other, c_pieces, c_piece
     sign = resign(guide, pts, piece, n_pieces, labels, n_comp, found, eligible)
     flipped = sign < 0
