@@ -385,3 +385,45 @@ def test_a_tile_spends_its_share_of_the_whole_clouds_budget():
     wc.whole_cloud_normals(pts, Oracle(nrm), _budgeted(5_000_000), report=tile,
                            cloud_points=10_000_000)          # half the cloud's points
     assert tile.n_network == pytest.approx(0.5 * len(pts), rel=0.03)
+
+
+def _tilted(normal, degrees, n, rng):
+    """``n`` unit vectors each ``degrees`` from ``normal`` (about the z axis), azimuth random."""
+    phi = rng.uniform(0, 2 * np.pi, n)
+    t = np.radians(degrees)
+    v = np.c_[np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.full(n, np.cos(t))]
+    return v * np.sign(normal[2])
+
+
+def _transfer_on_a_plane(ki, network_share, seed=1):
+    """The transfer at 200 points of a clean plane z = 0 whose candidate normals (the network's
+    and every point's own k*-scale normal) are each 4 deg off the truth in a random direction:
+    the answers' errors, and the rows' own normals' errors."""
+    rng = np.random.default_rng(seed)
+    pts = np.c_[rng.uniform(-1, 1, (5000, 2)), np.zeros(5000)]
+    index = build_tree(pts)
+    up = np.array([0.0, 0.0, 1.0])
+    netn = _tilted(up, 4.0, 5000, rng)
+    own_all = _tilted(up, 4.0, 5000, rng)
+    have = rng.random(5000) < network_share
+    rows = np.flatnonzero(~have)[:200]
+    out = wc._transfer(index, rows, own_all[rows], have, netn, lambda i: own_all[i], 16, ki,
+                       0.0, 1)
+    truth = np.tile(up, (len(rows), 1))
+    return angle_errors(out, truth), angle_errors(own_all[rows], truth)
+
+
+def test_the_sharp_transfer_averages_candidates_that_fit_about_as_well():
+    # on one face every candidate fits the neighbourhood nearly as well as the best: their
+    # (weighted) mean is far closer to the truth than any one of them (a hard choice keeps the
+    # chosen one's 4 deg)
+    err, own = _transfer_on_a_plane(ki=16, network_share=0.3)
+    assert np.allclose(own, 4.0)
+    assert np.median(err) < 2.0, np.median(err)
+
+
+def test_the_noise_limited_transfer_starts_from_its_neighbours_mean():
+    # no network point nearby: the answer is the mean of the neighbours' k*-scale normals, not
+    # the row's own one alone
+    err, own = _transfer_on_a_plane(ki=wc.NOISE_LIMITED_K, network_share=0.0)
+    assert np.median(err) < 2.0, np.median(err)

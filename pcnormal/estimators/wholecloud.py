@@ -19,13 +19,14 @@ spends the network where it changes the answer and carries its accuracy to every
    k*-neighbour query at every point: the same scale, about five times cheaper.
 4. **Refinement**: where the network normals around a point disagree (a crease between network
    points), the network runs there too, up to ``refine`` more of the cloud.
-5. **Transfer**: where the classical fit is sharp (small ``k*``), every other point chooses,
+5. **Transfer**: where the classical fit is sharp (small ``k*``), every other point weighs,
    among its own ``k*``-scale normal and its nearest neighbours' network and ``k*``-scale
-   normals, the one its own neighbourhood supports best (an inlier score), so that points on
-   either side of a crease take their own face's normal (on the crease itself, in a clean
-   cloud, the plane through the point decides). Where it is noise-limited (large ``k*``), a
-   choice by fit would chase the noise; the point's own wide-scale normal takes the network's
-   correction of that normal at its network neighbours instead.
+   normals, the ones its own neighbourhood supports about as well as the best (an inlier
+   score), so that points on either side of a crease take their own face's normal and
+   candidates on one face average out their errors (on the crease itself, in a clean cloud,
+   the plane through the point decides). Where it is noise-limited (large ``k*``), a choice by
+   fit would chase the noise; the mean of its neighbours' wide-scale normals takes the
+   network's correction of those normals at its network neighbours instead.
    **Face planes** (noisy clouds, ``Settings.face_planes``; experimental, off in the shipped
    qualities: they take a thin plate's two sides for noise about one plane): the planes of flat
    wide neighbourhoods nearby decide the normal of every point they explain, weighted by how well
@@ -615,6 +616,9 @@ REFINE_NEIGHBOURS = 8   # neighbours whose network normals decide whether a poin
 CREASE_SHORTLIST = 0.3
 CREASE_ANGLE = 20.0
 CREASE_WIDTH = 0.03
+#: the transfer's sharp branch blends its candidates with weights exp(SOFT_CHOICE (s - 1)), s a
+#: candidate's inlier score over the best's (a candidate at 0.9 of the best weighs e^-1 of it)
+SOFT_CHOICE = 10.0
 
 
 class _Clock:
@@ -798,15 +802,17 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     """Normals (R, 3) at non-network ``rows`` from their own k*-scale normal ``own`` and the
     network normals among their ``kt`` nearest neighbours.
 
-    Where the classical fit is sharp (k* below :data:`NOISE_LIMITED_K`) the row chooses among
-    its own normal, those network normals and those neighbours' own k*-scale normals: the one
-    whose plane (at the neighbourhood's median height) its ``ki`` nearest neighbours fit best,
-    by a Gaussian inlier score; so a point beside a crease takes its own face's normal. Where
-    shortlisted candidates far apart fit about as well (a point on the crease) and positions
-    are precise, the plane through the point itself decides (see :data:`CREASE_SHORTLIST`).
-    Where the fit is noise-limited, choosing
-    by fit would chase the noise; instead the network's correction of the k*-scale normal at
-    the network neighbours (mean of net - classical there) is added to the row's own normal.
+    Where the classical fit is sharp (k* below :data:`NOISE_LIMITED_K`) the row scores its own
+    normal, those network normals and those neighbours' own k*-scale normals by how well its
+    ``ki`` nearest neighbours fit each one's plane (at the neighbourhood's median height; a
+    Gaussian inlier score), and takes their mean weighted by how close each score comes to the
+    best's (:data:`SOFT_CHOICE`): a point beside a crease takes its own face's normal, and where
+    candidates on one face fit about as well their errors average out. Where shortlisted
+    candidates far apart fit about as well (a point on the crease) and positions are precise,
+    the plane through the point itself decides (see :data:`CREASE_SHORTLIST`).
+    Where the fit is noise-limited, choosing by fit would chase the noise; instead the mean of
+    the ``kt`` neighbours' k*-scale normals (the row's own among them) takes the network's
+    correction of the k*-scale normal at the network neighbours (mean of net - classical).
     """
     r = len(rows)
     noisy = ki >= NOISE_LIMITED_K
@@ -814,14 +820,13 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     nbt = nb[:, :kt]
     mask = have[nbt]
     if noisy:
-        ii, jj = np.nonzero(mask)
-        nk = np.zeros((r, kt, 3))
-        nk[ii, jj] = nks_of(nbt[ii, jj])
+        nk = nks_of(nbt)                                     # (R, kt, 3) the neighbours'
         nk *= np.where(np.einsum("rki,ri->rk", nk, own) < 0, -1.0, 1.0)[:, :, None]
         nt = netn[nbt]
         nt *= np.where(np.einsum("rki,rki->rk", nt, nk) < 0, -1.0, 1.0)[:, :, None]
         delta = ((nt - nk) * mask[:, :, None]).sum(axis=1)
-        return _unit(own + delta / np.maximum(mask.sum(axis=1), 1)[:, None])
+        base = _unit(nk.sum(axis=1))                         # k*-scale normals, their mean
+        return _unit(base + delta / np.maximum(mask.sum(axis=1), 1)[:, None])
     # candidates: the row's own normal, its neighbours' network normals and their own
     # k*-scale normals (a neighbour further into the row's face has a clean one)
     cands = np.concatenate([own[:, None, :], netn[nbt], nks_of(nbt)], axis=1)   # (R, C, 3)
@@ -834,7 +839,13 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     fit = np.exp(-((hgt - np.median(hgt, axis=2, keepdims=True)) / tau[:, :, None]) ** 2)
     fit = np.where(valid, fit.sum(axis=2), -np.inf)
     best = np.argmax(fit, axis=1)
-    out = cands[np.arange(r), best]
+    hard = cands[np.arange(r), best]
+    # the candidates weighed by how close their score comes to the best's (sign-aligned to it):
+    # neighbours on one face average out their noise, and where two faces fit about as well
+    # the answer hedges between them rather than guessing
+    w = np.exp(SOFT_CHOICE * (fit / np.maximum(fit[np.arange(r), best], 1e-300)[:, None] - 1.0))
+    w *= np.where(np.einsum("rci,ri->rc", cands, hard) < 0, -1.0, 1.0)
+    out = _unit(np.einsum("rc,rci->ri", w, cands))
     # a crease: candidates far apart fit the neighbourhood about as well (each face holds part
     # of it). Where positions are precise (clean clouds), the face the row lies on decides: the
     # shortlisted plane through the row itself that most neighbours lie on.
@@ -842,7 +853,7 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     a = np.flatnonzero(width >= 2.0 * sigma)
     if len(a):
         short = valid[a] & (fit[a] >= CREASE_SHORTLIST * fit[a, best[a]][:, None])
-        far = np.abs(np.einsum("aci,ai->ac", cands[a], out[a])) < np.cos(np.radians(CREASE_ANGLE))
+        far = np.abs(np.einsum("aci,ai->ac", cands[a], hard[a])) < np.cos(np.radians(CREASE_ANGLE))
         crease = (short & far).any(axis=1)
         a, short = a[crease], short[crease]
         own_plane = np.exp(-(hgt[a] / np.maximum(width[a], 1e-300)[:, None, None]) ** 2)
