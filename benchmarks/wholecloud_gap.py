@@ -63,8 +63,8 @@ class TransferSpy:
     def __enter__(self):
         self._orig = wc._transfer
 
-        def spy(index, rows, own, have, netn, nks_of, kt, ki, sigma, workers):
-            out = self._orig(index, rows, own, have, netn, nks_of, kt, ki, sigma, workers)
+        def spy(index, rows, own, have, netn, nks_of, kt, ki, sigma, workers, **kw):
+            out = self._orig(index, rows, own, have, netn, nks_of, kt, ki, sigma, workers, **kw)
             _, nb = index.query(rows, kt, workers=workers)
             self.rows.append(np.asarray(rows).copy())
             self.chosen.append(out.copy())

@@ -395,20 +395,20 @@ def _tilted(normal, degrees, n, rng):
     return v * np.sign(normal[2])
 
 
-def _transfer_on_a_plane(ki, network_share, seed=1):
+def _transfer_on_a_plane(ki, network_share, seed=1, degrees=4.0, pool=False):
     """The transfer at 200 points of a clean plane z = 0 whose candidate normals (the network's
-    and every point's own k*-scale normal) are each 4 deg off the truth in a random direction:
-    the answers' errors, and the rows' own normals' errors."""
+    and every point's own k*-scale normal) are each ``degrees`` off the truth in a random
+    direction: the answers' errors, and the rows' own normals' errors."""
     rng = np.random.default_rng(seed)
     pts = np.c_[rng.uniform(-1, 1, (5000, 2)), np.zeros(5000)]
     index = build_tree(pts)
     up = np.array([0.0, 0.0, 1.0])
-    netn = _tilted(up, 4.0, 5000, rng)
-    own_all = _tilted(up, 4.0, 5000, rng)
+    netn = _tilted(up, degrees, 5000, rng)
+    own_all = _tilted(up, degrees, 5000, rng)
     have = rng.random(5000) < network_share
     rows = np.flatnonzero(~have)[:200]
     out = wc._transfer(index, rows, own_all[rows], have, netn, lambda i: own_all[i], 16, ki,
-                       0.0, 1)
+                       0.0, 1, pool=pool)
     truth = np.tile(up, (len(rows), 1))
     return angle_errors(out, truth), angle_errors(own_all[rows], truth)
 
@@ -427,3 +427,23 @@ def test_the_noise_limited_transfer_starts_from_its_neighbours_mean():
     # the row's own one alone
     err, own = _transfer_on_a_plane(ki=wc.NOISE_LIMITED_K, network_share=0.0)
     assert np.median(err) < 2.0, np.median(err)
+
+
+def test_under_noise_the_transfer_pools_the_network_normals_with_the_wide_ones():
+    # network and wide normals both 8 deg off at random: pooled, the 16 neighbours' wide normals
+    # and the network's among them average out; adding the network's mean correction to the
+    # wide normals' mean adds the network's noise instead
+    pooled, _ = _transfer_on_a_plane(ki=wc.NOISE_LIMITED_K, network_share=0.3, degrees=8.0,
+                                     pool=True)
+    corrected, _ = _transfer_on_a_plane(ki=wc.NOISE_LIMITED_K, network_share=0.3, degrees=8.0)
+    assert np.median(pooled) < 0.6 * np.median(corrected), (pooled, corrected)
+
+
+def test_height_kurtosis_tells_noise_from_two_sheets():
+    plane = _noisy_plane(20000, 0.01, seed=3)
+    shell, _ = _thin_shell(20000, 0.03, seed=1)
+    idx = np.arange(0, 20000, 100)
+    noise = wc._height_kurtosis(build_tree(plane), idx, wc.NOISE_LIMITED_K, 1)
+    sheets = wc._height_kurtosis(build_tree(shell), idx, wc.NOISE_LIMITED_K, 1)
+    assert sheets < wc.TWO_SHEETS_KURTOSIS < noise, (sheets, noise)
+    assert abs(noise - 3.0) < 0.5 and sheets < 1.5

@@ -25,7 +25,10 @@ spends the network where it changes the answer and carries its accuracy to every
    score), so that points on either side of a crease take their own face's normal and
    candidates on one face average out their errors (on the crease itself, in a clean cloud,
    the plane through the point decides). Where it is noise-limited (large ``k*``), a choice by
-   fit would chase the noise; the mean of its neighbours' wide-scale normals takes the
+   fit would chase the noise: under noise, the point takes the mean of its neighbours'
+   wide-scale and network normals (all estimates of one noisy plane); where the wide scale
+   comes from two sheets a neighbourhood spans (a thin plate: the heights about the plane are
+   two-valued, not Gaussian), the mean of its neighbours' wide-scale normals takes the
    network's correction of those normals at its network neighbours instead.
    **Face planes** (noisy clouds, ``Settings.face_planes``; experimental, off in the shipped
    qualities: they take a thin plate's two sides for noise about one plane): the planes of flat
@@ -418,6 +421,9 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     ks = _choose_scale(c_normals, netn[cal])
     rep.k_star = SCALES[ks]
     sigma = float(np.sqrt(np.median(s_h2[ks])))             # noise (+ curvature) height
+    # noise-limited by noise, or by two sheets that a wide neighbourhood spans (a thin plate)
+    pool = SCALES[ks] >= NOISE_LIMITED_K and \
+        _height_kurtosis(index, cal, NOISE_LIMITED_K, workers) >= TWO_SHEETS_KURTOSIS
     wide = WideFit(index, ks, spacing, workers) \
         if settings.wide_fit and SCALES[ks] >= NOISE_LIMITED_K else None
     rep.wide_centres = 0 if wide is None else len(wide.centres)
@@ -519,7 +525,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         if len(rest):
             pos = rows[rest] if outer is None else np.searchsorted(outer, rows[rest])
             res[rest] = _transfer(index, rows[rest], o_nks[pos], have, netn, nks_of, kt, ki,
-                                  sigma, workers)
+                                  sigma, workers, pool=pool)
         out[sl] = res
         if bar is not None:
             bar(len(rows))
@@ -616,6 +622,11 @@ REFINE_NEIGHBOURS = 8   # neighbours whose network normals decide whether a poin
 CREASE_SHORTLIST = 0.3
 CREASE_ANGLE = 20.0
 CREASE_WIDTH = 0.03
+#: the heights of a neighbourhood about its plane have a kurtosis of 3 under Gaussian noise (1.8
+#: under uniform noise) and of 1 where it spans two parallel sheets (a plate a few point spacings
+#: thick); below this median over the calibration seeds at k = 160, a noise-limited k* is taken
+#: to come from such sheets, not from noise (see :func:`_transfer`'s ``pool``)
+TWO_SHEETS_KURTOSIS = 2.0
 #: the transfer's sharp branch blends its candidates with weights exp(SOFT_CHOICE (s - 1)), s a
 #: candidate's inlier score over the best's (a candidate at 0.9 of the best weighs e^-1 of it)
 SOFT_CHOICE = 10.0
@@ -777,6 +788,20 @@ class WideFit:
         return normals, variation
 
 
+def _height_kurtosis(index: KNNIndex, idx: np.ndarray, k: int, workers: int) -> float:
+    """The median over ``idx`` of the kurtosis (m4 / m2²) of the heights of each point's ``k``
+    nearest neighbours about their plane (0 where they all lie on it)."""
+    k = min(k, index.n_points)
+    _, nb = index.query_local(index.rank[idx], k, workers=workers)
+    loc = np.take(index.local_points, nb, axis=0)
+    loc -= loc.mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.matmul(loc.transpose(0, 2, 1), loc))
+    hgt = np.einsum("bki,bi->bk", loc, vec[:, :, 0])
+    m2 = np.mean(hgt ** 2, axis=1)
+    m4 = np.mean(hgt ** 4, axis=1)
+    return float(np.median(np.where(m2 > 0, m4 / np.maximum(m2, 1e-300) ** 2, 0.0)))
+
+
 def _disagreement(index: KNNIndex, rows: np.ndarray, k: int, have: np.ndarray,
                   netn: np.ndarray, workers: int) -> np.ndarray:
     """Per row, the smallest |cos| between a network normal among its ``k`` nearest neighbours
@@ -798,7 +823,7 @@ def _disagreement(index: KNNIndex, rows: np.ndarray, k: int, have: np.ndarray,
 
 def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarray,
               netn: np.ndarray, nks_of, kt: int, ki: int, sigma: float,
-              workers: int) -> np.ndarray:
+              workers: int, pool: bool = False) -> np.ndarray:
     """Normals (R, 3) at non-network ``rows`` from their own k*-scale normal ``own`` and the
     network normals among their ``kt`` nearest neighbours.
 
@@ -810,9 +835,11 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     candidates on one face fit about as well their errors average out. Where shortlisted
     candidates far apart fit about as well (a point on the crease) and positions are precise,
     the plane through the point itself decides (see :data:`CREASE_SHORTLIST`).
-    Where the fit is noise-limited, choosing by fit would chase the noise; instead the mean of
-    the ``kt`` neighbours' k*-scale normals (the row's own among them) takes the network's
-    correction of the k*-scale normal at the network neighbours (mean of net - classical).
+    Where the fit is noise-limited, choosing by fit would chase the noise; instead, with
+    ``pool`` (the cloud's noise is noise: :data:`TWO_SHEETS_KURTOSIS`), the mean of the ``kt``
+    neighbours' k*-scale normals (the row's own among them) and of the network normals among
+    them; without, the mean of the k*-scale normals takes the network's correction of the
+    k*-scale normal at the network neighbours (mean of net - classical).
     """
     r = len(rows)
     noisy = ki >= NOISE_LIMITED_K
@@ -824,6 +851,8 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
         nk *= np.where(np.einsum("rki,ri->rk", nk, own) < 0, -1.0, 1.0)[:, :, None]
         nt = netn[nbt]
         nt *= np.where(np.einsum("rki,rki->rk", nt, nk) < 0, -1.0, 1.0)[:, :, None]
+        if pool:            # noise: the network normals are more estimates of the same plane
+            return _unit(nk.sum(axis=1) + (nt * mask[:, :, None]).sum(axis=1))
         delta = ((nt - nk) * mask[:, :, None]).sum(axis=1)
         base = _unit(nk.sum(axis=1))                         # k*-scale normals, their mean
         return _unit(base + delta / np.maximum(mask.sum(axis=1), 1)[:, None])
