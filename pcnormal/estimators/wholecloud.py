@@ -622,10 +622,11 @@ REFINE_NEIGHBOURS = 8   # neighbours whose network normals decide whether a poin
 CREASE_SHORTLIST = 0.3
 CREASE_ANGLE = 20.0
 CREASE_WIDTH = 0.03
-#: the heights of a neighbourhood about its plane have a kurtosis of 3 under Gaussian noise (1.8
-#: under uniform noise) and of 1 where it spans two parallel sheets (a plate a few point spacings
-#: thick); below this median over the calibration seeds at k = 160, a noise-limited k* is taken
-#: to come from such sheets, not from noise (see :func:`_transfer`'s ``pool``)
+#: the heights of a neighbourhood about its plane have a kurtosis of 3 under Gaussian noise and
+#: of 1 where it spans two parallel sheets (a plate a few point spacings thick); below this
+#: median over the calibration seeds at k = 160, a noise-limited k* is taken to come from such
+#: sheets, not from noise (see :func:`_transfer`'s ``pool``). Uniform noise (1.8) counts as
+#: sheets: such a cloud keeps the network's correction instead of pooling
 TWO_SHEETS_KURTOSIS = 2.0
 #: the transfer's sharp branch blends its candidates with weights exp(SOFT_CHOICE (s - 1)), s a
 #: candidate's inlier score over the best's (a candidate at 0.9 of the best weighs e^-1 of it)
