@@ -447,3 +447,42 @@ def test_height_kurtosis_tells_noise_from_two_sheets():
     sheets = wc._height_kurtosis(build_tree(shell), idx, wc.NOISE_LIMITED_K, 1)
     assert sheets < wc.TWO_SHEETS_KURTOSIS < noise, (sheets, noise)
     assert abs(noise - 3.0) < 0.5 and sheets < 1.5
+
+
+def _crease(dense: int, seed: int, n: int = 3000, degrees: float = 60.0):
+    """Two faces meeting at the y axis: z = 0 for x < 0 (``n`` points) and a face rising at
+    ``degrees`` for x > 0 sampled ``dense`` times as densely; points, normals, and n."""
+    rng = np.random.default_rng(seed)
+    t = np.radians(degrees)
+    flat = np.c_[rng.uniform(-1, 0, n), rng.uniform(-1, 1, n), np.zeros(n)]
+    u, y = rng.uniform(0, 1, dense * n), rng.uniform(-1, 1, dense * n)
+    rising = np.c_[u * np.cos(t), y, u * np.sin(t)]
+    normals = np.r_[np.tile([0.0, 0.0, 1.0], (n, 1)),
+                    np.tile([-np.sin(t), 0.0, np.cos(t)], (dense * n, 1))]
+    return np.r_[flat, rising], normals, n
+
+
+def test_a_densely_sampled_face_does_not_outvote_a_sparse_one_at_a_crease():
+    # points of the sparse face within a neighbourhood of the crease, their candidates the exact
+    # normals of their neighbours' faces, positions a little noisy (the crease's own-plane test
+    # off): counted by point, the dense face fits more of each neighbourhood; counted by the
+    # surface each point stands for, the point's own face does
+    pts, nrm, n = _crease(dense=4, seed=0)
+    index = build_tree(pts)
+    d16, _ = index.query(np.arange(n), 16)
+    rows = np.flatnonzero((pts[:n, 0] > -d16[:, -1]) & (np.abs(pts[:n, 1]) < 0.8))
+    none = np.zeros(len(pts), dtype=bool)
+    out = wc._transfer(index, rows, nrm[rows], none, nrm, lambda i: nrm[i], 16, 16, 0.01, 1)
+    err = angle_errors(out, nrm[rows])
+    assert len(rows) > 100
+    assert np.median(err) < 1.5 and np.mean(err > 30) < 0.18, (np.median(err), np.mean(err > 30))
+
+
+def test_area_weights_follow_the_sampling_density_and_are_clipped():
+    pts, _, n = _crease(dense=4, seed=0)
+    index = build_tree(pts)
+    _, nb = index.query(np.array([0, n]), 16)
+    mixed = np.r_[nb[0, :8], nb[1, :8]][None]        # 8 sparse-face points, 8 dense-face ones
+    w = wc._area_weights(wc._areas(index, 1)(mixed))[0]
+    assert np.median(w[:8]) > 2.5 * np.median(w[8:])
+    assert w.max() <= wc.DENSITY_CLIP and w.min() >= 1 / wc.DENSITY_CLIP

@@ -510,6 +510,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     def nks_of(idx):
         return o_nks[idx if outer is None else np.searchsorted(outer, idx)]
 
+    area_of = _areas(index, workers)
     bar = tick("transfer", len(tg))
     for sl in batch_slices(len(tg), max(256, (1 << 20) // ki)):
         rows = tg[sl]
@@ -525,7 +526,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         if len(rest):
             pos = rows[rest] if outer is None else np.searchsorted(outer, rows[rest])
             res[rest] = _transfer(index, rows[rest], o_nks[pos], have, netn, nks_of, kt, ki,
-                                  sigma, workers, pool=pool)
+                                  sigma, workers, pool=pool, area_of=area_of)
         out[sl] = res
         if bar is not None:
             bar(len(rows))
@@ -631,6 +632,12 @@ TWO_SHEETS_KURTOSIS = 2.0
 #: the transfer's sharp branch blends its candidates with weights exp(SOFT_CHOICE (s - 1)), s a
 #: candidate's inlier score over the best's (a candidate at 0.9 of the best weighs e^-1 of it)
 SOFT_CHOICE = 10.0
+#: the sharp transfer counts each neighbour in a fit by the surface it stands for: the square of
+#: the distance to its DENSITY_K-th neighbour over the neighbourhood's mean, clipped to
+#: [1 / DENSITY_CLIP, DENSITY_CLIP], so that a densely sampled face does not outvote a sparse one
+#: by count alone (density stripes and gradients, scans)
+DENSITY_K = 16
+DENSITY_CLIP = 3.0
 
 
 class _Clock:
@@ -822,16 +829,40 @@ def _disagreement(index: KNNIndex, rows: np.ndarray, k: int, have: np.ndarray,
     return out
 
 
+def _areas(index: KNNIndex, workers: int) -> Callable[[np.ndarray], np.ndarray]:
+    """``area_of(idx)``: the squared distance of each point to its :data:`DENSITY_K`-th
+    neighbour (the surface it stands for, up to a constant), each point's queried once."""
+    area = np.full(index.n_points, np.nan)
+
+    def area_of(idx: np.ndarray) -> np.ndarray:
+        miss = np.unique(idx[np.isnan(area[idx])])
+        if len(miss):
+            dk, _ = index.query(miss, min(DENSITY_K, index.n_points), workers=workers)
+            area[miss] = dk[:, -1] ** 2
+        return area[idx]
+
+    return area_of
+
+
+def _area_weights(area: np.ndarray) -> np.ndarray:
+    """(R, k) weights of neighbourhoods whose points' areas are ``area`` (R, k): each over the
+    row's mean, clipped to [1 / :data:`DENSITY_CLIP`, :data:`DENSITY_CLIP`]."""
+    area = area / np.maximum(area.mean(axis=1, keepdims=True), 1e-300)
+    return np.clip(area, 1.0 / DENSITY_CLIP, DENSITY_CLIP)
+
+
 def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarray,
               netn: np.ndarray, nks_of, kt: int, ki: int, sigma: float,
-              workers: int, pool: bool = False) -> np.ndarray:
+              workers: int, pool: bool = False,
+              area_of: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> np.ndarray:
     """Normals (R, 3) at non-network ``rows`` from their own k*-scale normal ``own`` and the
     network normals among their ``kt`` nearest neighbours.
 
     Where the classical fit is sharp (k* below :data:`NOISE_LIMITED_K`) the row scores its own
     normal, those network normals and those neighbours' own k*-scale normals by how well its
     ``ki`` nearest neighbours fit each one's plane (at the neighbourhood's median height; a
-    Gaussian inlier score), and takes their mean weighted by how close each score comes to the
+    Gaussian inlier score, each neighbour counted by the surface it stands for:
+    :func:`_area_weights`), and takes their mean weighted by how close each score comes to the
     best's (:data:`SOFT_CHOICE`): a point beside a crease takes its own face's normal, and where
     candidates on one face fit about as well their errors average out. Where shortlisted
     candidates far apart fit about as well (a point on the crease) and positions are precise,
@@ -866,8 +897,10 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     loc -= np.take(cen, index.rank[rows], axis=0)[:, None, :]             # (R, ki, 3)
     tau = np.maximum(np.maximum(d[:, ki - 1:ki] * 0.1, 2.0 * sigma), 1e-300)   # (R, 1)
     hgt = np.einsum("rki,rci->rck", loc, cands)                            # (R, C, ki)
+    area_of = area_of or _areas(index, workers)
+    area = _area_weights(area_of(nb[:, :ki]))[:, None, :]                # (R, 1, ki)
     fit = np.exp(-((hgt - np.median(hgt, axis=2, keepdims=True)) / tau[:, :, None]) ** 2)
-    fit = np.where(valid, fit.sum(axis=2), -np.inf)
+    fit = np.where(valid, (fit * area).sum(axis=2), -np.inf)
     best = np.argmax(fit, axis=1)
     hard = cands[np.arange(r), best]
     # the candidates weighed by how close their score comes to the best's (sign-aligned to it):
@@ -888,6 +921,6 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
         a, short = a[crease], short[crease]
         own_plane = np.exp(-(hgt[a] / np.maximum(width[a], 1e-300)[:, None, None]) ** 2)
         # among the shortlist, the plane with the most neighbours on it (ties: the better fit)
-        own_plane = np.where(short, own_plane.sum(axis=2) + 1e-9 * fit[a], -np.inf)
+        own_plane = np.where(short, (own_plane * area[a]).sum(axis=2) + 1e-9 * fit[a], -np.inf)
         out[a] = cands[a, np.argmax(own_plane, axis=1)]
     return out
