@@ -510,7 +510,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     def nks_of(idx):
         return o_nks[idx if outer is None else np.searchsorted(outer, idx)]
 
-    area_of = _areas(index, workers)
+    area_of = _areas(index, workers, every=full)
     bar = tick("transfer", len(tg))
     for sl in batch_slices(len(tg), max(256, (1 << 20) // ki)):
         rows = tg[sl]
@@ -829,15 +829,23 @@ def _disagreement(index: KNNIndex, rows: np.ndarray, k: int, have: np.ndarray,
     return out
 
 
-def _areas(index: KNNIndex, workers: int) -> Callable[[np.ndarray], np.ndarray]:
+def _areas(index: KNNIndex, workers: int,
+           every: bool = False) -> Callable[[np.ndarray], np.ndarray]:
     """``area_of(idx)``: the squared distance of each point to its :data:`DENSITY_K`-th
-    neighbour (the surface it stands for, up to a constant), each point's queried once."""
+    neighbour (the surface it stands for, up to a constant), each point's queried once: all of
+    them now with ``every`` (a full run), else as they are asked for."""
+    k = min(DENSITY_K, index.n_points)
+    if every:
+        area = np.empty(index.n_points)
+        for sl in batch_slices(index.n_points, 1 << 18):
+            area[sl] = index.query(np.arange(sl.start, sl.stop), k, workers=workers)[0][:, -1] ** 2
+        return area.__getitem__
     area = np.full(index.n_points, np.nan)
 
     def area_of(idx: np.ndarray) -> np.ndarray:
         miss = np.unique(idx[np.isnan(area[idx])])
         if len(miss):
-            dk, _ = index.query(miss, min(DENSITY_K, index.n_points), workers=workers)
+            dk, _ = index.query(miss, k, workers=workers)
             area[miss] = dk[:, -1] ** 2
         return area[idx]
 
