@@ -510,7 +510,8 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     def nks_of(idx):
         return o_nks[idx if outer is None else np.searchsorted(outer, idx)]
 
-    area_of = _areas(index, workers, every=full)
+    # the sharp branch's fits weigh each neighbour by its area (noise-limited: no fits)
+    area_of = _areas(index, workers, every=full) if ki < NOISE_LIMITED_K else None
     bar = tick("transfer", len(tg))
     for sl in batch_slices(len(tg), max(256, (1 << 20) // ki)):
         rows = tg[sl]
