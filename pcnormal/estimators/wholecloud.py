@@ -64,7 +64,7 @@ import numpy as np
 
 from ..errors import PcnormalError
 from ..neighbours import KNNIndex, batch_slices
-from .classical import variation_of
+from .classical import pca_frames, variation_of
 
 __all__ = ["QUALITIES", "Settings", "WholeCloudReport", "settings_for", "whole_cloud_normals",
            "DEFAULT_TIME_BUDGET", "budget_patches", "plan_patches", "with_budget"]
@@ -804,8 +804,7 @@ def _height_kurtosis(index: KNNIndex, idx: np.ndarray, k: int, workers: int) -> 
     _, nb = index.query_local(index.rank[idx], k, workers=workers)
     loc = np.take(index.local_points, nb, axis=0)
     loc -= loc.mean(axis=1, keepdims=True)
-    _, vec = np.linalg.eigh(np.matmul(loc.transpose(0, 2, 1), loc))
-    hgt = np.einsum("bki,bi->bk", loc, vec[:, :, 0])
+    hgt = np.einsum("bki,bi->bk", loc, pca_frames(loc)[0][:, :, 2])
     m2 = np.mean(hgt ** 2, axis=1)
     m4 = np.mean(hgt ** 4, axis=1)
     return float(np.median(np.where(m2 > 0, m4 / np.maximum(m2, 1e-300) ** 2, 0.0)))
