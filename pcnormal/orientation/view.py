@@ -55,6 +55,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 from scipy.ndimage import binary_fill_holes
+from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from .sensor import CLEAR_COS, MIN_PIECE, fibonacci_sphere, hidden_share
@@ -275,24 +276,31 @@ def _scores(p: np.ndarray, g: np.ndarray, pc: np.ndarray, lab: np.ndarray, cand:
     """(share, kept) per candidate position (C, 3): the share of the points seen at a clear
     angle on their piece's majority side (``pc``: piece, 0..m-1), and how much of each part
     (``lab``) already faces it with one sign (1: no piece to re-sign), both over all points."""
-    m, n_lab = int(pc.max()) + 1, int(lab.max()) + 1
+    n = len(p)
+    rows = np.arange(n)
+    # per piece and per part, the sum of a per-point column: a sparse one-hot product (the
+    # counts are whole numbers, exact in float64)
+    piece_of = csr_matrix((np.ones(n), (pc, rows)), shape=(int(pc.max()) + 1, n))
+    part_of = csr_matrix((np.ones(n), (lab, rows)), shape=(int(lab.max()) + 1, n))
     gp = np.einsum("ij,ij->i", g, p)[:, None]
     pp = np.einsum("ij,ij->i", p, p)[:, None]
     share, kept = np.empty(len(cand)), np.empty(len(cand))
     for s in range(0, len(cand), _BATCH):
         v = cand[s:s + _BATCH]  # (B, 3): cosines of all sampled points at once, (n, B)
-        dist = np.sqrt(np.maximum(pp - 2 * p @ v.T + np.einsum("ij,ij->i", v, v), 1e-300))
-        c = (g @ v.T - gp) / dist
-        clear = np.abs(c) >= CLEAR_COS
-        faces = clear & (c > 0)
-        slot = (pc[:, None] + m * np.arange(len(v))).ravel()  # (piece, candidate) pairs
-        f = np.bincount(slot, weights=faces.ravel(), minlength=m * len(v)).reshape(len(v), m)
-        t = np.bincount(slot, weights=clear.ravel(), minlength=m * len(v)).reshape(len(v), m)
-        share[s:s + len(v)] = np.maximum(f, t - f).sum(axis=1) / len(p)
-        slot = (lab[:, None] + n_lab * np.arange(len(v))).ravel()
-        w = (2.0 * faces - clear).ravel()
-        kept[s:s + len(v)] = np.abs(np.bincount(slot, weights=w, minlength=n_lab * len(v))
-                                    .reshape(len(v), n_lab)).sum(axis=1) / len(p)
+        dist = p @ v.T                           # in place: pp - 2 p.v + v.v, then its root
+        dist *= -2.0
+        dist += pp
+        dist += np.einsum("ij,ij->i", v, v)
+        np.sqrt(np.maximum(dist, 1e-300, out=dist), out=dist)
+        c = g @ v.T
+        c -= gp
+        c /= dist
+        clear = (np.abs(c) >= CLEAR_COS).astype(np.float64)
+        faces = clear * (c > 0)
+        f = piece_of @ faces                     # (m, B): per piece, points facing v
+        t = piece_of @ clear                     # seen at a clear angle
+        share[s:s + len(v)] = np.maximum(f, t - f).sum(axis=0) / n
+        kept[s:s + len(v)] = np.abs(part_of @ (2.0 * faces - clear)).sum(axis=0) / n
     return share, kept
 
 
