@@ -140,8 +140,10 @@ def test_bad_quality_is_one_clear_error():
 def test_exact_is_per_point_inference_and_default_matches_its_targets():
     pts, _ = sphere(400, seed=8)
     exact = estimate(pts, method="mambahfit", quality="exact", precision="fp32")
-    every = estimate(pts, method="mambahfit", query_indices=np.arange(400), precision="fp32")
-    assert np.array_equal(exact, every)
+    # per-point inference: a point's answer does not depend on the others asked for with it
+    some = np.arange(7, 400, 13)
+    every = estimate(pts, method="mambahfit", query_indices=some, precision="fp32")
+    assert np.array_equal(exact[some], every)
     rep = wc.WholeCloudReport()
     whole = estimate(pts, method="mambahfit", precision="fp32", report=rep)
     assert 0 < rep.n_network < 400
@@ -149,7 +151,7 @@ def test_exact_is_per_point_inference_and_default_matches_its_targets():
     part = estimate(pts, method="mambahfit", precision="fp32", query_indices=q, whole_cloud=True)
     assert np.allclose(part, whole[q], atol=1e-6)
     per_point = estimate(pts, method="mambahfit", precision="fp32", query_indices=q)
-    assert np.array_equal(per_point, every[q])   # --query-indices keeps the per-point meaning
+    assert np.array_equal(per_point, exact[q])   # --query-indices keeps the per-point meaning
 
 
 def test_shares_fall_with_density_and_fast_is_capped():
