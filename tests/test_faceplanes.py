@@ -98,13 +98,81 @@ def test_on_a_noisy_cube_the_default_keeps_the_faces_and_their_edges():
     pca = angle_errors(classical.pca_normals(pts, k=150), nrm)
     flat = edge > 0.08
     beside = (edge > 0.025) & (edge < 0.08)                   # 5 to 15 noise heights off
-    assert np.median(err[flat]) < np.median(pca[flat]) < np.median(err_off[flat])
+    # on the faces both beat PCA at k = 150 (without the planes: the transfer's wide plane
+    # within the noise, :data:`wholecloud.FLAT_K`), the planes most
+    assert np.median(err[flat]) < np.median(err_off[flat]) < np.median(pca[flat])
     assert np.percentile(err[beside], 90) < 3.0 < np.percentile(err_off[beside], 90)
     # nearer the edge the faces blend (hedged, not guessed): few points take the other face
     assert np.mean(err > 80) < 0.005 < np.mean(err_off > 80)
     # not spent where the planes decide: the crease between network points is no longer
     # refined (the planes carry it), and fewer points by score
     assert rep.n_refined < 0.25 * rep_off.n_refined and rep.n_network < 0.9 * rep_off.n_network
+
+
+def test_on_a_noisy_face_the_transfer_takes_a_wide_plane_within_the_noise(monkeypatch):
+    pts, nrm, edge, _ = noisy_cube(40000, 0.003, seed=5)
+    settings = wc.settings_for("balanced")
+    out, rep = _cube_run(settings, pts, Oracle(nrm))
+    assert rep.k_star < wc.NOISE_LIMITED_K                    # the sharp transfer
+    monkeypatch.setattr(wc, "FLAT_NOISE", 0.0)                # no plane within the noise
+    off, _ = _cube_run(settings, pts, Oracle(nrm))
+    err, err_off = angle_errors(out, nrm), angle_errors(off, nrm)
+    pca = angle_errors(classical.pca_normals(pts, k=150), nrm)
+    flat = edge > 0.08                       # 320 neighbours reach about 0.05 from a point
+    assert np.median(err[flat]) < 0.5 * np.median(pca[flat]) < 0.5 * np.median(err_off[flat])
+    # beside the edge the wide plane would straddle it: the rule steps aside there
+    beside = (edge > 0.01) & (edge < 0.04)
+    assert np.percentile(err[beside], 90) < np.percentile(err_off[beside], 90) + 0.5
+
+
+@pytest.mark.parametrize("tilt, taken", [(3.0, True), (30.0, False)])
+def test_a_wide_plane_refines_the_answer_and_never_overturns_it(tilt, taken, monkeypatch):
+    # every wide plane said to lie within the noise, but tilted from the truth: one a few
+    # degrees off is taken, one far off (a noisy strip narrower than the neighbourhood fits
+    # heights within the noise about a plane that is not the surface's) is left alone
+    pts, nrm, edge, _ = noisy_cube(20000, 0.003, seed=5)
+    settings = wc.settings_for("balanced")
+    monkeypatch.setattr(wc, "FLAT_NOISE", 0.0)
+    plain, _ = _cube_run(settings, pts, Oracle(nrm))
+    a = np.radians(tilt)
+    side = np.cross(nrm, [1.0, 2.0, 3.0])
+    tilted = np.cos(a) * nrm + np.sin(a) * side / np.linalg.norm(side, axis=1, keepdims=True)
+    monkeypatch.setattr(wc._FlatPlanes, "__call__",
+                        lambda self, rows: (tilted[rows], np.ones(len(rows), bool)))
+    out, rep = _cube_run(settings, pts, Oracle(nrm))
+    moved = angle_errors(out, plain) > 1e-3
+    if taken:
+        assert moved.mean() > 0.3
+        assert np.allclose(angle_errors(out[moved], nrm[moved]), tilt, atol=1e-3)
+    else:       # only answers already about as far off move: none near the truth
+        assert moved.mean() < 0.01 and not moved[angle_errors(plain, nrm) < 15.0].any()
+
+
+def test_a_wide_plane_decides_only_where_positions_are_noisy_and_the_surface_flat():
+    pts, nrm = box(20000, seed=7)                             # clean: the crease choice decides
+    index = build_tree(pts)
+    h2 = wc.multiscale_pca(index, np.arange(0, len(pts), 5))[2]
+    spacing = float(np.median(index.query(np.arange(0, len(pts), 10), 16)[0][:, -1])) / 2.0
+    assert wc._flat_planes(index, 16, spacing, h2, workers=1) is None
+    pts, nrm = sphere(20000, seed=8)                          # noisy, but curved at 320 points
+    pts = pts + np.random.default_rng(9).normal(0, 0.004, pts.shape)
+    index = build_tree(pts)
+    h2 = wc.multiscale_pca(index, np.arange(0, len(pts), 5))[2]
+    spacing = float(np.median(index.query(np.arange(0, len(pts), 10), 16)[0][:, -1])) / 2.0
+    flat = wc._flat_planes(index, 16, spacing, h2, workers=1)
+    assert flat is not None
+    assert flat(np.arange(0, len(pts), 7))[1].mean() < 0.05
+    # a noisy plane: within the noise nearly everywhere, and its normal is the plane's
+    plane = np.random.default_rng(0).uniform(-1, 1, (20000, 3)) * [1, 1, 0]
+    plane[:, 2] = np.random.default_rng(1).normal(0, 0.01, len(plane))
+    index = build_tree(plane)
+    h2 = wc.multiscale_pca(index, np.arange(0, len(plane), 5))[2]
+    spacing = float(np.median(index.query(np.arange(0, len(plane), 10), 16)[0][:, -1])) / 2.0
+    flat = wc._flat_planes(index, 16, spacing, h2, workers=1)
+    inner = np.flatnonzero(np.abs(plane[:, :2]).max(axis=1) < 0.8)
+    normals, within = flat(inner)
+    assert within.mean() > 0.9
+    assert np.median(angle_errors(normals[within], np.array([[0.0, 0.0, 1.0]]))) < 0.5
 
 
 def test_a_clean_cloud_and_a_curved_noisy_one_are_left_to_the_transfer():

@@ -24,12 +24,15 @@ spends the network where it changes the answer and carries its accuracy to every
    normals, the ones its own neighbourhood supports about as well as the best (an inlier
    score), so that points on either side of a crease take their own face's normal and
    candidates on one face average out their errors (on the crease itself, in a clean cloud,
-   the plane through the point decides). Where it is noise-limited (large ``k*``), a choice by
-   fit would chase the noise: under noise, the point takes the mean of its neighbours'
-   wide-scale and network normals (all estimates of one noisy plane); where the wide scale
-   comes from two sheets a neighbourhood spans (a thin plate: the heights about the plane are
-   two-valued, not Gaussian), the mean of its neighbours' wide-scale normals takes the
-   network's correction of those normals at its network neighbours instead.
+   the plane through the point decides; in a noisy one, a point whose wide neighbourhood of
+   :data:`FLAT_K` points lies on a plane within the noise takes that plane's normal, which
+   averages more noise away than the ``k*``-scale fits, where it agrees with the answer).
+   Where it is noise-limited (large ``k*``), a choice by fit would chase the noise: under
+   noise, the point takes the mean of its neighbours' wide-scale and network normals (all
+   estimates of one noisy plane); where the wide scale comes from two sheets a neighbourhood
+   spans (a thin plate: the heights about the plane are two-valued, not Gaussian), the mean
+   of its neighbours' wide-scale normals takes the network's correction of those normals at
+   its network neighbours instead.
    **Face planes** (noisy clouds, ``Settings.face_planes``; experimental, off in the shipped
    qualities: they take a thin plate's two sides for noise about one plane): the planes of flat
    wide neighbourhoods nearby decide the normal of every point they explain, weighted by how well
@@ -512,6 +515,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
 
     # the sharp branch's fits weigh each neighbour by its area (noise-limited: no fits)
     area_of = _areas(index, workers, every=full) if ki < NOISE_LIMITED_K else None
+    flat = _flat_planes(index, ki, spacing, s_h2, workers) if ki < NOISE_LIMITED_K else None
     bar = tick("transfer", len(tg))
     for sl in batch_slices(len(tg), max(256, (1 << 20) // ki)):
         rows = tg[sl]
@@ -527,7 +531,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         if len(rest):
             pos = rows[rest] if outer is None else np.searchsorted(outer, rows[rest])
             res[rest] = _transfer(index, rows[rest], o_nks[pos], have, netn, nks_of, kt, ki,
-                                  sigma, workers, pool=pool, area_of=area_of)
+                                  sigma, workers, pool=pool, area_of=area_of, flat=flat)
         out[sl] = res
         if bar is not None:
             bar(len(rows))
@@ -639,6 +643,17 @@ SOFT_CHOICE = 10.0
 #: by count alone (density stripes and gradients, scans)
 DENSITY_K = 16
 DENSITY_CLIP = 3.0
+#: the sharp transfer's wide plane: where positions are too noisy for the crease choice and a
+#: point's FLAT_K-neighbourhood lies on a plane within the noise (its mean squared height at most
+#: FLAT_NOISE times the cloud's noise height squared, :func:`_noise_height`), that plane's normal
+#: is the point's: on a noisy face it averages FLAT_K points' noise where the k*-scale fits
+#: average k* (a noisy cube: flat-face median error 1.9 -> 0.5 deg). It refines the answer, never
+#: overturns it: a plane more than FLAT_AGREE degrees from the point's answer is left alone (a
+#: strip of surface narrower than the neighbourhood, a noisy thin blade: heights within the
+#: noise about a plane that is not the surface's)
+FLAT_K = 320
+FLAT_NOISE = 1.5
+FLAT_AGREE = 10.0
 
 
 class _Clock:
@@ -775,9 +790,10 @@ class WideFit:
                 self.means[i, jj] = mu + origin
         self.done[j] = True
 
-    def fit(self, idx: np.ndarray):
+    def fit(self, idx: np.ndarray, heights: bool = False):
         """Normals (S, Q, 3) and surface variation (S, Q) at cloud indices ``idx`` for the
-        two scales (k* and the one below it)."""
+        two scales (k* and the one below it); with ``heights``, also the mean squared height
+        about each plane (S, Q)."""
         index = self.index
         m = min(WIDE_CENTRES, len(self.centres))
         at = index.local_points[index.rank[idx]]
@@ -790,11 +806,13 @@ class WideFit:
         w = _centred_weights(w, self.mean[j] - at[:, None, :], across, self.edge)
         normals = np.empty((len(self.scales), len(idx), 3))
         variation = np.empty((len(self.scales), len(idx)))
+        height2 = np.empty((len(self.scales), len(idx)))
         for i in range(len(self.scales)):
             val, vec = _blend(w, self.cov[i][j])
             normals[i] = vec[:, :, 0]
             variation[i] = variation_of(val)
-        return normals, variation
+            height2[i] = np.clip(val[:, 0], 0, None)
+        return (normals, variation, height2) if heights else (normals, variation)
 
 
 def _height_kurtosis(index: KNNIndex, idx: np.ndarray, k: int, workers: int) -> float:
@@ -859,10 +877,36 @@ def _area_weights(area: np.ndarray) -> np.ndarray:
     return np.clip(area, 1.0 / DENSITY_CLIP, DENSITY_CLIP)
 
 
+class _FlatPlanes:
+    """The wide plane of :data:`FLAT_K` neighbours at any point (from a :class:`WideFit`'s
+    centre moments) and the noise it is judged against."""
+
+    def __init__(self, wide: "WideFit", noise: float):
+        self.wide, self.noise = wide, noise
+
+    def __call__(self, rows: np.ndarray):
+        """(normals (R, 3), mask (R,)): the wide planes at ``rows``, and where one lies within
+        the noise."""
+        normals, _, height2 = self.wide.fit(rows, heights=True)
+        return normals[-1], height2[-1] <= FLAT_NOISE * self.noise ** 2
+
+
+def _flat_planes(index: KNNIndex, ki: int, spacing: float, h2: np.ndarray,
+                 workers: int) -> Optional[_FlatPlanes]:
+    """:class:`_FlatPlanes` for the sharp transfer of a noisy cloud (noise height, from the
+    sample's heights ``h2``, above half the crease choice's width at a typical ``ki``-radius:
+    positions cannot pick a face), else None (a clean cloud: the crease choice decides)."""
+    noise = _noise_height(h2, index.n_points)
+    if not 2.0 * noise > CREASE_WIDTH * 2.0 * spacing * np.sqrt(ki / 16):
+        return None
+    return _FlatPlanes(WideFit(index, SCALES.index(FLAT_K), spacing, workers), noise)
+
+
 def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarray,
               netn: np.ndarray, nks_of, kt: int, ki: int, sigma: float,
               workers: int, pool: bool = False,
-              area_of: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> np.ndarray:
+              area_of: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+              flat: Optional[_FlatPlanes] = None) -> np.ndarray:
     """Normals (R, 3) at non-network ``rows`` from their own k*-scale normal ``own`` and the
     network normals among their ``kt`` nearest neighbours.
 
@@ -874,7 +918,8 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     best's (:data:`SOFT_CHOICE`): a point beside a crease takes its own face's normal, and where
     candidates on one face fit about as well their errors average out. Where shortlisted
     candidates far apart fit about as well (a point on the crease) and positions are precise,
-    the plane through the point itself decides (see :data:`CREASE_SHORTLIST`).
+    the plane through the point itself decides (see :data:`CREASE_SHORTLIST`); where they are
+    not, a wide plane within the noise (``flat``, :data:`FLAT_K`) decides where there is one.
     Where the fit is noise-limited, choosing by fit would chase the noise; instead, with
     ``pool`` (the cloud's noise is noise: :data:`TWO_SHEETS_KURTOSIS`), the mean of the ``kt``
     neighbours' k*-scale normals (the row's own among them) and of the network normals among
@@ -931,4 +976,11 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
         # among the shortlist, the plane with the most neighbours on it (ties: the better fit)
         own_plane = np.where(short, (own_plane * area[a]).sum(axis=2) + 1e-9 * fit[a], -np.inf)
         out[a] = cands[a, np.argmax(own_plane, axis=1)]
+    if flat is not None:
+        # a noisy face: where the crease choice cannot apply, a wide plane within the noise
+        b = np.flatnonzero(width < 2.0 * flat.noise)
+        if len(b):
+            normals, within = flat(rows[b])
+            within &= _abs_cos(normals, out[b]) >= np.cos(np.radians(FLAT_AGREE))
+            out[b[within]] = normals[within]
     return out
