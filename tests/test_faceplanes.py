@@ -114,6 +114,9 @@ def test_on_a_noisy_face_the_transfer_takes_a_wide_plane_within_the_noise(monkey
     settings = wc.settings_for("balanced")
     out, rep = _cube_run(settings, pts, Oracle(nrm))
     assert rep.k_star < wc.NOISE_LIMITED_K                    # the sharp transfer
+    targets = np.random.default_rng(7).choice(len(pts), 60, replace=False)
+    part = wc.whole_cloud_normals(pts, Oracle(nrm), settings, targets=targets)
+    assert np.array_equal(part, out[targets])                 # the planes' moments as needed
     monkeypatch.setattr(wc, "FLAT_NOISE", 0.0)                # no plane within the noise
     off, _ = _cube_run(settings, pts, Oracle(nrm))
     err, err_off = angle_errors(out, nrm), angle_errors(off, nrm)
