@@ -151,27 +151,26 @@ def test_a_wide_plane_refines_the_answer_and_never_overturns_it(tilt, taken, mon
         assert moved.mean() < 0.01 and not moved[angle_errors(plain, nrm) < 15.0].any()
 
 
+def _flat_planes_of(pts):
+    """The transfer's wide planes for ``pts`` (at 16 inlier neighbours), or None."""
+    index = build_tree(pts)
+    h2 = wc.multiscale_pca(index, np.arange(0, len(pts), 5))[2]
+    spacing = float(np.median(index.query(np.arange(0, len(pts), 10), 16)[0][:, -1])) / 2.0
+    return wc._flat_planes(index, 16, spacing, h2, workers=1)
+
+
 def test_a_wide_plane_decides_only_where_positions_are_noisy_and_the_surface_flat():
     pts, nrm = box(20000, seed=7)                             # clean: the crease choice decides
-    index = build_tree(pts)
-    h2 = wc.multiscale_pca(index, np.arange(0, len(pts), 5))[2]
-    spacing = float(np.median(index.query(np.arange(0, len(pts), 10), 16)[0][:, -1])) / 2.0
-    assert wc._flat_planes(index, 16, spacing, h2, workers=1) is None
+    assert _flat_planes_of(pts) is None
     pts, nrm = sphere(20000, seed=8)                          # noisy, but curved at 320 points
     pts = pts + np.random.default_rng(9).normal(0, 0.004, pts.shape)
-    index = build_tree(pts)
-    h2 = wc.multiscale_pca(index, np.arange(0, len(pts), 5))[2]
-    spacing = float(np.median(index.query(np.arange(0, len(pts), 10), 16)[0][:, -1])) / 2.0
-    flat = wc._flat_planes(index, 16, spacing, h2, workers=1)
+    flat = _flat_planes_of(pts)
     assert flat is not None
     assert flat(np.arange(0, len(pts), 7))[1].mean() < 0.05
     # a noisy plane: within the noise nearly everywhere, and its normal is the plane's
     plane = np.random.default_rng(0).uniform(-1, 1, (20000, 3)) * [1, 1, 0]
     plane[:, 2] = np.random.default_rng(1).normal(0, 0.01, len(plane))
-    index = build_tree(plane)
-    h2 = wc.multiscale_pca(index, np.arange(0, len(plane), 5))[2]
-    spacing = float(np.median(index.query(np.arange(0, len(plane), 10), 16)[0][:, -1])) / 2.0
-    flat = wc._flat_planes(index, 16, spacing, h2, workers=1)
+    flat = _flat_planes_of(plane)
     inner = np.flatnonzero(np.abs(plane[:, :2]).max(axis=1) < 0.8)
     normals, within = flat(inner)
     assert within.mean() > 0.9

@@ -592,7 +592,7 @@ def _face_planes(settings: Settings, index: KNNIndex, ks: int, spacing: float, s
         return None
     sigma = min(sigma, _noise_height(h2, index.n_points))
     ki = min(max(settings.inlier_k, SCALES[ks]), index.n_points)
-    if 2.0 * sigma <= CREASE_WIDTH * 2.0 * spacing * np.sqrt(ki / 16):
+    if not _positions_blurred(sigma, spacing, ki):
         return None
     top = len(SCALES) - 1
     wide = wide if wide is not None and wide.scales[-1] == SCALES[top] \
@@ -610,6 +610,13 @@ def _face_planes(settings: Settings, index: KNNIndex, ks: int, spacing: float, s
     if disagreement(planes.normals(at, own, own)) >= PLANES_MARGIN * disagreement(own):
         return None
     return planes
+
+
+def _positions_blurred(noise: float, spacing: float, ki: int) -> bool:
+    """Whether a noise height ``noise`` hides which face a point lies on: twice it above the
+    crease choice's width (:data:`CREASE_WIDTH`) at the typical radius of ``ki`` neighbours
+    (16 neighbours: 2 ``spacing``)."""
+    return bool(2.0 * noise > CREASE_WIDTH * 2.0 * spacing * np.sqrt(ki / 16))
 
 
 def _explained(planes, index: KNNIndex, idx: np.ndarray) -> np.ndarray:
@@ -897,7 +904,7 @@ def _flat_planes(index: KNNIndex, ki: int, spacing: float, h2: np.ndarray,
     sample's heights ``h2``, above half the crease choice's width at a typical ``ki``-radius:
     positions cannot pick a face), else None (a clean cloud: the crease choice decides)."""
     noise = _noise_height(h2, index.n_points)
-    if not 2.0 * noise > CREASE_WIDTH * 2.0 * spacing * np.sqrt(ki / 16):
+    if not _positions_blurred(noise, spacing, ki):
         return None
     return _FlatPlanes(WideFit(index, SCALES.index(FLAT_K), spacing, workers), noise)
 
