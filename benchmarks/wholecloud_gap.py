@@ -2,7 +2,7 @@
 
     python benchmarks/wholecloud_gap.py DIR [--list testset_all.txt] [--max-queries 50]
         [--quality balanced] [--time-budget SECONDS --rate PATCHES_PER_S] [--cache DIR]
-        [--json OUT]
+        [--json OUT] [--face-planes]
 
 DIR is a PCPNet-layout benchmark (``pcnormal make-dataset --benchmark``). For each cloud the
 default runs at its first ``--max-queries`` ``.pidx`` points (``whole_cloud_normals(targets=...)``,
@@ -32,6 +32,7 @@ is missing around those points. Not a speed benchmark.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import collections
 import json
 import sys
@@ -129,6 +130,7 @@ def measure(directory: Path, name: str, n_queries: int, settings: wc.Settings, c
                 cls[j] = "sharp, fine"
     return {"name": name, "category": category_of(name), "shape": base_name(name),
             "k_star": rep.k_star, "network_share": rep.network_share,
+            "face_planes": rep.face_planes,
             "network": e_net.tolist(), "default": e_def.tolist(), "class": cls.tolist(),
             "network_neighbours": n_net.tolist(), "oracle_network": oracle_net.tolist(),
             "oracle_all": oracle_all.tolist()}
@@ -188,10 +190,14 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path(".wholecloud_cache"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="per-query records, one per line")
+    ap.add_argument("--face-planes", action="store_true",
+                    help="with the experimental face planes (estimate(..., face_planes=True))")
     a = ap.parse_args()
     if (a.time_budget is None) != (a.rate is None):
         ap.error("--time-budget and --rate go together")
     settings = wc.with_budget(wc.settings_for(a.quality), a.time_budget, a.rate)
+    if a.face_planes:
+        settings = dataclasses.replace(settings, face_planes=True)
     names = (a.dir / a.list).read_text().split()
     results = []
     out = a.json.open("w") if a.json else None

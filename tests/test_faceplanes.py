@@ -189,3 +189,15 @@ def test_a_clean_cloud_and_a_curved_noisy_one_are_left_to_the_transfer():
     b, _ = _cube_run(replace(settings, face_planes=False), pts, Oracle(nrm))
     # a sphere has no flat neighbourhood at the wide scale: the answers barely move
     assert np.percentile(angle_errors(a, b), 99) < 0.5
+
+
+def test_a_thin_plate_is_two_sheets_not_noise_and_keeps_no_face_planes():
+    # a clean plate two spacings thick (1002_tray_bottom in the training meshes): its wide
+    # neighbourhoods' heights are two-valued, not noise about one plane, so the planes stay off
+    # (with them its rim took the sides' normal there: 0.74 -> 12.64 deg)
+    pts, nrm = box(30000, size=(1.0, 1.0, 0.02), seed=3)
+    settings = replace(wc.settings_for("balanced"), face_planes=True)
+    a, rep = _cube_run(settings, pts, Oracle(nrm))
+    b, _ = _cube_run(replace(settings, face_planes=False), pts, Oracle(nrm))
+    assert rep.k_star >= wc.NOISE_LIMITED_K and not rep.face_planes
+    assert np.array_equal(a, b)

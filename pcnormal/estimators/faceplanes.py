@@ -22,8 +22,10 @@ off half the time there). Where no flat neighbourhood is near (curved surfaces) 
 stands.
 
 Experimental: off in the shipped qualities (``Settings.face_planes``; ``pcnormal.estimate(...,
-face_planes=True)``). A plate a few point spacings thick reads as noise about one plane, and its
-rim then takes its sides' normal (docs/wholecloud.md, "Noisy sharp edges").
+face_planes=True)``): on the benchmarks' noisy man-made shapes they lose about as much as they
+win (docs/wholecloud.md, "Noisy sharp edges"). A plate a few point spacings thick would read as
+noise about one plane (its rim then takes its sides' normal); the whole-cloud pipeline keeps them
+off there (two-valued heights, ``wholecloud.TWO_SHEETS_KURTOSIS``).
 """
 from __future__ import annotations
 

@@ -425,13 +425,16 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
     rep.k_star = SCALES[ks]
     sigma = float(np.sqrt(np.median(s_h2[ks])))             # noise (+ curvature) height
     # noise-limited by noise, or by two sheets that a wide neighbourhood spans (a thin plate)
-    pool = SCALES[ks] >= NOISE_LIMITED_K and \
-        _height_kurtosis(index, cal, NOISE_LIMITED_K, workers) >= TWO_SHEETS_KURTOSIS
+    noise_limited = SCALES[ks] >= NOISE_LIMITED_K
+    sheets = (noise_limited or settings.face_planes) and \
+        _height_kurtosis(index, cal, NOISE_LIMITED_K, workers) < TWO_SHEETS_KURTOSIS
+    pool = noise_limited and not sheets
     wide = WideFit(index, ks, spacing, workers) \
         if settings.wide_fit and SCALES[ks] >= NOISE_LIMITED_K else None
     rep.wide_centres = 0 if wide is None else len(wide.centres)
-    planes = _face_planes(settings, index, ks, spacing, sigma, s_h2, wide, workers, cal,
-                          netn[cal], c_normals[ks])
+    planes = None if sheets else \
+        _face_planes(settings, index, ks, spacing, sigma, s_h2, wide, workers, cal, netn[cal],
+                     c_normals[ks])
     rep.face_planes = planes is not None
     s_score = _features(index, scored, ks, workers, wide=wide)[1]
     s_explained = None if planes is None else _explained(planes, index, scored)
@@ -577,6 +580,8 @@ def _face_planes(settings: Settings, index: KNNIndex, ks: int, spacing: float, s
                  net: np.ndarray, fit: np.ndarray):
     """The :class:`~pcnormal.estimators.faceplanes.FacePlanes` of a noisy cloud whose network
     confirms them, else None (a clean cloud, a curved one, or ``settings.face_planes`` off).
+    The caller does not ask for a thin plate (heights two-valued, :data:`TWO_SHEETS_KURTOSIS`):
+    its two sides are not noise about one plane.
 
     Noisy: the network agrees best with a classical fit wider than the smallest (k* > 12), and
     the crease choice's width (:data:`CREASE_WIDTH` × the transfer's neighbourhood radius) is
@@ -638,8 +643,9 @@ CREASE_WIDTH = 0.03
 #: the heights of a neighbourhood about its plane have a kurtosis of 3 under Gaussian noise and
 #: of 1 where it spans two parallel sheets (a plate a few point spacings thick); below this
 #: median over the calibration seeds at k = 160, a noise-limited k* is taken to come from such
-#: sheets, not from noise (see :func:`_transfer`'s ``pool``). Uniform noise (1.8) counts as
-#: sheets: such a cloud keeps the network's correction instead of pooling
+#: sheets, not from noise (see :func:`_transfer`'s ``pool``), and the face planes stay off
+#: (:func:`_face_planes`). Uniform noise (1.8) counts as sheets: such a cloud keeps the
+#: network's correction instead of pooling
 TWO_SHEETS_KURTOSIS = 2.0
 #: the transfer's sharp branch blends its candidates with weights exp(SOFT_CHOICE (s - 1)), s a
 #: candidate's inlier score over the best's (a candidate at 0.9 of the best weighs e^-1 of it)
