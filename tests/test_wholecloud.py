@@ -228,6 +228,21 @@ def test_a_clean_thin_shell_keeps_the_wide_scale():
     assert np.sqrt(np.mean(err ** 2)) < 3.0 < np.sqrt(np.mean(small ** 2)) / 3
 
 
+def test_a_thin_plates_rim_gets_the_network_and_its_sides_keep_their_normal():
+    # a clean plate two spacings thick calibrates to a noise-limited k* (small fits straddle
+    # both sides), whose fit does not see the rim: the score's rim term puts the network there,
+    # and the sides beside the rim do not take its correction (before: the rim took the sides'
+    # normal, median 89.5 deg)
+    pts, nrm = box(30000, size=(1.0, 1.0, 0.02), seed=3)
+    out, rep, _ = run(pts, nrm, wc.settings_for("balanced"))
+    err = angle_errors(out, nrm)
+    rim = np.abs(nrm[:, 2]) < 0.5
+    assert rep.k_star >= wc.NOISE_LIMITED_K
+    assert np.median(err[rim]) < 1.0 and np.percentile(err[rim], 90) < 5.0
+    assert np.percentile(err[~rim], 99) < 5.0
+    assert np.sqrt(np.mean(err ** 2)) < 6.0
+
+
 def _noisy_plane(n: int, sigma: float, seed: int):
     rng = np.random.default_rng(seed)
     return np.c_[rng.uniform(-1, 1, (n, 2)), rng.normal(0, sigma, n)]

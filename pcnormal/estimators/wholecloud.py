@@ -436,7 +436,8 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
         _face_planes(settings, index, ks, spacing, sigma, s_h2, wide, workers, cal, netn[cal],
                      c_normals[ks])
     rep.face_planes = planes is not None
-    s_score = _features(index, scored, ks, workers, wide=wide)[1]
+    rims = sheets and noise_limited     # a thin plate: its rim must get the network
+    s_score = _features(index, scored, ks, workers, wide=wide, rims=rims)[1]
     s_explained = None if planes is None else _explained(planes, index, scored)
     if s_explained is not None:               # the network would change little there
         s_score[s_explained] = 0.0
@@ -474,7 +475,7 @@ def whole_cloud_normals(points: np.ndarray, network: NetworkFn, settings: Settin
             if refine > 0 else region
     o_idx = np.arange(n, dtype=np.int64) if outer is None else outer
     o_nks, o_score = _features(index, o_idx, ks, workers, tick("features", len(o_idx)),
-                               wide=wide)
+                               wide=wide, rims=rims)
     o_explained = None if planes is None else _explained(planes, index, o_idx)
     if o_explained is not None:
         o_score[o_explained] = 0.0
@@ -647,6 +648,11 @@ CREASE_WIDTH = 0.03
 #: (:func:`_face_planes`). Uniform noise (1.8) counts as sheets: such a cloud keeps the
 #: network's correction instead of pooling
 TWO_SHEETS_KURTOSIS = 2.0
+#: on such sheets (the noise-limited transfer without pooling), a network neighbour's correction
+#: counts for a point by a Gaussian of the point's height over that neighbour's network plane,
+#: this many point spacings wide: the sheets are clean, so positions tell a plate's rim from its
+#: sides (a 1 x 1 x 0.02 plate with an exact network: RMSE 17.7 -> 3.9 deg with the rim's score)
+SHEET_WIDTH = 0.5
 #: the transfer's sharp branch blends its candidates with weights exp(SOFT_CHOICE (s - 1)), s a
 #: candidate's inlier score over the best's (a candidate at 0.9 of the best weighs e^-1 of it)
 SOFT_CHOICE = 10.0
@@ -706,20 +712,26 @@ def _estimated_network(have: np.ndarray, around: Optional[np.ndarray], n: int) -
 
 
 def _features(index: KNNIndex, idx: np.ndarray, ks: int, workers: int, progress=None,
-              wide: Optional["WideFit"] = None):
+              wide: Optional["WideFit"] = None, rims: bool = False):
     """The k*-scale PCA normal and the score at ``idx``, in batches: (Q, 3), (Q,); from
-    ``wide``'s centre moments where given (a noise-limited k*), else each point's own fit."""
+    ``wide``'s centre moments where given (a noise-limited k*), else each point's own fit.
+    With ``rims`` (two sheets at a noise-limited k*: a thin plate, whose k*-scale fit does not
+    see its rim), the score adds how far the nearest centres' means lie from the point along
+    the surface (:meth:`WideFit.fit`'s offsets: about 0.4 on the rim, 0.14 on the sides)."""
     normals = np.empty((len(idx), 3))
     score = np.empty(len(idx))
     lo = max(ks - 1, 0)
     scales = SCALES[lo:ks + 1] if ks > 0 else SCALES[:1]
     for sl in batch_slices(len(idx), 65536):
-        if wide is not None:
+        rim = 0.0
+        if wide is not None and rims:
+            nrm, var, rim = wide.fit(idx[sl], offsets=True)
+        elif wide is not None:
             nrm, var = wide.fit(idx[sl])
         else:
             nrm, var, _ = multiscale_pca(index, idx[sl], scales=scales, workers=workers)
         normals[sl] = nrm[-1]
-        score[sl] = _score(nrm, var, len(scales) - 1)
+        score[sl] = _score(nrm, var, len(scales) - 1) + rim
         if progress is not None:
             progress(sl.stop - sl.start)
     return normals, score
@@ -803,10 +815,12 @@ class WideFit:
                 self.means[i, jj] = mu + origin
         self.done[j] = True
 
-    def fit(self, idx: np.ndarray, heights: bool = False):
+    def fit(self, idx: np.ndarray, heights: bool = False, offsets: bool = False):
         """Normals (S, Q, 3) and surface variation (S, Q) at cloud indices ``idx`` for the
         two scales (k* and the one below it); with ``heights``, also the mean squared height
-        about each plane (S, Q)."""
+        about each plane (S, Q); with ``offsets``, also how far (Q,) the nearest centres'
+        means lie from the point along the surface, over the k*-neighbourhood's radius
+        (about 0.4 at a boundary of the surface, where every centre lies to one side)."""
         index = self.index
         m = min(WIDE_CENTRES, len(self.centres))
         at = index.local_points[index.rank[idx]]
@@ -816,7 +830,12 @@ class WideFit:
         w = np.exp(-(dist / self.edge) ** 2)
         w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
         across = _blend(w, self.cov[-1][j])[1][:, :, 0]
-        w = _centred_weights(w, self.mean[j] - at[:, None, :], across, self.edge)
+        e = self.mean[j] - at[:, None, :]
+        if offsets:
+            off = np.einsum("qm,qmi->qi", w, e)
+            off -= np.einsum("qi,qi->q", off, across)[:, None] * across
+            offset = np.linalg.norm(off, axis=1) * (WIDE_EDGE / self.edge)
+        w = _centred_weights(w, e, across, self.edge)
         normals = np.empty((len(self.scales), len(idx), 3))
         variation = np.empty((len(self.scales), len(idx)))
         height2 = np.empty((len(self.scales), len(idx)))
@@ -825,7 +844,8 @@ class WideFit:
             normals[i] = vec[:, :, 0]
             variation[i] = variation_of(val)
             height2[i] = np.clip(val[:, 0], 0, None)
-        return (normals, variation, height2) if heights else (normals, variation)
+        out = (normals, variation) + ((height2,) if heights else ())
+        return out + ((offset,) if offsets else ())
 
 
 def _height_kurtosis(index: KNNIndex, idx: np.ndarray, k: int, workers: int) -> float:
@@ -936,8 +956,10 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
     Where the fit is noise-limited, choosing by fit would chase the noise; instead, with
     ``pool`` (the cloud's noise is noise: :data:`TWO_SHEETS_KURTOSIS`), the mean of the ``kt``
     neighbours' k*-scale normals (the row's own among them) and of the network normals among
-    them; without, the mean of the k*-scale normals takes the network's correction of the
-    k*-scale normal at the network neighbours (mean of net - classical).
+    them; without (two sheets, a thin plate), the mean of the k*-scale normals takes the
+    network's correction of the k*-scale normal at the network neighbours (mean of net -
+    classical), each counted by how nearly the row lies on that neighbour's network plane
+    (:data:`SHEET_WIDTH`).
     """
     r = len(rows)
     noisy = ki >= NOISE_LIMITED_K
@@ -951,7 +973,14 @@ def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarr
         nt *= np.where(np.einsum("rki,rki->rk", nt, nk) < 0, -1.0, 1.0)[:, :, None]
         if pool:            # noise: the network normals are more estimates of the same plane
             return _unit(nk.sum(axis=1) + (nt * mask[:, :, None]).sum(axis=1))
-        delta = ((nt - nk) * mask[:, :, None]).sum(axis=1)
+        # each network neighbour's correction counts by how nearly the row lies on its
+        # plane: beside a plate's rim, the sides' points do not take the rim's correction
+        off = np.take(index.local_points, index.rank[nbt], axis=0)
+        off -= np.take(index.local_points, index.rank[rows], axis=0)[:, None, :]
+        hgt = np.einsum("rki,rki->rk", off, nt)
+        tau = SHEET_WIDTH * d[:, kt - 1:kt] / (2.0 * np.sqrt(kt / 16.0))   # spacings
+        on = np.exp(-(hgt / np.maximum(tau, 1e-300)) ** 2) * mask
+        delta = ((nt - nk) * on[:, :, None]).sum(axis=1)
         base = _unit(nk.sum(axis=1))                         # k*-scale normals, their mean
         return _unit(base + delta / np.maximum(mask.sum(axis=1), 1)[:, None])
     # candidates: the row's own normal, its neighbours' network normals and their own
