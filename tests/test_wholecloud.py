@@ -207,6 +207,20 @@ def test_calibration_counts_a_wrong_seed_once_however_wrong():
     assert wc._choose_scale(noisy, net) == 1
 
 
+def test_calibration_keeps_the_sharp_scale_where_the_noise_limited_one_hardly_wins():
+    # every scale's normals a fixed angle off at every seed: 160 beats 96 by 5 % -> 96 (the sharp
+    # transfer keeps noisy edges); by 30 % -> 160
+    c = 192
+    net = _normals_at(np.zeros(c))
+    i96, i160 = wc.SCALES.index(96), wc.SCALES.index(wc.NOISE_LIMITED_K)
+    for ratio, want in ((1.05, i96), (1.3, i160)):
+        deg = np.full(len(wc.SCALES), 12.0)
+        deg[i160] = 3.0
+        deg[i96] = np.degrees(np.arcsin(np.sqrt(ratio) * np.sin(np.radians(3.0))))
+        pca = np.stack([_normals_at(np.full(c, d)) for d in deg])
+        assert wc._choose_scale(pca, net) == want, ratio
+
+
 def _thin_shell(n: int, gap: float, seed: int):
     """Half a cylinder (radius 1, length 1) as two layers ``gap`` apart, with its normals."""
     rng = np.random.default_rng(seed)

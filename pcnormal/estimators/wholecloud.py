@@ -232,6 +232,10 @@ def multiscale_pca(index: KNNIndex, idx: np.ndarray, scales: Sequence[int] = SCA
 #: a calibration seed whose PCA normal is further than this from the network's counts as wrong,
 #: however far (a truncated loss): see :func:`_choose_scale`
 CALIBRATION_CAP_DEG = 20.0
+#: k* is the scale below NOISE_LIMITED_K where that one wins the calibration by less than this
+#: share of its error (a noisy cube's sampling at 0.3 % that calibrated to 160 by 5 %: +1.03 ->
+#: +0.31 against the network at 400 points): see :func:`_choose_scale`
+SHARP_TIE = 0.1
 
 
 def _choose_scale(pca: np.ndarray, net: np.ndarray) -> int:
@@ -244,10 +248,19 @@ def _choose_scale(pca: np.ndarray, net: np.ndarray) -> int:
     it took k = 24 over 12 by 4 %, and the whole-cloud result went from the network's accuracy
     to twice its error (docs/wholecloud.md). Truncated, such a seed counts once, however wrong;
     under noise the small scales are wrong at most seeds, and the wide ones still win.
+
+    Where :data:`NOISE_LIMITED_K` wins by less than :data:`SHARP_TIE` over the scale below it,
+    that one is taken: its transfer (the sharp branch) chooses among candidates by fit and keeps
+    a noisy edge that the noise-limited one blurs over a neighbourhood, and on a noisy face its
+    wide plane within the noise (:data:`FLAT_K`) averages as much noise away.
     """
     err = 1.0 - _abs_cos(pca, net[None]) ** 2                  # (S, C) sin^2
-    err = np.minimum(err, np.sin(np.radians(CALIBRATION_CAP_DEG)) ** 2)
-    return int(np.argmin(err.mean(axis=1)))
+    err = np.minimum(err, np.sin(np.radians(CALIBRATION_CAP_DEG)) ** 2).mean(axis=1)
+    ks = int(np.argmin(err))
+    if len(err) == len(SCALES) and SCALES[ks] == NOISE_LIMITED_K and \
+            err[ks - 1] <= (1.0 + SHARP_TIE) * err[ks]:
+        ks -= 1                                  # about as good: the sharp transfer's scale
+    return ks
 
 
 def _abs_cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
