@@ -9,11 +9,14 @@ spends the network where it changes the answer and carries its accuracy to every
 2. **Seeds**: a sparse cover (one point per voxel of a grid sized for ``seed_ratio`` of the points)
    on which the network always runs. A fixed subset of them **calibrates** the classical scale:
    the PCA neighbourhood size ``k*`` whose normals agree best with the network there (small on
-   clean data, large under noise, where the network behaves like a wide fit).
+   clean data, large under noise, where the network behaves like a wide fit; where the
+   noise-limited 160 hardly beats 96, 96: :data:`SHARP_TIE`).
 3. **Score**: how much the network would change the classical answer, from the point's own
    multi-scale PCA (the angle between its small- and ``k*``-scale normals, and its surface
    variation at ``k*``, each relative to the cloud's typical value so that noise is not mistaken
    for geometry). The network runs at the ``budget`` share of points with the highest score.
+   On a thin plate (two sheets at a noise-limited k*) the score also counts how far the point
+   lies from its wide neighbourhood's centre along the surface, so the network runs on the rim.
    With ``wide_fit`` (both shipped settings) and a noise-limited k* (160 or more), the k*-scale
    fits come from moments at a sparse cover of centres (:class:`WideFit`) instead of a
    k*-neighbour query at every point: the same scale, about five times cheaper.
@@ -32,14 +35,15 @@ spends the network where it changes the answer and carries its accuracy to every
    estimates of one noisy plane); where the wide scale comes from two sheets a neighbourhood
    spans (a thin plate: the heights about the plane are two-valued, not Gaussian), the mean
    of its neighbours' wide-scale normals takes the network's correction of those normals at
-   its network neighbours instead.
+   its network neighbours instead, each counted by how nearly the point lies on that
+   neighbour's plane (the rim's correction is not the sides').
    **Face planes** (noisy clouds, ``Settings.face_planes``; experimental, off in the shipped
-   qualities: they take a thin plate's two sides for noise about one plane): the planes of flat
-   wide neighbourhoods nearby decide the normal of every point they explain, weighted by how well
-   the point's position fits each (:mod:`pcnormal.estimators.faceplanes`): beside a noisy sharp
-   edge the face the point lies on, a blend where its position cannot tell; on flat faces the mean
-   of several wide fits. The network is not run where they decide (not by score, not for
-   refinement, not for the time budget): it would change little there.
+   qualities: on noisy CAD they lose about as much as they win; never on a thin plate): the
+   planes of flat wide neighbourhoods nearby decide the normal of every point they explain,
+   weighted by how well the point's position fits each (:mod:`pcnormal.estimators.faceplanes`):
+   beside a noisy sharp edge the face the point lies on, a blend where its position cannot tell;
+   on flat faces the mean of several wide fits. The network is not run where they decide (not by
+   score, not for refinement, not for the time budget): it would change little there.
 
 6. **Time budget** (``Settings.min_patches``: a time budget times the network's rate, converted
    once before the run by :func:`budget_patches`): where it buys more patches than the plan
