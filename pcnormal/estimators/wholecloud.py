@@ -740,15 +740,13 @@ def _features(index: KNNIndex, idx: np.ndarray, ks: int, workers: int, progress=
     lo = max(ks - 1, 0)
     scales = SCALES[lo:ks + 1] if ks > 0 else SCALES[:1]
     for sl in batch_slices(len(idx), 65536):
-        rim = 0.0
-        if wide is not None and rims:
-            nrm, var, rim = wide.fit(idx[sl], offsets=True)
-        elif wide is not None:
-            nrm, var = wide.fit(idx[sl])
+        rim = []                                 # with ``rims``: [the centres' offsets]
+        if wide is not None:
+            nrm, var, *rim = wide.fit(idx[sl], offsets=rims)
         else:
             nrm, var, _ = multiscale_pca(index, idx[sl], scales=scales, workers=workers)
         normals[sl] = nrm[-1]
-        score[sl] = _score(nrm, var, len(scales) - 1) + rim
+        score[sl] = _score(nrm, var, len(scales) - 1) + sum(rim)
         if progress is not None:
             progress(sl.stop - sl.start)
     return normals, score
@@ -802,11 +800,13 @@ class WideFit:
     around its points only, with the same answer.
     """
 
-    def __init__(self, index: KNNIndex, ks: int, spacing: float, workers: int = -1):
+    def __init__(self, index: KNNIndex, ks: int, spacing: float, workers: int = -1,
+                 below: bool = True):
         from scipy.spatial import cKDTree
 
         self.index, self.workers = index, workers
-        self.scales = tuple(min(k, index.n_points) for k in SCALES[max(ks - 1, 0):ks + 1])
+        lo = max(ks - 1, 0) if below else ks     # without ``below``: k* alone
+        self.scales = tuple(min(k, index.n_points) for k in SCALES[lo:ks + 1])
         radius = 2.0 * spacing * np.sqrt(self.scales[-1] / 16.0)   # 16 neighbours: 2 spacings
         self.edge = max(WIDE_EDGE * radius, 1e-12)
         self.centres = _voxel_seeds(index, self.edge)
@@ -834,9 +834,9 @@ class WideFit:
 
     def fit(self, idx: np.ndarray, heights: bool = False, offsets: bool = False):
         """Normals (S, Q, 3) and surface variation (S, Q) at cloud indices ``idx`` for the
-        two scales (k* and the one below it); with ``heights``, also the mean squared height
-        about each plane (S, Q); with ``offsets``, also how far (Q,) the nearest centres'
-        means lie from the point along the surface, over the k*-neighbourhood's radius
+        scales (k* and the one below it, or k* alone); with ``heights``, also the mean squared
+        height about each plane (S, Q); with ``offsets``, also how far (Q,) the nearest
+        centres' means lie from the point along the surface, over the k*-neighbourhood's radius
         (about 0.4 at a boundary of the surface, where every centre lies to one side)."""
         index = self.index
         m = min(WIDE_CENTRES, len(self.centres))
@@ -949,7 +949,7 @@ def _flat_planes(index: KNNIndex, ki: int, spacing: float, h2: np.ndarray,
     noise = _noise_height(h2, index.n_points)
     if not _positions_blurred(noise, spacing, ki):
         return None
-    return _FlatPlanes(WideFit(index, SCALES.index(FLAT_K), spacing, workers), noise)
+    return _FlatPlanes(WideFit(index, SCALES.index(FLAT_K), spacing, workers, below=False), noise)
 
 
 def _transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarray,
