@@ -9,9 +9,9 @@ normal), moved by isotropic Gaussian noise of ``--noise`` × the diagonal (0.003
 baseline) and at k = 12 … 448 (tuned PCA: the best k for the cloud, chosen on the truth), the
 default whole-cloud MambaH-Fit over every point (``pcnormal.estimate(..., quality=Q)`` with the
 time budget ``pcnormal estimate`` buys; with ``--face-planes`` also with ``estimate(...,
-face_planes=True)``, :mod:`pcnormal.estimators.faceplanes`), and the network at the largest of
-``--queries`` random points (per-point inference: what the default is meant to match; each
-smaller set is the first of those). Printed, unoriented, in degrees:
+face_planes=True)``, :mod:`pcnormal.estimators.wholecloud.faceplanes`), and the network at
+the largest of ``--queries`` random points (per-point inference: what the default is meant to
+match; each smaller set is the first of those). Printed, unoriented, in degrees:
 
 - at each set of random points: RMSE of PCA, the default and the network (the issue: default <=
   network + 0.5 at 400; a few edge points decide a set that small);

@@ -48,6 +48,7 @@ from pcnormal.data.evaluate import (BenchmarkResult, ShapeResult, angle_errors, 
                                     base_name, category_of, format_table, rmse,
                                     table_categories)
 from pcnormal.estimators import wholecloud as wc  # noqa: E402
+from pcnormal.estimators.wholecloud import pipeline  # noqa: E402
 from pcnormal.neighbours import build_tree  # noqa: E402
 from wholecloud_sample import CachedNetwork  # noqa: E402
 
@@ -55,14 +56,14 @@ NEAR_DEG = 5.0      # "a candidate as good as the network": within this of its e
 
 
 class TransferSpy:
-    """Wraps ``wholecloud._transfer`` for one run and keeps, per transferred row, the candidates
+    """Wraps the pipeline's ``transfer`` for one run and keeps, per transferred row, the candidates
     it chose from and what it chose (the lab's view of the transfer; the pipeline is unchanged)."""
 
     def __init__(self):
         self.rows, self.chosen, self.own, self.netc, self.nks, self.noisy = ([] for _ in range(6))
 
     def __enter__(self):
-        self._orig = wc._transfer
+        self._orig = pipeline.transfer
 
         def spy(index, rows, own, have, netn, nks_of, kt, ki, sigma, workers, **kw):
             out = self._orig(index, rows, own, have, netn, nks_of, kt, ki, sigma, workers, **kw)
@@ -75,11 +76,11 @@ class TransferSpy:
             self.noisy.append(np.full(len(rows), ki >= wc.NOISE_LIMITED_K))
             return out
 
-        wc._transfer = spy
+        pipeline.transfer = spy
         return self
 
     def __exit__(self, *exc):
-        wc._transfer = self._orig
+        pipeline.transfer = self._orig
 
     def arrays(self) -> dict:
         if not self.rows:

@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pcnormal  # noqa: E402
 from pcnormal import io  # noqa: E402
 from pcnormal.estimators import wholecloud as wc  # noqa: E402
+from pcnormal.estimators.wholecloud import pipeline  # noqa: E402
 from pcnormal.estimate import network_cache_key  # noqa: E402
 from pcnormal.data.evaluate import angle_errors, rmse  # noqa: E402
 from pcnormal.neighbours import build_tree  # noqa: E402
@@ -72,9 +73,9 @@ def measure(cloud: Path, quality: str, n_targets: int, cache: Path, threads: int
     net = CachedNetwork(points, index, cache / f"{cloud.stem}_{len(points)}.npz", threads)
     rng = np.random.default_rng(0)
     targets = np.sort(rng.choice(len(points), min(n_targets, len(points)), replace=False))
-    choose = wc._choose_scale
+    choose = pipeline.choose_scale
     if k_star is not None:
-        wc._choose_scale = lambda pca, network: wc.SCALES.index(k_star)
+        pipeline.choose_scale = lambda pca, network: wc.SCALES.index(k_star)
     try:
         rep = wc.WholeCloudReport()
         t0 = time.perf_counter()
@@ -82,7 +83,7 @@ def measure(cloud: Path, quality: str, n_targets: int, cache: Path, threads: int
                                      targets=targets, workers=threads, report=rep)
         wall = time.perf_counter() - t0
     finally:
-        wc._choose_scale = choose
+        pipeline.choose_scale = choose
     every = net(targets)
     return {"cloud": cloud.stem, "points": len(points), "quality": quality,
             "k_star": rep.k_star, "forced": k_star is not None, "targets": len(targets),

@@ -117,8 +117,8 @@ def estimate(points: np.ndarray, method: Optional[str] = None, *, k: Optional[in
             larger cloud (``cloud_points``) the budget is the whole cloud's.
         face_planes: with the whole-cloud pipeline, experimental: on a noisy cloud the planes
             of flat wide neighbourhoods decide the normals beside sharp edges and on flat faces
-            (:mod:`pcnormal.estimators.faceplanes`; for noisy man-made objects; it takes the two
-            sides of a thin plate for noise and can give its rim their normal).
+            (:mod:`pcnormal.estimators.wholecloud.faceplanes`; for noisy man-made objects; off
+            on a thin plate, whose two sides are not noise about one plane).
         phase: optional ``phase(name, total) -> progress`` callable: the whole-cloud pipeline
             announces each phase (calibrate, network, refine, transfer) with its size; when
             given, it is used instead of ``progress`` for that pipeline.

@@ -1,5 +1,6 @@
-"""Face planes (pcnormal.estimators.faceplanes): under noise, flat wide neighbourhoods' planes
-decide the normals beside sharp edges and on flat faces; the network is not spent there."""
+"""Face planes (pcnormal.estimators.wholecloud.faceplanes): under noise, flat wide
+neighbourhoods' planes decide the normals beside sharp edges and on flat faces; the network is
+not spent there."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -10,7 +11,8 @@ import pytest
 from pcnormal.data.evaluate import angle_errors
 from pcnormal.data.synthetic import box, sphere
 from pcnormal.estimators import classical, wholecloud as wc
-from pcnormal.estimators.faceplanes import FacePlanes
+from pcnormal.estimators.wholecloud import noise, transfer, widefit
+from pcnormal.estimators.wholecloud.faceplanes import FacePlanes
 from pcnormal.neighbours import build_tree
 
 
@@ -47,7 +49,7 @@ def test_noise_height_is_the_noise_not_the_curvature():
     for pts, want in ((plane, 0.01), (clean, 0.0)):
         index = build_tree(pts)
         h2 = wc.multiscale_pca(index, np.arange(0, len(pts), 5))[2]
-        assert wc._noise_height(h2, len(pts)) == pytest.approx(want, abs=0.0015)
+        assert noise.noise_height(h2, len(pts)) == pytest.approx(want, abs=0.0015)
 
 
 def test_beside_a_noisy_edge_points_take_their_own_face_and_hedge_where_they_cannot_tell():
@@ -63,7 +65,7 @@ def test_beside_a_noisy_edge_points_take_their_own_face_and_hedge_where_they_can
     index = build_tree(pts)
     spacing = float(np.median(index.query(np.arange(0, n, 10), 16)[0][:, -1])) / 2.0
     wide = wc.WideFit(index, len(wc.SCALES) - 1, spacing)
-    planes = FacePlanes(wide, sigma, wide.edge / wc.WIDE_EDGE)
+    planes = FacePlanes(wide, sigma, wide.edge / widefit.WIDE_EDGE)
     at = index.local_points[index.rank]
     blend = classical.pca_normals(pts, k=448, index=index)    # straddles the edge near it
     out = planes.normals(at, blend, blend)
@@ -117,7 +119,7 @@ def test_on_a_noisy_face_the_transfer_takes_a_wide_plane_within_the_noise(monkey
     targets = np.random.default_rng(7).choice(len(pts), 60, replace=False)
     part = wc.whole_cloud_normals(pts, Oracle(nrm), settings, targets=targets)
     assert np.array_equal(part, out[targets])                 # the planes' moments as needed
-    monkeypatch.setattr(wc, "FLAT_NOISE", 0.0)                # no plane within the noise
+    monkeypatch.setattr(transfer, "FLAT_NOISE", 0.0)                # no plane within the noise
     off, _ = _cube_run(settings, pts, Oracle(nrm))
     err, err_off = angle_errors(out, nrm), angle_errors(off, nrm)
     pca = angle_errors(classical.pca_normals(pts, k=150), nrm)
@@ -135,12 +137,12 @@ def test_a_wide_plane_refines_the_answer_and_never_overturns_it(tilt, taken, mon
     # heights within the noise about a plane that is not the surface's) is left alone
     pts, nrm, edge, _ = noisy_cube(20000, 0.003, seed=5)
     settings = wc.settings_for("balanced")
-    monkeypatch.setattr(wc, "FLAT_NOISE", 0.0)
+    monkeypatch.setattr(transfer, "FLAT_NOISE", 0.0)
     plain, _ = _cube_run(settings, pts, Oracle(nrm))
     a = np.radians(tilt)
     side = np.cross(nrm, [1.0, 2.0, 3.0])
     tilted = np.cos(a) * nrm + np.sin(a) * side / np.linalg.norm(side, axis=1, keepdims=True)
-    monkeypatch.setattr(wc._FlatPlanes, "__call__",
+    monkeypatch.setattr(transfer.FlatPlanes, "__call__",
                         lambda self, rows: (tilted[rows], np.ones(len(rows), bool)))
     out, rep = _cube_run(settings, pts, Oracle(nrm))
     moved = angle_errors(out, plain) > 1e-3
@@ -156,7 +158,7 @@ def _flat_planes_of(pts):
     index = build_tree(pts)
     h2 = wc.multiscale_pca(index, np.arange(0, len(pts), 5))[2]
     spacing = float(np.median(index.query(np.arange(0, len(pts), 10), 16)[0][:, -1])) / 2.0
-    return wc._flat_planes(index, 16, spacing, h2, workers=1)
+    return transfer.flat_planes(index, 16, spacing, h2, workers=1)
 
 
 def test_a_wide_plane_decides_only_where_positions_are_noisy_and_the_surface_flat():

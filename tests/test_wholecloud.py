@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from pcnormal.estimators import classical, wholecloud as wc
+from pcnormal.estimators.wholecloud import calibration, noise, transfer
 from pcnormal.errors import PcnormalError
 from pcnormal.estimate import estimate
 from pcnormal.data.evaluate import angle_errors
@@ -201,10 +202,10 @@ def test_calibration_counts_a_wrong_seed_once_however_wrong():
     pca = np.stack([_normals_at(sharp), _normals_at(wide)])
     sin2 = 1.0 - np.abs(pca[..., 2]) ** 2
     assert sin2[1].mean() < sin2[0].mean()          # the plain mean would take the wide scale
-    assert wc._choose_scale(pca, net) == 0
+    assert calibration.choose_scale(pca, net) == 0
     # noise: the sharp scale is off everywhere, the wide one is not: the wide one is chosen
     noisy = np.stack([_normals_at(rng.uniform(5, 15, c)), _normals_at(rng.uniform(0, 3, c))])
-    assert wc._choose_scale(noisy, net) == 1
+    assert calibration.choose_scale(noisy, net) == 1
 
 
 def test_calibration_keeps_the_sharp_scale_where_the_noise_limited_one_hardly_wins():
@@ -218,7 +219,7 @@ def test_calibration_keeps_the_sharp_scale_where_the_noise_limited_one_hardly_wi
         deg[i160] = 3.0
         deg[i96] = np.degrees(np.arcsin(np.sqrt(ratio) * np.sin(np.radians(3.0))))
         pca = np.stack([_normals_at(np.full(c, d)) for d in deg])
-        assert wc._choose_scale(pca, net) == want, ratio
+        assert calibration.choose_scale(pca, net) == want, ratio
 
 
 def _thin_shell(n: int, gap: float, seed: int):
@@ -438,8 +439,8 @@ def _transfer_on_a_plane(ki, network_share, seed=1, degrees=4.0, pool=False):
     own_all = _tilted(up, degrees, 5000, rng)
     have = rng.random(5000) < network_share
     rows = np.flatnonzero(~have)[:200]
-    out = wc._transfer(index, rows, own_all[rows], have, netn, lambda i: own_all[i], 16, ki,
-                       0.0, 1, pool=pool)
+    out = transfer.transfer(index, rows, own_all[rows], have, netn, lambda i: own_all[i], 16, ki,
+                            0.0, 1, pool=pool)
     truth = np.tile(up, (len(rows), 1))
     return angle_errors(out, truth), angle_errors(own_all[rows], truth)
 
@@ -474,10 +475,10 @@ def test_height_kurtosis_tells_noise_from_two_sheets():
     plane = _noisy_plane(20000, 0.01, seed=3)
     shell, _ = _thin_shell(20000, 0.03, seed=1)
     idx = np.arange(0, 20000, 100)
-    noise = wc._height_kurtosis(build_tree(plane), idx, wc.NOISE_LIMITED_K, 1)
-    sheets = wc._height_kurtosis(build_tree(shell), idx, wc.NOISE_LIMITED_K, 1)
-    assert sheets < wc.TWO_SHEETS_KURTOSIS < noise, (sheets, noise)
-    assert abs(noise - 3.0) < 0.5 and sheets < 1.5
+    noisy = noise.height_kurtosis(build_tree(plane), idx, wc.NOISE_LIMITED_K, 1)
+    sheets = noise.height_kurtosis(build_tree(shell), idx, wc.NOISE_LIMITED_K, 1)
+    assert sheets < noise.TWO_SHEETS_KURTOSIS < noisy, (sheets, noisy)
+    assert abs(noisy - 3.0) < 0.5 and sheets < 1.5
 
 
 def _crease(dense: int, seed: int, n: int = 3000, degrees: float = 60.0):
@@ -503,7 +504,7 @@ def test_a_densely_sampled_face_does_not_outvote_a_sparse_one_at_a_crease():
     d16, _ = index.query(np.arange(n), 16)
     rows = np.flatnonzero((pts[:n, 0] > -d16[:, -1]) & (np.abs(pts[:n, 1]) < 0.8))
     none = np.zeros(len(pts), dtype=bool)
-    out = wc._transfer(index, rows, nrm[rows], none, nrm, lambda i: nrm[i], 16, 16, 0.01, 1)
+    out = transfer.transfer(index, rows, nrm[rows], none, nrm, lambda i: nrm[i], 16, 16, 0.01, 1)
     err = angle_errors(out, nrm[rows])
     assert len(rows) > 100
     assert np.median(err) < 1.5 and np.mean(err > 30) < 0.18, (np.median(err), np.mean(err > 30))
@@ -514,6 +515,6 @@ def test_area_weights_follow_the_sampling_density_and_are_clipped():
     index = build_tree(pts)
     _, nb = index.query(np.array([0, n]), 16)
     mixed = np.r_[nb[0, :8], nb[1, :8]][None]        # 8 sparse-face points, 8 dense-face ones
-    w = wc._area_weights(wc._areas(index, 1)(mixed))[0]
+    w = transfer.area_weights(transfer.areas(index, 1)(mixed))[0]
     assert np.median(w[:8]) > 2.5 * np.median(w[8:])
-    assert w.max() <= wc.DENSITY_CLIP and w.min() >= 1 / wc.DENSITY_CLIP
+    assert w.max() <= transfer.DENSITY_CLIP and w.min() >= 1 / transfer.DENSITY_CLIP

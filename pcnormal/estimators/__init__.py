@@ -6,7 +6,8 @@
   and the back-rotation;
 - :mod:`.inference`: a model over a whole cloud in batches (device, precision, progress);
 - :mod:`.wholecloud`: the whole-cloud pipeline behind the default ``estimate`` (network on a
-  sample, classical fits calibrated against it, refinement, transfer);
+  sample, classical fits calibrated against it, refinement, transfer), a package with one module
+  per step;
 - :mod:`.netcache`: one cloud's network normals kept in a file and reused;
 - :mod:`.rates`: the network's measured patches/s on this machine, for the time warning and
   budget.

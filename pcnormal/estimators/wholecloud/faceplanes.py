@@ -9,7 +9,7 @@ that reliably. The planes that do are those of *flat* wide neighbourhoods nearby
 face each: a neighbourhood that contains the point and does not cross the edge (neighbourhood
 shifting).
 
-:class:`FacePlanes` takes the centres of a :class:`~pcnormal.estimators.wholecloud.WideFit` at the
+:class:`FacePlanes` takes the centres of a :class:`.widefit.WideFit` at the
 two widest scales; a centre's neighbourhood is *flat* when its mean squared height above its plane
 is what noise alone leaves on a plane (within :data:`FLAT` standard deviations). Each point weighs
 the flat neighbourhoods of the centres within :data:`REACH` neighbourhood radii by how well its own
@@ -25,13 +25,20 @@ Experimental: off in the shipped qualities (``Settings.face_planes``; ``pcnormal
 face_planes=True)``): on the benchmarks' noisy man-made shapes they lose about as much as they
 win (docs/wholecloud.md, "Noisy sharp edges"). A plate a few point spacings thick would read as
 noise about one plane (its rim then takes its sides' normal); the whole-cloud pipeline keeps them
-off there (two-valued heights, ``wholecloud.TWO_SHEETS_KURTOSIS``).
+off there (two-valued heights, :data:`.noise.TWO_SHEETS_KURTOSIS`).
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
-from ..neighbours import batch_slices
+from ...neighbours import KNNIndex, batch_slices
+from .multiscale import SCALES, abs_cos
+from .noise import noise_height
+from .settings import Settings
+from .transfer import positions_blurred
+from .widefit import WIDE_EDGE, WideFit
 
 __all__ = ["FacePlanes", "EXPLAINED", "FLAT", "WIDTH", "REACH", "PRIOR", "CENTRES"]
 
@@ -55,7 +62,7 @@ EXPLAINED = 4.0
 
 class FacePlanes:
     """The flat neighbourhoods of ``wide``'s centres (a
-    :class:`~pcnormal.estimators.wholecloud.WideFit` at the widest scales; moments computed
+    :class:`.widefit.WideFit` at the widest scales; moments computed
     on demand) as planes for points near them: ``sigma`` is the cloud's noise height,
     ``radius`` the widest scale's neighbourhood radius."""
 
@@ -112,3 +119,56 @@ class FacePlanes:
             v = np.einsum("bm,bmi->bi", w, normal) + PRIOR * cur
             out[sl] = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
         return out
+
+
+#: face planes are used where, at the calibration seeds they would decide (at least
+#: PLANES_SEEDS of them), they agree with the network better than this share of the k*-scale
+#: fit's disagreement (the median sin² of the angle)
+PLANES_MARGIN = 0.5
+PLANES_SEEDS = 16
+
+
+def confirmed_planes(settings: Settings, index: KNNIndex, ks: int, spacing: float,
+                     sigma: float, h2: np.ndarray, wide: Optional[WideFit], workers: int,
+                     cal: np.ndarray, net: np.ndarray, fit: np.ndarray):
+    """The :class:`FacePlanes` of a noisy cloud whose network confirms them, else None (a
+    clean cloud, a curved one, or ``settings.face_planes`` off). The caller does not ask for a
+    thin plate (heights two-valued, :data:`.noise.TWO_SHEETS_KURTOSIS`): its two sides are not
+    noise about one plane.
+
+    Noisy: the network agrees best with a classical fit wider than the smallest (k* > 12), and
+    the crease choice's width (:data:`.transfer.CREASE_WIDTH` × the transfer's neighbourhood
+    radius) is below twice the noise height (:func:`.noise.noise_height` of the sample's heights
+    ``h2``, at most the k*-scale height ``sigma``): a point's position cannot pick its face by
+    the plane through it. Confirmed: at the calibration seeds ``cal`` the planes would decide, their
+    normals are closer to the network's ``net`` than :data:`PLANES_MARGIN` times the k*-scale
+    fit's ``fit`` (on a curved noisy surface the noise hides the curvature of a wide
+    neighbourhood, and the planes' mean blurs what the network gets right)."""
+    if not settings.face_planes or ks == 0:
+        return None
+    sigma = min(sigma, noise_height(h2, index.n_points))
+    ki = min(max(settings.inlier_k, SCALES[ks]), index.n_points)
+    if not positions_blurred(sigma, spacing, ki):
+        return None
+    top = len(SCALES) - 1
+    wide = wide if wide is not None and wide.scales[-1] == SCALES[top] \
+        else WideFit(index, top, spacing, workers)
+    planes = FacePlanes(wide, sigma, wide.edge / WIDE_EDGE, workers)
+    decided = explained(planes, index, cal)
+    if np.count_nonzero(decided) < PLANES_SEEDS:
+        return None
+    at = index.local_points[index.rank[cal[decided]]]
+    own = fit[decided]
+
+    def disagreement(normals):       # the median: seeds on an edge, where the network is
+        return float(np.median(1.0 - abs_cos(normals, net[decided]) ** 2))   # wrong, aside
+
+    if disagreement(planes.normals(at, own, own)) >= PLANES_MARGIN * disagreement(own):
+        return None
+    return planes
+
+
+def explained(planes, index: KNNIndex, idx: np.ndarray) -> np.ndarray:
+    """Where the face planes decide the normal (support at least
+    :data:`EXPLAINED`): no network there."""
+    return planes.support(index.local_points[index.rank[idx]]) >= EXPLAINED
