@@ -45,6 +45,8 @@ __all__ = ["DataParallel", "fork_group", "apply_step"]
 #: Longest a rank waits for the others at one collective (rank 0 validates and checkpoints while
 #: the others wait at the next step).
 TIMEOUT = datetime.timedelta(hours=3)
+#: seconds rank 0 waits, when joining the group fails, for another rank's own failure to show
+FAILED_RANK_GRACE = 5.0
 
 
 class DataParallel:
@@ -106,6 +108,23 @@ class DataParallel:
             self.close()
         except Exception:   # noqa: BLE001 - the original failure is what the caller reports
             pass
+
+    def failures(self, within: float) -> list:
+        """The other ranks that end with an error within ``within`` seconds ("pid (exit code)"),
+        collected; the ones still running are left to :meth:`abort` or :meth:`close`."""
+        failed, deadline = [], time.monotonic() + within
+        running = list(self.children)
+        while running and time.monotonic() < deadline:
+            for pid in list(running):
+                done, status = os.waitpid(pid, os.WNOHANG)
+                if done:
+                    running.remove(pid)
+                    code = os.waitstatus_to_exitcode(status)
+                    if code != 0:
+                        failed.append(f"{pid} (exit {code})")
+            time.sleep(0.05)
+        self.children = running
+        return failed
 
     def close(self, timeout: Optional[float] = None) -> None:
         """Leave the group; rank 0 then waits for the other ranks (at most ``timeout`` seconds,
@@ -201,8 +220,14 @@ def fork_group(world: int, child_main: Callable[["DataParallel"], None]) -> Data
     try:
         torch.distributed.init_process_group("gloo", init_method=init, rank=0, world_size=world,
                                              timeout=TIMEOUT)
-    except BaseException:
+    except BaseException as exc:
+        # a rank that fails at once can close its end before rank 0 has connected: then its
+        # failure is the news (as close() reports it), not the connection it broke
+        failed = group.failures(within=FAILED_RANK_GRACE)
         group.abort()
+        if failed:
+            raise RuntimeError("data-parallel training process(es) failed: "
+                               f"{', '.join(failed)}") from exc
         raise
     return group
 
