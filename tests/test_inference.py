@@ -134,16 +134,73 @@ def test_device_and_precision_resolution():
         resolve_precision("fp8", cpu)
 
 
+def _proc_stat(rows):
+    """A /proc/stat text with one ``cpuN`` line per (user, idle) tick pair, and the total line."""
+    lines = [f"cpu  {sum(u for u, _ in rows)} 0 0 {sum(i for _, i in rows)} 0 0 0 0 0 0"]
+    lines += [f"cpu{c} {u} 0 0 {i} 0 0 0 0 0 0" for c, (u, i) in enumerate(rows)]
+    return "\n".join(lines + ["intr 1 2 3", "ctxt 99"]) + "\n"
+
+
 def test_network_threads_leave_busy_cores_alone(monkeypatch):
     import os
 
-    from pcnormal.runtime.threads import network_threads
+    from pcnormal.runtime import threads
 
-    cpus = len(os.sched_getaffinity(0))
-    monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.1, 0.1))
-    assert network_threads() == cpus                         # idle machine: every core
-    monkeypatch.setattr(os, "getloadavg", lambda: (cpus + 3.0, 0.0, 0.0))
-    assert network_threads() == 1                            # busy machine: one thread
+    monkeypatch.setattr(threads, "_allowed_cpus", lambda: [0, 1, 2, 3])
+    monkeypatch.setattr(threads, "BUSY_WINDOW", 0.01)
+    monkeypatch.setattr(threads, "REUSE_SECONDS", 0.0)        # measure at every call
+
+    def machine(busy_ticks, own_seconds=0.0, load=0.0):
+        """Four CPUs, 100 ticks each over the window, ``busy_ticks`` of them busy per CPU; this
+        process used ``own_seconds`` of CPU meanwhile; the load average says ``load``."""
+        snaps = iter([_proc_stat([(1000, 1000)] * 4),
+                      _proc_stat([(1000 + b, 1100 - b) for b in busy_ticks])])
+        own = iter([5.0, 5.0 + own_seconds])
+        monkeypatch.setattr(threads, "_read_proc_stat", lambda: next(snaps))
+        monkeypatch.setattr(threads, "_own_seconds", lambda: next(own))
+        monkeypatch.setattr(threads.os, "getloadavg", lambda: (load, load, load))
+        return threads.network_threads()
+
+    # the load average still counts a job that has just ended: the CPUs' time now decides
+    assert machine([0, 0, 0, 0], load=4.0) == 4
+    assert machine([100, 100, 0, 0]) == 2                     # two CPUs busy with another job
+    assert machine([100, 100, 100, 100]) == 1                 # all busy: one thread
+    assert machine([60, 60, 0, 0]) == 3                       # 1.2 CPUs busy rounds to 1
+    # this process's own time (a thread of the caller) is not another job's: two CPUs for the
+    # window's 100 ticks
+    hz = os.sysconf("SC_CLK_TCK")
+    assert machine([100, 100, 0, 0], own_seconds=2 * 100 / hz) == 4
+    assert machine([100, 100, 100, 0], own_seconds=100 / hz) == 2
+
+
+def test_network_threads_fall_back_to_the_load_average(monkeypatch):
+    from pcnormal.runtime import threads
+
+    monkeypatch.setattr(threads, "_allowed_cpus", lambda: [0, 1])
+    monkeypatch.setattr(threads, "REUSE_SECONDS", 0.0)
+
+    def unreadable():
+        raise OSError("no /proc")
+
+    monkeypatch.setattr(threads, "_read_proc_stat", unreadable)
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (0.1, 0.1, 0.1))
+    assert threads.network_threads() == 2
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (5.0, 0.0, 0.0))
+    assert threads.network_threads() == 1
+
+
+def test_cpu_ticks_read_a_real_proc_stat():
+    from pcnormal.runtime import threads
+
+    try:
+        ticks = threads._cpu_ticks(threads._read_proc_stat())
+    except OSError:
+        pytest.skip("no /proc/stat here")
+    assert set(threads._allowed_cpus()) <= set(ticks)
+    assert all(0 <= busy <= total for busy, total in ticks.values())
+    first = threads.network_threads()
+    assert 1 <= first <= len(threads._allowed_cpus())
+    assert threads.network_threads() == first                 # reused within REUSE_SECONDS
 
 
 def test_estimate_restores_torch_threads(model, tmp_path):

@@ -39,8 +39,8 @@ quiet = click.option("--quiet", "-q", is_flag=True, callback=_route_library_warn
                      help="No progress bars or summaries on stderr.")
 threads = click.option("--threads", type=click.IntRange(1), default=None,
                        help="CPU threads for neighbour search and the network [default: the "
-                            "network uses the cores other jobs leave free, by the load average; "
-                            "1 on a busy machine].")
+                            "network uses the cores other jobs keep free (measured for 0.2 s as it "
+                            "starts); 1 on a busy machine].")
 device = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
                       show_default=True, help="Where the network runs.")
 precision = click.option(
