@@ -271,7 +271,7 @@ def _own_and_wide(points, k=448, every=7):
     idx = np.arange(0, len(points), every)
     spacing = float(np.median(index.query(idx[:2000], 16)[0][:, -1])) / 2
     fit = wc.WideFit(index, ks, spacing, workers=1)
-    wide, wide_var = fit.fit(idx)
+    wide, wide_var, _, _ = fit.fit(idx)
     own, own_var, _ = wc.multiscale_pca(index, idx, scales=wc.SCALES[ks - 1:ks + 1])
     return idx, own, own_var, wide, wide_var, len(fit.centres)
 

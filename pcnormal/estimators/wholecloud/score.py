@@ -37,19 +37,21 @@ def features(index: KNNIndex, idx: np.ndarray, ks: int, workers: int, progress=N
     ``wide``'s centre moments where given (a noise-limited k*), else each point's own fit.
     With ``rims`` (two sheets at a noise-limited k*: a thin plate, whose k*-scale fit does not
     see its rim), the score adds how far the nearest centres' means lie from the point along
-    the surface (:meth:`WideFit.fit`'s offsets: about 0.4 on the rim, 0.14 on the sides)."""
+    the surface (:attr:`.widefit.WideFitResult.offset`: about 0.4 on the rim, 0.14 on the sides)."""
     normals = np.empty((len(idx), 3))
     score = np.empty(len(idx))
     lo = max(ks - 1, 0)
     scales = SCALES[lo:ks + 1] if ks > 0 else SCALES[:1]
     for sl in batch_slices(len(idx), 65536):
-        rim = []                                 # with ``rims``: [the centres' offsets]
+        rim = 0.0                                # with ``rims``: the centres' offsets
         if wide is not None:
-            nrm, var, *rim = wide.fit(idx[sl], offsets=rims)
+            fit = wide.fit(idx[sl], offsets=rims)
+            nrm, var = fit.normals, fit.variation
+            rim = fit.offset if rims else 0.0
         else:
             nrm, var, _ = multiscale_pca(index, idx[sl], scales=scales, workers=workers)
         normals[sl] = nrm[-1]
-        score[sl] = _score(nrm, var, len(scales) - 1) + sum(rim)
+        score[sl] = _score(nrm, var, len(scales) - 1) + rim
         if progress is not None:
             progress(sl.stop - sl.start)
     return normals, score

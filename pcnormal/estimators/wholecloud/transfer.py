@@ -17,10 +17,11 @@ from .widefit import WideFit
 CREASE_SHORTLIST = 0.3
 CREASE_ANGLE = 20.0
 CREASE_WIDTH = 0.03
-#: on such sheets (the noise-limited transfer without pooling), a network neighbour's correction
-#: counts for a point by a Gaussian of the point's height over that neighbour's network plane,
-#: this many point spacings wide: the sheets are clean, so positions tell a plate's rim from its
-#: sides (a 1 x 1 x 0.02 plate with an exact network: RMSE 17.7 -> 3.9 deg with the rim's score)
+#: on two sheets (:data:`.noise.TWO_SHEETS_KURTOSIS`: the noise-limited transfer without
+#: pooling), a network neighbour's correction counts for a point by a Gaussian of the point's
+#: height over that neighbour's network plane, this many point spacings wide: the sheets are
+#: clean, so positions tell a plate's rim from its sides (a 1 x 1 x 0.02 plate with an exact
+#: network: RMSE 17.7 -> 3.9 deg with the rim's score)
 SHEET_WIDTH = 0.5
 #: the transfer's sharp branch blends its candidates with weights exp(SOFT_CHOICE (s - 1)), s a
 #: candidate's inlier score over the best's (a candidate at 0.9 of the best weighs e^-1 of it)
@@ -91,8 +92,8 @@ class FlatPlanes:
     def __call__(self, rows: np.ndarray):
         """(normals (R, 3), mask (R,)): the wide planes at ``rows``, and where one lies within
         the noise."""
-        normals, _, height2 = self.wide.fit(rows, heights=True)
-        return normals[-1], height2[-1] <= FLAT_NOISE * self.noise ** 2
+        fit = self.wide.fit(rows)
+        return fit.normals[-1], fit.height2[-1] <= FLAT_NOISE * self.noise ** 2
 
 
 def flat_planes(index: KNNIndex, ki: int, spacing: float, h2: np.ndarray,

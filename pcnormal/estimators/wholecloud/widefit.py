@@ -1,6 +1,8 @@
 """PCA at a noise-limited scale from moments at a sparse cover of centres (:class:`WideFit`)."""
 from __future__ import annotations
 
+from typing import NamedTuple, Optional
+
 import numpy as np
 
 from ...neighbours import KNNIndex, batch_slices
@@ -38,6 +40,17 @@ def _blend(w: np.ndarray, cov: np.ndarray):
     centres' means scatter across the surface, and their spread would add to the normal's
     variance (at 0.6 % noise on a 1M-point CAD cloud it cost 2 degrees)."""
     return np.linalg.eigh(np.einsum("qm,qmij->qij", w, cov))
+
+
+class WideFitResult(NamedTuple):
+    """:meth:`WideFit.fit`'s answer at Q points for S scales."""
+
+    normals: np.ndarray           # (S, Q, 3)
+    variation: np.ndarray         # (S, Q) surface variation
+    height2: np.ndarray           # (S, Q) mean squared height about each plane
+    offset: Optional[np.ndarray]  # (Q,) how far the nearest centres' means lie from the point
+    #                               along the surface, over the k*-radius (about 0.4 at a
+    #                               boundary of the surface, where every centre lies to one side)
 
 
 class WideFit:
@@ -88,12 +101,9 @@ class WideFit:
                 self.means[i, jj] = mu + origin
         self.done[j] = True
 
-    def fit(self, idx: np.ndarray, heights: bool = False, offsets: bool = False):
-        """Normals (S, Q, 3) and surface variation (S, Q) at cloud indices ``idx`` for the
-        scales (k* and the one below it, or k* alone); with ``heights``, also the mean squared
-        height about each plane (S, Q); with ``offsets``, also how far (Q,) the nearest
-        centres' means lie from the point along the surface, over the k*-neighbourhood's radius
-        (about 0.4 at a boundary of the surface, where every centre lies to one side)."""
+    def fit(self, idx: np.ndarray, offsets: bool = False) -> "WideFitResult":
+        """The fits at cloud indices ``idx`` for the scales (k* and the one below it, or k*
+        alone): :class:`WideFitResult`, its ``offset`` with ``offsets`` only."""
         index = self.index
         m = min(WIDE_CENTRES, len(self.centres))
         at = index.local_points[index.rank[idx]]
@@ -117,5 +127,4 @@ class WideFit:
             normals[i] = vec[:, :, 0]
             variation[i] = variation_of(val)
             height2[i] = np.clip(val[:, 0], 0, None)
-        out = (normals, variation) + ((height2,) if heights else ())
-        return out + ((offset,) if offsets else ())
+        return WideFitResult(normals, variation, height2, offset if offsets else None)
