@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import os
+import time
 
 
 #: seconds over which the CPUs' busy time is measured before choosing the threads, and for how
@@ -28,8 +29,6 @@ def network_threads() -> int:
     has just ended (it decays over a minute), so the second of two runs in a shell loop would
     get one thread after the first had used them all. Where ``/proc/stat`` cannot be read, the
     1-minute load average stands in."""
-    import time
-
     if _last and time.monotonic() - _last[0][0] < REUSE_SECONDS:
         return _last[0][1]
     cpus = _allowed_cpus()
@@ -74,8 +73,6 @@ def _read_proc_stat() -> str:
 def _busy_cpus(cpus, window: float):
     """How many of ``cpus`` other processes kept busy over ``window`` seconds (a float), or None
     where the CPUs' times cannot be read."""
-    import time
-
     try:
         before, own0 = _cpu_ticks(_read_proc_stat()), _own_seconds()
         time.sleep(window)
