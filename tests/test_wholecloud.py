@@ -518,3 +518,39 @@ def test_area_weights_follow_the_sampling_density_and_are_clipped():
     w = transfer.area_weights(transfer.areas(index, 1)(mixed))[0]
     assert np.median(w[:8]) > 2.5 * np.median(w[8:])
     assert w.max() <= transfer.DENSITY_CLIP and w.min() >= 1 / transfer.DENSITY_CLIP
+
+
+def _bowl_scores(steps):
+    """Inlier scores, by :func:`transfer.curved_scores`, of two candidate planes through the apex
+    of the clean bowl z = (x^2 + y^2) / 2 whose 16 neighbours all lie on one side (0 < x < 0.3,
+    as beside a density stripe): the tangent there, and the normal at the neighbours' centroid."""
+    rng = np.random.default_rng(4)
+    xy = np.c_[rng.uniform(0.0, 0.3, 16), rng.uniform(-0.15, 0.15, 16)]
+    loc = np.c_[xy, 0.5 * (xy ** 2).sum(axis=1)][None]                  # (1, 16, 3)
+    cx, cy = xy.mean(axis=0)
+    tilted = np.array([-cx, -cy, 1.0]) / np.sqrt(1 + cx * cx + cy * cy)
+    cands = np.array([[0.0, 0.0, 1.0], tilted])[None]                   # (1, 2, 3)
+    hgt = np.einsum("rki,rci->rck", loc, cands)
+    area = np.ones((1, 1, 16))
+    tau = np.array([[0.1 * np.linalg.norm(loc[0], axis=1).max()]])
+    return (transfer.curved_scores(hgt, loc, area, tau, steps=steps) * area).sum(axis=2)[0]
+
+
+def test_the_sharp_transfers_fit_prefers_the_tangent_on_a_curved_surface():
+    # a plane tilted towards where the neighbours crowd fits their heights better than the
+    # tangent at the point (the old score chose it); with a bowl allowed, the tangent leaves
+    # nothing unexplained and wins
+    plane_only = _bowl_scores(steps=0)
+    curved = _bowl_scores(steps=transfer.CURVED_STEPS)
+    assert plane_only[1] > plane_only[0], plane_only
+    assert curved[0] > curved[1] and curved[0] > 15.9, curved
+
+
+def test_the_bowl_changes_nothing_on_a_plane():
+    # clean plane: every height is 0 about the candidate plane, with or without the bowl
+    rng = np.random.default_rng(0)
+    loc = np.concatenate([rng.uniform(-1, 1, (3, 16, 2)), np.zeros((3, 16, 1))], axis=2)
+    cands = np.tile([0.0, 0.0, 1.0], (3, 4, 1))
+    hgt = np.einsum("rki,rci->rck", loc, cands)
+    out = transfer.curved_scores(hgt, loc, np.ones((3, 1, 16)), np.full((3, 1), 0.1))
+    assert np.allclose(out, 1.0)

@@ -43,6 +43,16 @@ DENSITY_CLIP = 3.0
 FLAT_K = 320
 FLAT_NOISE = 1.5
 FLAT_AGREE = 10.0
+#: the sharp transfer scores each candidate's plane with a bowl allowed: heights over it as
+#: c + a |u|^2 (u the offset along the plane), fitted in this many reweighted least-squares
+#: steps from the inlier weights. On a curved surface the tangent plane at the point leaves a
+#: bowl; a plane tilted towards the side the neighbours crowd on (density stripes, gradients)
+#: fits their heights better, and without the bowl it outscored the tangent (the 21 training
+#: meshes chose 2 of 1, 2, 3)
+CURVED_STEPS = 2
+#: rows scored at a time by :func:`curved_scores` (its temporaries: about 6 x rows x C x k
+#: single-precision numbers)
+CURVED_ROWS = 4096
 
 
 def positions_blurred(noise: float, spacing: float, ki: int) -> bool:
@@ -107,6 +117,53 @@ def flat_planes(index: KNNIndex, ki: int, spacing: float, h2: np.ndarray,
     return FlatPlanes(WideFit(index, SCALES.index(FLAT_K), spacing, workers, below=False), noise)
 
 
+def plane_scores(hgt: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """(R, C, k) float32 Gaussian inlier weights of the neighbours' heights ``hgt`` (R, C, k)
+    over each candidate's plane through the row, about their median; ``tau`` (R, 1) the
+    Gaussian's width."""
+    h = np.asarray(hgt, np.float32)
+    t = np.asarray(tau, np.float32)[:, :, None]
+    return np.exp(-np.square((h - np.median(h, axis=2, keepdims=True)) / t))
+
+
+def curved_scores(hgt: np.ndarray, loc: np.ndarray, area: np.ndarray, tau: np.ndarray,
+                  steps: int = CURVED_STEPS) -> np.ndarray:
+    """(R, C, k) float32 Gaussian inlier weights of the neighbours' heights ``hgt`` (R, C, k)
+    over each candidate's plane through the row, about a bowl c + a |u|^2 fitted to them:
+    starting from :func:`plane_scores`, each of ``steps`` steps fits c and a by least squares
+    weighted by the last weights times ``area`` (R, 1, k), then weighs the heights' residuals
+    anew. ``loc`` (R, k, 3) are the neighbours' offsets from the row, ``tau`` (R, 1) the
+    Gaussian's width. Single precision: heights are within a few hundred widths of 0 and the
+    fit's sums are over at most a few hundred neighbours."""
+    out = np.empty(hgt.shape, np.float32)
+    for sl in batch_slices(len(hgt), CURVED_ROWS):
+        h = np.asarray(hgt[sl], np.float32)
+        t = np.asarray(tau[sl], np.float32)[:, :, None]
+        fit = plane_scores(h, tau[sl])
+        if steps:
+            ar = np.asarray(area[sl], np.float32)
+            lc = np.asarray(loc[sl], np.float32)
+            u2 = np.einsum("rki,rki->rk", lc, lc)[:, None, :] - h * h
+            for _ in range(int(steps)):
+                w = fit * ar
+                wu = w * u2
+                sw = w.sum(axis=2, dtype=np.float64)
+                su = wu.sum(axis=2, dtype=np.float64)
+                sh = np.einsum("rck,rck->rc", w, h).astype(np.float64)
+                suu = np.einsum("rck,rck->rc", wu, u2).astype(np.float64)
+                suh = np.einsum("rck,rck->rc", wu, h).astype(np.float64)
+                det = sw * suu - su * su
+                ok = det > 1e-5 * np.maximum(sw * suu, 1e-300)
+                a = np.where(ok, (sw * suh - su * sh) / np.where(ok, det, 1.0), 0.0)
+                c = (sh - a * su) / np.maximum(sw, 1e-300)
+                res = h - c[:, :, None].astype(np.float32)
+                res -= a[:, :, None].astype(np.float32) * u2
+                res /= t
+                fit = np.exp(-np.square(res))
+        out[sl] = fit
+    return out
+
+
 def transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarray,
              netn: np.ndarray, nks_of, kt: int, ki: int, sigma: float,
              workers: int, pool: bool = False,
@@ -117,14 +174,15 @@ def transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarra
 
     Where the classical fit is sharp (k* below :data:`NOISE_LIMITED_K`) the row scores its own
     normal, those network normals and those neighbours' own k*-scale normals by how well its
-    ``ki`` nearest neighbours fit each one's plane (at the neighbourhood's median height; a
-    Gaussian inlier score, each neighbour counted by the surface it stands for:
-    :func:`area_weights`), and takes their mean weighted by how close each score comes to the
-    best's (:data:`SOFT_CHOICE`): a point beside a crease takes its own face's normal, and where
-    candidates on one face fit about as well their errors average out. Where shortlisted
-    candidates far apart fit about as well (a point on the crease) and positions are precise,
-    the plane through the point itself decides (see :data:`CREASE_SHORTLIST`); where they are
-    not, a wide plane within the noise (``flat``, :data:`FLAT_K`) decides where there is one.
+    ``ki`` nearest neighbours fit each one's plane (a Gaussian inlier score of their heights
+    over it about a fitted bowl, :func:`curved_scores`, each neighbour counted by the surface
+    it stands for: :func:`area_weights`), and takes their mean weighted by how close each score
+    comes to the best's (:data:`SOFT_CHOICE`): a point beside a crease takes its own face's
+    normal, and where candidates on one face fit about as well their errors average out. Where
+    shortlisted candidates far apart fit about as well (a point on the crease) and positions
+    are precise, the plane through the point itself decides (see :data:`CREASE_SHORTLIST`);
+    where they are not, a wide plane within the noise (``flat``, :data:`FLAT_K`) decides where
+    there is one.
     Where the fit is noise-limited, choosing by fit would chase the noise; instead, with
     ``pool`` (the cloud's noise is noise: :data:`.noise.TWO_SHEETS_KURTOSIS`), the mean of the
     ``kt`` neighbours' k*-scale normals (the row's own among them) and of the network normals among
@@ -166,8 +224,10 @@ def transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarra
     hgt = np.einsum("rki,rci->rck", loc, cands)                            # (R, C, ki)
     area_of = area_of or areas(index, workers)
     area = area_weights(area_of(nb[:, :ki]))[:, None, :]                # (R, 1, ki)
-    fit = np.exp(-((hgt - np.median(hgt, axis=2, keepdims=True)) / tau[:, :, None]) ** 2)
-    fit = np.where(valid, (fit * area).sum(axis=2), -np.inf)
+    # each candidate's score, a bowl allowed (:func:`curved_scores`)
+    area32 = area.astype(np.float32)
+    fit = np.einsum("rck,rck->rc", curved_scores(hgt, loc, area32, tau), area32)
+    fit = np.where(valid, fit.astype(np.float64), -np.inf)
     best = np.argmax(fit, axis=1)
     hard = cands[np.arange(r), best]
     # the candidates weighed by how close their score comes to the best's (sign-aligned to it):
