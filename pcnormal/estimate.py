@@ -303,7 +303,7 @@ def budget_rate(seconds: Optional[float], views: int = 1, model: Optional[str] =
     from .estimators.inference import COMPILE_MIN_QUERIES
     from .estimators.rates import default_rate, lookup, network_key
 
-    key = network_key(device, precision, threads, model, weights)
+    key = network_key(device, precision, threads, model, weights, job="whole-cloud")
     if key is None:
         return None
     rate = lookup(key) or default_rate(key)

@@ -181,7 +181,8 @@ def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_
 
     path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
     args = ["--method", "mambahfit", "--weights", tiny_weights, "--device", "cpu", "--threads", 1]
-    key = rates.network_key("cpu", "auto", 1, None, tiny_weights)
+    key = rates.network_key("cpu", "auto", 1, None, tiny_weights, job="whole-cloud")
+    points = rates.dataclasses.replace(key, job="points")
     assert rates.record(key, 40, 20.0)                    # 2 patches/s: minutes for 300 points
     res = run("estimate", path, "-o", tmp_path / "a.xyz", *args, "--time-budget", "0")
     assert res.exit_code == 0, res.output
@@ -195,11 +196,13 @@ def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_
                        "takes a fraction of that"]
     after = rates.load()[key.text()]                      # this run's rate merged in
     assert after["patches"] > 20 and after["seconds"] != 10.0
+    assert points.text() not in rates.load()              # query runs' rate: kept apart
     res = run("estimate", path, "-o", tmp_path / "q.xyz", *args, "--quiet", "--time-budget", 0)
     assert res.exit_code == 0 and res.output == ""        # no warning with --quiet
-    rates.record(key, 10 ** 6, 1.0)                       # now fast: nothing to warn about
+    rates.record(points, 10 ** 6, 1.0)                    # now fast: nothing to warn about
     res = run("estimate", path, "-o", tmp_path / "f.xyz", *args, "--quality", "exact")
     assert res.exit_code == 0 and "take about" not in res.output
+    assert rates.load()[points.text()]["patches"] > 10 ** 6 / 2    # this run's, under points
     res = run("estimate", path, "-o", tmp_path / "b.xyz", "--method", "pca")
     assert res.exit_code == 0 and "take about" not in res.output
 
@@ -215,7 +218,7 @@ def test_time_budget_buys_network_points_at_the_stored_rate(tmp_path, rate_cache
     path = write_xyz(tmp_path / "small.xyz", sphere(300)[0])
     args = ["--method", "mambahfit", "--weights", tiny_weights, "--device", "cpu", "--threads", 1,
             "--precision", "fp32"]
-    key = rates.network_key("cpu", "fp32", 1, None, tiny_weights)
+    key = rates.network_key("cpu", "fp32", 1, None, tiny_weights, job="whole-cloud")
     assert rates.record(key, 40, 20.0)
     plan = plan_patches(settings_for("balanced"), 300)
     assert 120 < plan < 240

@@ -67,6 +67,12 @@ def test_json_fields_match_the_library(cache):
     assert not (cache / "rates.json").exists()                          # nothing timed
 
 
+def info_device_is_cpu():
+    from pcnormal.estimators.inference import resolve_device
+
+    return resolve_device("auto").type == "cpu"
+
+
 def test_plain_output_is_one_name_value_a_line(cache, tiny_weights):
     res = run("--no-bench", "--weights", tiny_weights)
     assert res.exit_code == 0, res.output
@@ -80,6 +86,10 @@ def test_plain_output_is_one_name_value_a_line(cache, tiny_weights):
     assert lines["pcnormal"] == pcnormal.__version__
     assert lines["weights_used"] == str(tiny_weights)
     assert lines["bench"] == "skipped (--no-bench)"
+    if info_device_is_cpu():
+        assert lines["whole_cloud_rate"].endswith(
+            "patches/s (an estimate: no whole-cloud run measured on this machine yet; the first "
+            "one measures it): what a time budget buys patches at")
     from pcnormal.models import kernels
     assert lines["cpp_kernels"] == ("built" if kernels.available() else
                                     f"not built ({kernels.build_error()}); the pure-torch "
@@ -112,3 +122,11 @@ def test_bench_times_the_network_and_stores_the_rate(cache, tiny_weights, monkey
     assert stored.patches_per_s == pytest.approx(bench["patches_per_s"], rel=0.01)
     if info["device"] == "cpu":
         assert bench["precision"] in ("fp32", "fast", "mixed")
+        # whole-cloud runs keep their own rate: until one ran, the slower of this and the guess
+        from pcnormal.estimators.inference import cpu_has_bf16
+
+        guess = rates.DEFAULT_CPU_RATE["bf16" if cpu_has_bf16() else "fp32"]
+        whole = info["whole_cloud_rate"]
+        assert whole["patches_per_s"] == pytest.approx(min(guess, bench["patches_per_s"]),
+                                                       rel=0.01)
+        assert whole["measured"] == (bench["patches_per_s"] < guess)

@@ -17,8 +17,9 @@ def cache(tmp_path, monkeypatch):
     return tmp_path / "cache"
 
 
-def key(threads=2, compiled=False, machine="cpu x86_64 Test CPU [avx2]", precision="auto"):
-    return rates.RateKey(machine, "ours-l N=448 #0123abcd", precision, threads, compiled)
+def key(threads=2, compiled=False, machine="cpu x86_64 Test CPU [avx2]", precision="auto",
+        job="points"):
+    return rates.RateKey(machine, "ours-l N=448 #0123abcd", precision, threads, compiled, job)
 
 
 def test_cache_dir_rule(tmp_path, monkeypatch):
@@ -60,7 +61,7 @@ def test_prediction_from_a_stored_rate(cache):
 def test_default_rate_without_a_measurement(cache, monkeypatch):
     monkeypatch.setattr("pcnormal.estimators.inference.cpu_has_bf16", lambda: True)
     seconds, rate = rates.predict(key(), 400)
-    assert not rate.measured and rate.key is None
+    assert not rate.measured and rate.key == key()               # the job it is a guess for
     assert rate.patches_per_s == rates.DEFAULT_CPU_RATE["bf16"]
     assert seconds == pytest.approx(400 / rates.DEFAULT_CPU_RATE["bf16"])
     assert rates.predict(key(precision="fp32"), 400)[1].patches_per_s == \
@@ -87,11 +88,53 @@ def test_malformed_entries_are_skipped(cache):
     good = {**rates.dataclasses.asdict(key()), "patches": 50, "seconds": 5}
     bad = [{**good, "seconds": 0}, {**good, "patches": "many"}, {"machine": "x"}, 7,
            {**good, "patches": float("nan")}]
-    data = {"format": "pcnormal-rates", "version": 1,
+    data = {"format": "pcnormal-rates", "version": 2,
             "rates": {key().text(): good, **{f"bad{i}": b for i, b in enumerate(bad)}}}
     (cache / "rates.json").write_text(json.dumps(data))
     assert list(rates.load()) == [key().text()]
     assert rates.lookup(key(threads=8)).patches_per_s == pytest.approx(10.0)
+
+
+def test_whole_cloud_jobs_keep_their_own_rate(cache, monkeypatch):
+    """"auto" precision runs whole-cloud jobs at "mixed" where query runs pass its check at
+    "fast": their rates are kept apart, and a whole-cloud job with only query runs measured is
+    predicted at the slower of their rate and the default."""
+    monkeypatch.setattr("pcnormal.estimators.inference.cpu_has_bf16", lambda: True)
+    default = rates.DEFAULT_CPU_RATE["bf16"]
+    whole = key(job="whole-cloud")
+    assert whole.text() != key().text()
+    assert rates.record(key(), 600, 10.0)                              # query runs: 60/s
+    assert rates.predict(key(), 600)[0] == pytest.approx(10.0)
+    seconds, rate = rates.predict(whole, 600)                          # faster than the guess
+    assert not rate.measured and rate.key == whole
+    assert seconds == pytest.approx(600 / default)
+    assert rates.record(whole, 400, 10.0)                              # a whole-cloud run: 40/s
+    seconds, rate = rates.predict(whole, 600)
+    assert rate.measured and rate.key == whole and seconds == pytest.approx(15.0)
+    assert rates.lookup(key()).patches_per_s == pytest.approx(60.0)     # unchanged
+    # a machine slower than the guess: the query runs' rate is the better (longer) estimate
+    slow = key(machine="cpu x86_64 Slow CPU [avx2]")
+    assert rates.record(slow, 100, 10.0)
+    rate = rates.lookup(rates.dataclasses.replace(slow, job="whole-cloud"))
+    assert rate.measured and rate.key == slow and rate.patches_per_s == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="job must be one of"):
+        rates.network_key(job="everything")
+
+
+def test_entries_of_the_earlier_format_are_dropped(cache):
+    """Version 1 kept no kind of job ("auto" rates of both kinds merged): its entries are not
+    used, and the next write leaves them out."""
+    cache.mkdir()
+    old = {k: v for k, v in rates.dataclasses.asdict(key()).items() if k != "job"}
+    text = " | ".join(key().text().split(" | ")[:-1])
+    (cache / "rates.json").write_text(json.dumps(
+        {"format": "pcnormal-rates", "version": 1,
+         "rates": {text: {**old, "patches": 50, "seconds": 5}}}))
+    assert rates.load() == {} and rates.lookup(key()) is None
+    assert rates.record(key(job="whole-cloud"), 100, 4.0)
+    stored = json.loads((cache / "rates.json").read_text())
+    assert stored["version"] == rates.FORMAT_VERSION == 2
+    assert list(stored["rates"]) == [key(job="whole-cloud").text()]
 
 
 def test_an_unwritable_cache_never_raises(tmp_path, monkeypatch):

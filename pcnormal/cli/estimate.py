@@ -300,7 +300,8 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
         from ..estimators.rates import network_key
 
         key = network_key(device, precision, threads, model, weights,
-                          compiled=n_patches >= COMPILE_MIN_QUERIES)
+                          compiled=n_patches >= COMPILE_MIN_QUERIES,
+                          job="whole-cloud" if whole else "points")
         if not by_budget:                   # the budget's time is in the plan line
             _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query,
                           quiet)

@@ -5,7 +5,9 @@ precision ``pcnormal estimate`` would use, the C++ kernels, the weights it would
 report says what a run would do. Unless ``--no-bench``, it also times the default model on a
 synthetic cloud through the same inference path as ``pcnormal estimate`` (eager: compiling would
 take half a minute) and stores the rate in the cache (:mod:`pcnormal.estimators.rates`), where the
-time warning of ``pcnormal estimate`` finds it.
+time warning of ``pcnormal estimate`` finds it for runs at query points and at every point; a
+whole-cloud run measures its own (``whole_cloud_rate``: its network runs at the cloud's sharpest
+points, which can turn "auto" precision to its slower arithmetic, :mod:`pcnormal.estimators.rates`).
 """
 from __future__ import annotations
 
@@ -115,7 +117,21 @@ def collect(skip_bench=None, build: bool = True, model=None, weights=None,
                                           else "no weights")
     if out["bench_skipped"] is None:
         out["bench"] = measure(model=model, weights=weights, threads=out["threads"])
+    out["whole_cloud_rate"] = _whole_cloud_rate(model, weights, out["threads"])
     return out
+
+
+def _whole_cloud_rate(model, weights, threads):
+    """The rate the default time budget of a whole-cloud run converts at here
+    (:func:`pcnormal.estimate.budget_rate`): {"patches_per_s", "source"}, or None."""
+    from ..estimate import budget_rate
+    from ..estimators.wholecloud import DEFAULT_TIME_BUDGET
+
+    rate = budget_rate(DEFAULT_TIME_BUDGET["balanced"], 1, model, weights, threads=threads)
+    if rate is None:
+        return None
+    return {"patches_per_s": round(rate.patches_per_s, 2), "measured": rate.measured,
+            "source": options.rate_source(rate)}
 
 
 def measure(model=None, weights=None, threads=None, seconds: float = None,
@@ -224,3 +240,7 @@ def flatten(report: dict):
                         f"{b['threads']} thread{'s' if b['threads'] != 1 else ''}, "
                         f"{b['patches']} patches in {b['seconds']} s"
                         f"{', stored' if b['stored'] else ''})")
+    w = report.get("whole_cloud_rate")
+    yield "whole_cloud_rate", ("not known (no weights, or a GPU not measured yet)" if w is None else
+                               f"{options.rate_words(w['patches_per_s'])} patches/s "
+                               f"({w['source']}): what a time budget buys patches at")

@@ -158,6 +158,9 @@ def rate_source(rate) -> str:
         k = rate.key
         return (f"measured on this machine, {k.threads} thread{'s' if k.threads != 1 else ''}"
                 f", {'compiled' if k.compiled else 'eager'}")
+    if rate.key is not None and rate.key.job == "whole-cloud":
+        return ("an estimate: no whole-cloud run measured on this machine yet; the first one "
+                "measures it")
     return "an estimate: no rate measured on this machine yet; `pcnormal info` measures one"
 
 

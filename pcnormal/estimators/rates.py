@@ -4,9 +4,20 @@ Every MambaH-Fit ``pcnormal estimate`` and every ``pcnormal info`` measure how m
 second the network ran at and store it in ``rates.json`` in the user cache folder
 (:func:`pcnormal.runtime.cache.cache_dir`), one entry per :class:`RateKey`: the machine (CPU model
 and the instruction-set flags that decide the arithmetic, or the GPU's name), the model (variant,
-patch size and a fingerprint of its architecture), the requested precision, the threads and whether
-the run was compiled. Before a job, :func:`predict` turns the stored rate into seconds; with none
-stored it uses :data:`DEFAULT_CPU_RATE`, a conservative guess, and says so.
+patch size and a fingerprint of its architecture), the requested precision, the threads, whether
+the run was compiled, and the kind of job (:data:`JOBS`). Before a job, :func:`predict` turns the
+stored rate into seconds; with none stored it uses :data:`DEFAULT_CPU_RATE`, a conservative guess,
+and says so.
+
+The kind of job is in the key because "auto" precision decides per job: on bf16 hardware it keeps
+"fast" only if a check on the first patches a network call computes passes
+(:mod:`pcnormal.fastpath.runner`). A whole-cloud run's large network phase runs at the points its
+score picks, creases and fine detail. On a real noisy depth frame (PCL's
+``table_scene_mug_stereo_textured``, 209k points) they failed it ("fast" 0.27° mean, 3.5° max off
+fp32: "mixed") where 3,000 random query points passed it (0.03°, 0.19°), and the whole-cloud run's
+network went at 40 patches/s against 51-62 in query runs. On clean clouds both kinds pass. A
+whole-cloud job with only query runs measured is predicted at the slower of their rate and the
+default.
 
 A rate counts patch-views (``--views 2`` runs each patch twice) from the second progress
 callback of a network call to its last, so it is the steady throughput (patch building included,
@@ -32,13 +43,16 @@ from typing import Callable, Optional
 
 from ..runtime.cache import cache_dir
 
-__all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS",
+__all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS", "JOBS",
            "MIN_CPU_SHARE", "cpu_model", "machine", "model_fingerprint", "network_key",
            "rates_path", "load", "record", "lookup", "predict", "parse_seconds"]
 
 RATES_FILE = "rates.json"
 FORMAT = "pcnormal-rates"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: The kinds of job whose rates are kept apart: the network at query points or at every point
+#: (``--quality exact``, ``pcnormal info``), and the whole-cloud plan's network phases.
+JOBS = ("points", "whole-cloud")
 #: Patches/s assumed on a CPU before any has been measured, by the arithmetic ``auto`` runs
 #: there: below every rate measured for the fast path (docs/measurements.md: Ours-L at N = 700
 #: ran 43-108 patches/s with bf16 and 43-49 in fp32 on two or one cores), so that the first
@@ -108,15 +122,17 @@ class RateKey:
     precision: str      # as requested ("auto", "fp32", ...): auto resolves the same way here
     threads: int
     compiled: bool
+    job: str = "points"     # one of JOBS
 
     def text(self) -> str:
         return (f"{self.machine} | {self.model} | {self.precision} | {self.threads} threads | "
-                f"{'compiled' if self.compiled else 'eager'}")
+                f"{'compiled' if self.compiled else 'eager'} | {self.job}")
 
 
 @dataclass(frozen=True)
 class Rate:
-    """A rate to predict with: measured (and under which key) or the documented default."""
+    """A rate to predict with: measured (``key``: the one it was stored under) or the documented
+    default (``key``: the job it is a guess for)."""
 
     patches_per_s: float
     measured: bool
@@ -125,10 +141,12 @@ class Rate:
 
 def network_key(device: str = "auto", precision: str = "auto", threads: Optional[int] = None,
                 model: Optional[str] = None, weights=None, compiled: bool = False,
-                device_obj=None) -> Optional[RateKey]:
+                device_obj=None, job: str = "points") -> Optional[RateKey]:
     """The :class:`RateKey` of a MambaH-Fit run with these options (as ``pcnormal estimate``
-    takes them), or None when they do not describe a runnable job (no weights, no such device,
-    an unreadable file): the run itself then says what is wrong."""
+    takes them; ``job`` one of :data:`JOBS`), or None when they do not describe a runnable job
+    (no weights, no such device, an unreadable file): the run itself then says what is wrong."""
+    if job not in JOBS:
+        raise ValueError(f"job must be one of {JOBS}, not {job!r}")
     from ..errors import PcnormalError
     from .inference import resolve_device
     from ..models import read_weights_metadata
@@ -148,29 +166,43 @@ def network_key(device: str = "auto", precision: str = "auto", threads: Optional
         return None
     t = int(threads) if threads is not None else network_threads()
     return RateKey(machine(dev.type, name), model_fingerprint(config),
-                   str(precision or "auto").lower(), t, bool(compiled and dev.type == "cpu"))
+                   str(precision or "auto").lower(), t, bool(compiled and dev.type == "cpu"),
+                   job)
 
 
 def rates_path() -> Path:
     return cache_dir() / RATES_FILE
 
 
+def _entry_key(entry) -> Optional[RateKey]:
+    """The :class:`RateKey` an entry was stored under; None for a malformed one or one of an
+    earlier format (without the kind of job: "auto" rates of both kinds merged)."""
+    try:
+        key = RateKey(str(entry["machine"]), str(entry["model"]), str(entry["precision"]),
+                      int(entry["threads"]), bool(entry["compiled"]), str(entry["job"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return key if key.job in JOBS else None
+
+
 def _valid(entry) -> bool:
     try:
         p, s = float(entry["patches"]), float(entry["seconds"])
-        return math.isfinite(p) and math.isfinite(s) and p > 0 and s > 0
+        ok = math.isfinite(p) and math.isfinite(s) and p > 0 and s > 0
     except (KeyError, TypeError, ValueError):
         return False
+    return ok and _entry_key(entry) is not None
 
 
 def load() -> dict:
     """The stored entries, ``{key text: {"machine", "model", "precision", "threads", "compiled",
-    "patches", "seconds", "updated"}}``; empty when the file is missing or unusable, and without
-    the entries that are malformed."""
+    "job", "patches", "seconds", "updated"}}``; empty when the file is missing or unusable, and
+    without the entries that are malformed or of an earlier format (the next write drops them)."""
     try:
         data = json.loads(rates_path().read_text(encoding="utf-8"))
         entries = data["rates"] if data.get("format") == FORMAT else {}
-        return {k: v for k, v in entries.items() if isinstance(k, str) and _valid(v)}
+        return {k: v for k, v in entries.items()
+                if isinstance(k, str) and _valid(v) and k == _entry_key(v).text()}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return {}
 
@@ -208,8 +240,16 @@ def record(key: RateKey, patches: float, seconds: float) -> bool:
 
 def lookup(key: RateKey) -> Optional[Rate]:
     """The stored rate for ``key``; failing that, for the same job eager instead of compiled,
-    then with the most threads below ``key``'s (each slower, so the prediction errs long)."""
+    then with the most threads below ``key``'s (each slower, so the prediction errs long). A
+    whole-cloud job with nothing of its kind stored: the query runs' rate (:func:`_from_points`)."""
     entries = load()
+    found = _lookup(entries, key)
+    if found is None and key.job == "whole-cloud":
+        found = _from_points(_lookup(entries, dataclasses.replace(key, job="points")), key)
+    return found
+
+
+def _lookup(entries: dict, key: RateKey) -> Optional[Rate]:
     tries = [key] + ([dataclasses.replace(key, compiled=False)] if key.compiled else [])
     for k in tries:
         e = entries.get(k.text())
@@ -217,18 +257,25 @@ def lookup(key: RateKey) -> Optional[Rate]:
             return Rate(float(e["patches"]) / float(e["seconds"]), True, k)
     fewer = []
     for e in entries.values():
-        try:
-            k = RateKey(str(e["machine"]), str(e["model"]), str(e["precision"]),
-                        int(e["threads"]), bool(e["compiled"]))
-        except (KeyError, TypeError, ValueError):
-            continue
-        same = (k.machine, k.model, k.precision) == (key.machine, key.model, key.precision)
+        k = _entry_key(e)
+        same = (k.machine, k.model, k.precision, k.job) == \
+            (key.machine, key.model, key.precision, key.job)
         if same and k.threads < key.threads and (k.compiled == key.compiled or not k.compiled):
             fewer.append((k.threads, k.compiled == key.compiled, k, e))
     if fewer:
         _, _, k, e = max(fewer, key=lambda t: (t[0], t[1]))
         return Rate(float(e["patches"]) / float(e["seconds"]), True, k)
     return None
+
+
+def _from_points(points: Optional[Rate], key: RateKey) -> Optional[Rate]:
+    """A whole-cloud job's rate from a query runs' one: that rate where it is below the
+    default's (a slow machine), else None (the default, slower than what query runs measured,
+    since whole-cloud jobs may run at a slower precision: see the module's notes)."""
+    guess = default_rate(key)
+    if points is None or (guess is not None and points.patches_per_s > guess.patches_per_s):
+        return None
+    return points
 
 
 def default_rate(key: RateKey) -> Optional[Rate]:
@@ -239,7 +286,7 @@ def default_rate(key: RateKey) -> Optional[Rate]:
     from .inference import cpu_has_bf16
 
     bf16 = key.precision != "fp32" and cpu_has_bf16()
-    return Rate(DEFAULT_CPU_RATE["bf16" if bf16 else "fp32"], False, None)
+    return Rate(DEFAULT_CPU_RATE["bf16" if bf16 else "fp32"], False, key)
 
 
 def predict(key: RateKey, patches: float) -> tuple[Optional[float], Optional[Rate]]:
