@@ -299,6 +299,32 @@ def test_fast_precision_with_trained_weights_and_auto_keeps_it(weights):
     assert _angles(fn32(pos), nref).max() < 0.01
 
 
+@pytest.mark.skipif(not cpu_has_bf16(), reason="auto checks 'fast' only on bf16 hardware")
+@pytest.mark.parametrize("trained", [False, True], ids=["fails", "passes"])
+def test_auto_compiles_only_the_precision_its_check_chose(monkeypatch, trained):
+    """"auto"'s check runs eagerly, so that a graph is compiled once, for the precision chosen
+    (the random-init model fails the check, the shipped weights pass it). ``_compile`` is
+    replaced by one that counts and returns the eager module: no minute-long compile here."""
+    from pcnormal.fastpath import runner
+
+    if trained and not WEIGHTS.exists():
+        pytest.skip(f"{WEIGHTS.name} is not shipped")
+    compiled = []
+    monkeypatch.setattr(runner, "_compile", lambda net: compiled.append(
+        (net.op_precision, net.part_precision)) or net)
+    m = load_weights(WEIGHTS) if trained else _calibrated("ours-l", 700, q=12)
+    pos = _patches(m.cfg.patch_size, q=fastpath.CHECK_PATCHES + 8, seed=2)
+    fn = fastpath.make_inference_fn(m, precision="auto", compile=True)
+    out = fn(pos)
+    chosen = "fast" if trained else "mixed"
+    assert fn.precision == chosen and fn.precision_check["chosen"] == chosen
+    assert fn.compiled and len(compiled) == 1                  # one graph, after the check
+    want = (fastpath.FAST_OPS, None) if trained else (None, fastpath.MIXED_PARTS)
+    assert compiled[0] == want
+    eager = fastpath.make_inference_fn(m, precision=chosen, compile=False)
+    torch.testing.assert_close(out, eager(pos), rtol=0, atol=1e-5)
+
+
 def test_inference_fn_shared_across_threads_gives_the_serial_results():
     """Two threads calling one function at once (pcnormal.estimate shares its cached model's
     function) get what serial calls get, though the first call runs "auto"'s check and may switch

@@ -140,6 +140,12 @@ class InferenceFn:
         return torch.cat([self._batch(x[s0:s0 + self.micro_batch])
                           for s0 in range(0, x.shape[0], self.micro_batch)], 0)
 
+    def _eager_batches(self, x: torch.Tensor) -> torch.Tensor:
+        """``x``'s normals at the current precision without compiling (no padding needed)."""
+        with self._autocast():
+            return torch.cat([self.net(x[s0:s0 + self.micro_batch].contiguous())[0].float()
+                              for s0 in range(0, x.shape[0], self.micro_batch)], 0)
+
     def _batch(self, x: torch.Tensor) -> torch.Tensor:
         """One micro-batch (≤ micro_batch patches) at the current precision."""
         nb, mb = x.shape[0], self.micro_batch
@@ -152,8 +158,9 @@ class InferenceFn:
         """"auto"'s one-time check: x (the first ≤ CHECK_PATCHES patches) at "fast" against the
         eager fp32 fast path; "fast" stays if within CHECK_MEAN_DEG / CHECK_MAX_DEG (patches whose
         fp32 normal is not finite are left out), else this function switches to "mixed" for good.
-        Returns x's normals."""
-        out = self._batches(x)
+        Returns x's normals. Both sides run eagerly: a graph is compiled only for the precision
+        chosen (compiling "fast" first cost a second compile wherever the check fails)."""
+        out = self._eager_batches(x)
         net = self.net
         saved = net.op_precision, net.part_precision                     # the objects compiled on
         _apply_precision(net, "fp32")
@@ -173,8 +180,6 @@ class InferenceFn:
         log.debug("precision auto: fast is %.3f° mean, %.3f° max off fp32: mixed", mean, mx)
         self.precision = "mixed"
         self._bf16 = _apply_precision(self.net, "mixed")
-        self._compiled_fn = None                                          # a fresh graph
-        self._compiled_shapes.clear()
         return self._batches(x)
 
 
@@ -193,9 +198,10 @@ def make_inference_fn(model: MambaHFit, precision: str = "auto", compile: bool =
       to several degrees on other weights.
     - "auto": on bf16 hardware (AMX / AVX512-BF16 CPU, bf16 GPU) "fast" if it passes a check on
       this model, else "mixed"; elsewhere "fp32". The check runs once, on the first
-      CHECK_PATCHES (32) patches the function computes: those at "fast" and at fp32 (eager); a
-      mean angle > CHECK_MEAN_DEG (0.08°) or a max > CHECK_MAX_DEG (1°) switches the function to
-      "mixed" for good (those patches recomputed; compiled, a second compile). ``fn.precision``
+      CHECK_PATCHES (32) patches the function computes: those at "fast" and at fp32, both
+      eager; a mean angle > CHECK_MEAN_DEG (0.08°) or a max > CHECK_MAX_DEG (1°) switches the
+      function to "mixed" for good (those patches recomputed), and only the precision chosen is
+      compiled. ``fn.precision``
       is then the precision in use and ``fn.precision_check`` = {"mean_deg", "max_deg",
       "patches", "chosen"}.
 
