@@ -18,7 +18,13 @@ match; each smaller set is the first of those). Printed, unoriented, in degrees:
 - over every point: RMSE; on the flat faces (farther than 8 % of the side from an edge) median and
   RMSE of PCA and the default (the issue: no worse than PCA); the share more than 80° off
   (the issue: <= 0.05 %);
-- wall seconds of PCA and of the default, and their ratio (the issue: <= 40).
+- wall seconds of PCA and of the default, and their ratio (the issue: <= 40);
+- two oracles that know the cube exactly (not estimators: what the noise leaves to any): each
+  point given the normal of the face most likely to have produced it (the Bayes rule for a hard
+  choice), and given the answer of least expected squared angle between its two likeliest faces
+  (turned from the likelier towards the other by 90° times the other's share of their posterior,
+  :func:`oracle_normals`). Beside an edge the noise moves points across the edge's bisector: the
+  hard oracle puts about 1.1 % of the points more than 80° off, the hedged one about 0.1 %.
 
 ``--cache DIR`` keeps the cloud's network normals
 (:class:`pcnormal.estimators.netcache.NetworkCache`) so that repeated runs (design variants)
@@ -56,6 +62,33 @@ def noisy_cube(points: int, noise: float, seed: int):
     rng = np.random.default_rng(seed + 1)
     pts = pts + rng.normal(0.0, noise * np.sqrt(3.0), pts.shape)
     return pts, nrm, gap
+
+
+def oracle_normals(pts: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """(hard, hedged) normals of the noisy unit cube's points for a per-coordinate noise
+    ``sigma``, from the exact posterior over the six faces (area-uniform origins, Gaussian
+    noise): the likeliest face's normal, and the least-squares angle between the two likeliest
+    faces (on the arc between their normals, 90° x the second's share from the first)."""
+    from scipy.special import expit
+    from scipy.stats import norm
+
+    logl = np.empty((len(pts), 6))
+    normals = np.zeros((6, 3))
+    for f in range(6):
+        axis, sign = f // 2, 1.0 if f % 2 == 0 else -1.0
+        normals[f, axis] = sign
+        ll = norm.logpdf((pts[:, axis] - 0.5 * sign) / sigma)
+        for j in (j for j in range(3) if j != axis):        # the origin within the face
+            inside = norm.cdf((0.5 - pts[:, j]) / sigma) - norm.cdf((-0.5 - pts[:, j]) / sigma)
+            ll = ll + np.log(np.maximum(inside, 1e-300))
+        logl[:, f] = ll
+    top = np.argsort(-logl, axis=1)[:, :2]
+    rows = np.arange(len(pts))
+    first, second = normals[top[:, 0]], normals[top[:, 1]]
+    share = expit(logl[rows, top[:, 1]] - logl[rows, top[:, 0]])
+    angle = np.radians(90.0) * share[:, None]                 # the two are 90 degrees apart
+    hedged = np.cos(angle) * first + np.sin(angle) * second
+    return first, hedged
 
 
 def stats(err: np.ndarray, flat: np.ndarray, q: np.ndarray, sets: dict) -> dict:
@@ -119,6 +152,9 @@ def main() -> None:
     nerr = angle_errors(net, nrm[q])
     out["network_at_queries"] = {c: rmse(nerr[s]) for c, s in sets.items()}
     out["cached"] = cache is not None
+    hard, hedged = oracle_normals(pts, a.noise * np.sqrt(3.0))
+    out["oracle hard"] = stats(angle_errors(hard, nrm), flat, q, sets)
+    out["oracle hedged"] = stats(angle_errors(hedged, nrm), flat, q, sets)
 
     p = out["pca"]
     print(f"noisy cube: {a.points} points, noise {a.noise:.2%} of the diagonal, seed {a.seed}")
@@ -126,13 +162,14 @@ def main() -> None:
         nq = out["network_at_queries"][c]
         print(f"  at {c} random points: PCA(150) {p['at_queries'][c]:.2f}  network {nq:.2f}  "
               + "  ".join(f"{name} {out[name]['at_queries'][c]:.2f} "
-                          f"({out[name]['at_queries'][c] - nq:+.2f})" for name, _ in variants))
+                          f"({out[name]['at_queries'][c] - nq:+.2f})" for name, _ in variants)
+              + f"  oracle hedged {out['oracle hedged']['at_queries'][c]:.2f}")
     if "pca_k" in out:
         sweep = "  ".join(f"{k}: {v:.2f}" for k, v in out["pca_k"].items())
         print(f"  PCA over every point by k: {sweep}")
-    for name in ["pca"] + [v for v, _ in variants]:
+    for name in ["pca"] + [v for v, _ in variants] + ["oracle hard", "oracle hedged"]:
         s = out[name]
-        print(f"  {name:11s} every point {s['rmse']:.2f}; flat faces median "
+        print(f"  {name:13s} every point {s['rmse']:.2f}; flat faces median "
               f"{s['flat_median']:.2f} RMSE {s['flat_rmse']:.2f}; > {FAR:.0f} deg: "
               f"{s['far_share']:.3%} of the points ({s['far_sq_share']:.0%} of the squared error)")
     for name, _ in variants:
