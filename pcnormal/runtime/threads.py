@@ -44,6 +44,12 @@ def network_threads() -> int:
     return threads
 
 
+def worker_count(workers: int) -> int:
+    """Threads for a ``workers`` argument as scipy takes it: -1 (or any negative) is every CPU
+    this process may use, else at least 1."""
+    return len(_allowed_cpus()) if int(workers) < 0 else max(1, int(workers))
+
+
 def _allowed_cpus() -> list:
     try:
         return sorted(os.sched_getaffinity(0))

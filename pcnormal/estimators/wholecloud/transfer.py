@@ -1,11 +1,13 @@
 """The transfer: the network's accuracy carried to the points it did not run at."""
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Optional
 
 import numpy as np
 
 from ...neighbours import KNNIndex, batch_slices
+from ...runtime.threads import worker_count
 from .multiscale import NOISE_LIMITED_K, SCALES, abs_cos, unit
 from .noise import noise_height
 from .widefit import WideFit
@@ -50,9 +52,9 @@ FLAT_AGREE = 10.0
 #: fits their heights better, and without the bowl it outscored the tangent (the 21 training
 #: meshes chose 2 of 1, 2, 3)
 CURVED_STEPS = 2
-#: rows scored at a time by :func:`curved_scores` (its temporaries: about 6 x rows x C x k
-#: single-precision numbers)
-CURVED_ROWS = 4096
+#: rows scored at a time by each thread of :func:`curved_scores` (its temporaries: about 6 x
+#: rows x C x k single-precision numbers a thread)
+CURVED_ROWS = 2048
 
 
 def positions_blurred(noise: float, spacing: float, ki: int) -> bool:
@@ -127,41 +129,59 @@ def plane_scores(hgt: np.ndarray, tau: np.ndarray) -> np.ndarray:
 
 
 def curved_scores(hgt: np.ndarray, loc: np.ndarray, area: np.ndarray, tau: np.ndarray,
-                  steps: int = CURVED_STEPS) -> np.ndarray:
+                  steps: int = CURVED_STEPS, workers: int = 1) -> np.ndarray:
     """(R, C, k) float32 Gaussian inlier weights of the neighbours' heights ``hgt`` (R, C, k)
     over each candidate's plane through the row, about a bowl c + a |u|^2 fitted to them:
     starting from :func:`plane_scores`, each of ``steps`` steps fits c and a by least squares
     weighted by the last weights times ``area`` (R, 1, k), then weighs the heights' residuals
     anew. ``loc`` (R, k, 3) are the neighbours' offsets from the row, ``tau`` (R, 1) the
     Gaussian's width. Single precision: heights are within a few hundred widths of 0 and the
-    fit's sums are over at most a few hundred neighbours."""
+    fit's sums are over at most a few hundred neighbours. Rows are independent: chunks of
+    :data:`CURVED_ROWS` run on ``workers`` threads (numpy releases the GIL in these loops), the
+    answer the same for any number."""
     out = np.empty(hgt.shape, np.float32)
-    for sl in batch_slices(len(hgt), CURVED_ROWS):
-        h = np.asarray(hgt[sl], np.float32)
-        t = np.asarray(tau[sl], np.float32)[:, :, None]
-        fit = plane_scores(h, tau[sl])
-        if steps:
-            ar = np.asarray(area[sl], np.float32)
-            lc = np.asarray(loc[sl], np.float32)
-            u2 = np.einsum("rki,rki->rk", lc, lc)[:, None, :] - h * h
-            for _ in range(int(steps)):
-                w = fit * ar
-                wu = w * u2
-                sw = w.sum(axis=2, dtype=np.float64)
-                su = wu.sum(axis=2, dtype=np.float64)
-                sh = np.einsum("rck,rck->rc", w, h).astype(np.float64)
-                suu = np.einsum("rck,rck->rc", wu, u2).astype(np.float64)
-                suh = np.einsum("rck,rck->rc", wu, h).astype(np.float64)
-                det = sw * suu - su * su
-                ok = det > 1e-5 * np.maximum(sw * suu, 1e-300)
-                a = np.where(ok, (sw * suh - su * sh) / np.where(ok, det, 1.0), 0.0)
-                c = (sh - a * su) / np.maximum(sw, 1e-300)
-                res = h - c[:, :, None].astype(np.float32)
-                res -= a[:, :, None].astype(np.float32) * u2
-                res /= t
-                fit = np.exp(-np.square(res))
-        out[sl] = fit
+
+    def chunk(sl: slice) -> None:
+        out[sl] = _curved_chunk(hgt[sl], loc[sl], area[sl], tau[sl], steps)
+
+    slices = list(batch_slices(len(hgt), CURVED_ROWS))
+    threads = min(worker_count(workers), len(slices))
+    if threads <= 1:
+        for sl in slices:
+            chunk(sl)
+    else:
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            list(pool.map(chunk, slices))
     return out
+
+
+def _curved_chunk(hgt, loc, area, tau, steps: int) -> np.ndarray:
+    """:func:`curved_scores` of one chunk of rows."""
+    h = np.asarray(hgt, np.float32)
+    t = np.asarray(tau, np.float32)[:, :, None]
+    fit = plane_scores(h, tau)
+    if not steps:
+        return fit
+    ar = np.asarray(area, np.float32)
+    lc = np.asarray(loc, np.float32)
+    u2 = np.einsum("rki,rki->rk", lc, lc)[:, None, :] - h * h
+    for _ in range(int(steps)):
+        w = fit * ar
+        wu = w * u2
+        sw = w.sum(axis=2, dtype=np.float64)
+        su = wu.sum(axis=2, dtype=np.float64)
+        sh = np.einsum("rck,rck->rc", w, h).astype(np.float64)
+        suu = np.einsum("rck,rck->rc", wu, u2).astype(np.float64)
+        suh = np.einsum("rck,rck->rc", wu, h).astype(np.float64)
+        det = sw * suu - su * su
+        ok = det > 1e-5 * np.maximum(sw * suu, 1e-300)
+        a = np.where(ok, (sw * suh - su * sh) / np.where(ok, det, 1.0), 0.0)
+        c = (sh - a * su) / np.maximum(sw, 1e-300)
+        res = h - c[:, :, None].astype(np.float32)
+        res -= a[:, :, None].astype(np.float32) * u2
+        res /= t
+        fit = np.exp(-np.square(res))
+    return fit
 
 
 def transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarray,
@@ -226,7 +246,8 @@ def transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarra
     area = area_weights(area_of(nb[:, :ki]))[:, None, :]                # (R, 1, ki)
     # each candidate's score, a bowl allowed (:func:`curved_scores`)
     area32 = area.astype(np.float32)
-    fit = np.einsum("rck,rck->rc", curved_scores(hgt, loc, area32, tau), area32)
+    fit = np.einsum("rck,rck->rc", curved_scores(hgt, loc, area32, tau, workers=workers),
+                    area32)
     fit = np.where(valid, fit.astype(np.float64), -np.inf)
     best = np.argmax(fit, axis=1)
     hard = cands[np.arange(r), best]
