@@ -142,9 +142,10 @@ def test_exact_is_per_point_inference_and_default_matches_its_targets():
     pts, _ = sphere(400, seed=8)
     exact = estimate(pts, method="mambahfit", quality="exact", precision="fp32")
     # per-point inference: a point's answer does not depend on the others asked for with it
+    # (to rounding: on two idle threads torch splits batches of other sizes differently)
     some = np.arange(7, 400, 13)
     every = estimate(pts, method="mambahfit", query_indices=some, precision="fp32")
-    assert np.array_equal(exact[some], every)
+    np.testing.assert_allclose(exact[some], every, rtol=0, atol=1e-6)
     rep = wc.WholeCloudReport()
     whole = estimate(pts, method="mambahfit", precision="fp32", report=rep)
     assert 0 < rep.n_network < 400
@@ -152,7 +153,7 @@ def test_exact_is_per_point_inference_and_default_matches_its_targets():
     part = estimate(pts, method="mambahfit", precision="fp32", query_indices=q, whole_cloud=True)
     assert np.allclose(part, whole[q], atol=1e-6)
     per_point = estimate(pts, method="mambahfit", precision="fp32", query_indices=q)
-    assert np.array_equal(per_point, exact[q])   # --query-indices keeps the per-point meaning
+    np.testing.assert_allclose(per_point, exact[q], rtol=0, atol=1e-6)   # per-point meaning
 
 
 def test_shares_fall_with_density_and_fast_is_capped():
@@ -554,3 +555,19 @@ def test_the_bowl_changes_nothing_on_a_plane():
     hgt = np.einsum("rki,rci->rck", loc, cands)
     out = transfer.curved_scores(hgt, loc, np.ones((3, 1, 16)), np.full((3, 1), 0.1))
     assert np.allclose(out, 1.0)
+
+
+def test_the_bowl_scores_are_the_same_on_any_number_of_threads(monkeypatch):
+    """Rows are independent: chunks on two threads give exactly the one-thread answer."""
+    rng = np.random.default_rng(3)
+    r, c, k = 23, 5, 24
+    loc = rng.normal(size=(r, k, 3))
+    cands = rng.normal(size=(r, c, 3))
+    cands /= np.linalg.norm(cands, axis=2, keepdims=True)
+    hgt = np.einsum("rki,rci->rck", loc, cands)
+    area = rng.uniform(0.5, 2.0, (r, 1, k))
+    tau = rng.uniform(0.2, 1.0, (r, 1))
+    one = transfer.curved_scores(hgt, loc, area, tau, workers=1)
+    monkeypatch.setattr(transfer, "CURVED_ROWS", 4)                  # six chunks of rows
+    two = transfer.curved_scores(hgt, loc, area, tau, workers=2)
+    assert np.array_equal(one, two) and np.isfinite(one).all() and one.max() <= 1.0
