@@ -122,10 +122,11 @@ def test_bench_times_the_network_and_stores_the_rate(cache, tiny_weights, monkey
     assert stored.patches_per_s == pytest.approx(bench["patches_per_s"], rel=0.01)
     if info["device"] == "cpu":
         assert bench["precision"] in ("fp32", "fast", "mixed")
-        # whole-cloud runs keep their own rate: until one ran, the slower of this and the guess
+        # whole-cloud runs keep their own rate: until one ran, on bf16 hardware (where "auto"
+        # checks per job) the slower of this and the guess, elsewhere this one
         from pcnormal.estimators.inference import cpu_has_bf16
 
-        guess = rates.DEFAULT_CPU_RATE["bf16" if cpu_has_bf16() else "fp32"]
+        guess = rates.DEFAULT_CPU_RATE["bf16"] if cpu_has_bf16() else float("inf")
         whole = info["whole_cloud_rate"]
         assert whole["patches_per_s"] == pytest.approx(min(guess, bench["patches_per_s"]),
                                                        rel=0.01)

@@ -117,6 +117,16 @@ def test_whole_cloud_jobs_keep_their_own_rate(cache, monkeypatch):
     assert rates.record(slow, 100, 10.0)
     rate = rates.lookup(rates.dataclasses.replace(slow, job="whole-cloud"))
     assert rate.measured and rate.key == slow and rate.patches_per_s == pytest.approx(10.0)
+    # where both kinds run the same arithmetic, the query runs' rate as it is
+    fixed = key(precision="fp32")
+    assert rates.record(fixed, 600, 10.0)
+    rate = rates.lookup(rates.dataclasses.replace(fixed, job="whole-cloud"))
+    assert rate.measured and rate.key == fixed and rate.patches_per_s == pytest.approx(60.0)
+    monkeypatch.setattr("pcnormal.estimators.inference.cpu_has_bf16", lambda: False)
+    other = key(machine="cpu x86_64 Other CPU [avx2]")
+    assert rates.record(other, 600, 10.0)
+    assert rates.lookup(rates.dataclasses.replace(other, job="whole-cloud")).patches_per_s \
+        == pytest.approx(60.0)                                   # fp32 "auto": no check
     with pytest.raises(ValueError, match="job must be one of"):
         rates.network_key(job="everything")
 

@@ -17,7 +17,7 @@ score picks, creases and fine detail. On a real noisy depth frame (PCL's
 fp32: "mixed") where 3,000 random query points passed it (0.03°, 0.19°), and the whole-cloud run's
 network went at 40 patches/s against 51-62 in query runs. On clean clouds both kinds pass. A
 whole-cloud job with only query runs measured is predicted at the slower of their rate and the
-default.
+default where "auto" checks (bf16 hardware), else at their rate.
 
 A rate counts patch-views (``--views 2`` runs each patch twice) from the second progress
 callback of a network call to its last, so it is the steady throughput (patch building included,
@@ -269,13 +269,27 @@ def _lookup(entries: dict, key: RateKey) -> Optional[Rate]:
 
 
 def _from_points(points: Optional[Rate], key: RateKey) -> Optional[Rate]:
-    """A whole-cloud job's rate from a query runs' one: that rate where it is below the
-    default's (a slow machine), else None (the default, slower than what query runs measured,
-    since whole-cloud jobs may run at a slower precision: see the module's notes)."""
-    guess = default_rate(key)
-    if points is None or (guess is not None and points.patches_per_s > guess.patches_per_s):
+    """A whole-cloud job's rate from a query runs' one: that rate where both kinds run the same
+    arithmetic (a precision given, or a CPU without bf16, where "auto" is fp32 and checks
+    nothing) or where it is below the default's (a slow machine); else None (the default,
+    slower than what query runs measured, since "auto" may pick a slower precision for a
+    whole-cloud job: see the module's notes)."""
+    if points is None:
         return None
-    return points
+    if key.precision != "auto" or not _auto_checks(key):
+        return points
+    guess = default_rate(key)
+    return None if guess is not None and points.patches_per_s > guess.patches_per_s else points
+
+
+def _auto_checks(key: RateKey) -> bool:
+    """Whether "auto" precision decides per job under ``key``: a check of "fast" on bf16
+    hardware (a bf16 CPU; any GPU, to err long)."""
+    if not key.machine.startswith("cpu "):
+        return True
+    from .inference import cpu_has_bf16
+
+    return cpu_has_bf16()
 
 
 def default_rate(key: RateKey) -> Optional[Rate]:
