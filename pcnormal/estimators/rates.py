@@ -185,13 +185,15 @@ def _entry_key(entry) -> Optional[RateKey]:
     return key if key.job in JOBS else None
 
 
-def _valid(entry) -> bool:
+def _valid(text, entry) -> bool:
+    """Whether ``entry`` is a usable measurement stored under its own key's ``text``."""
     try:
         p, s = float(entry["patches"]), float(entry["seconds"])
         ok = math.isfinite(p) and math.isfinite(s) and p > 0 and s > 0
     except (KeyError, TypeError, ValueError):
         return False
-    return ok and _entry_key(entry) is not None
+    key = _entry_key(entry) if ok else None
+    return key is not None and text == key.text()
 
 
 def load() -> dict:
@@ -201,8 +203,7 @@ def load() -> dict:
     try:
         data = json.loads(rates_path().read_text(encoding="utf-8"))
         entries = data["rates"] if data.get("format") == FORMAT else {}
-        return {k: v for k, v in entries.items()
-                if isinstance(k, str) and _valid(v) and k == _entry_key(v).text()}
+        return {k: v for k, v in entries.items() if _valid(k, v)}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return {}
 
