@@ -497,17 +497,21 @@ def test_a_cold_compile_is_announced_once_and_a_warm_one_not(tmp_path, monkeypat
     monkeypatch.setattr(compiling, "_said", set())
     fastpath.make_inference_fn(m, precision="fp32", compile=True, micro_batch=4)(pos)
     assert len(_compile_notices(caplog)) == 1
-    # other weights: another graph, announced (in a new process: once per process)
+    # other weights of the same configuration: the same graph (weights are its inputs), quiet
     monkeypatch.setattr(compiling, "_said", set())
     m2 = copy.deepcopy(m)
     with torch.no_grad():
         next(m2.parameters()).add_(0.01)
     fastpath.make_inference_fn(m2, precision="fp32", compile=True, micro_batch=4)(pos)
+    assert len(_compile_notices(caplog)) == 1
+    # another precision or shape: another graph, announced (in a new process: once per process)
+    monkeypatch.setattr(compiling, "_said", set())
+    fastpath.make_inference_fn(m2, precision="fp32", compile=True, micro_batch=3)(pos)
     assert len(_compile_notices(caplog)) == 2
     assert len(list((tmp_path / "inductor" / compiling._MARKS).iterdir())) == 2
     # eager (compile=False): nothing to announce
     monkeypatch.setattr(compiling, "_said", set())
-    fastpath.make_inference_fn(m, precision="fp32", compile=False, micro_batch=3)(pos)
+    fastpath.make_inference_fn(m, precision="fp32", compile=False, micro_batch=5)(pos)
     assert len(_compile_notices(caplog)) == 2
 
 

@@ -17,7 +17,7 @@ job:
   :data:`FAST_OPS`); "auto" is resolved by :func:`pcnormal.runtime.device.resolve_precision`.
 - :mod:`~pcnormal.fastpath.runner`: :func:`make_inference_fn` returns ``fn(pos) -> normals``
   (where the CPU has AMX / AVX512-BF16: bf16 with fp32 islands if a one-time check on the model
-  passes, else bf16 in the PSSM only; ``torch.compile`` with weight freezing when it works,
+  passes, else bf16 in the PSSM only; ``torch.compile`` where it works, graphs cached on disk,
   micro-batches of a fixed size so that activations stay in cache; graceful fallback to eager).
 - :mod:`~pcnormal.fastpath.trainstep`: :func:`make_train_step` returns
   ``step(pos, normal_gt) -> (loss, parts)``: forward, loss, backward and optimizer step, compiled

@@ -11,10 +11,10 @@ reboot (torch's own default for inductor is a folder in /tmp). A ``TORCHINDUCTOR
 so later compiles in the same process use it too.
 
 Notice: :data:`NETWORK_NOTICE` ("compiling the MambaH-Fit network for this CPU (first run here,
-~30 s; cached for next time)") goes to the ``pcnormal.fastpath.compiling`` logger at WARNING, once
+~1 min; cached for next time)") goes to the ``pcnormal.fastpath.compiling`` logger at WARNING, once
 per process, only when the graph is not marked as compiled in the inductor folder now in use
-(:func:`graph_key`: torch, Python, pcnormal's sources, the CPU, the model's configuration and
-weights, precision and shapes); likewise :data:`KERNELS_NOTICE` before the C++ kernels build
+(:func:`graph_key`: torch, Python, pcnormal's sources, the CPU, the model's configuration,
+precision and shapes); likewise :data:`KERNELS_NOTICE` before the C++ kernels build
 when their folder holds no build. The CLI prints the ``pcnormal`` logger's warnings as one
 ``pcnormal: warning: ...`` line each on stderr, and none with ``--quiet``
 (:mod:`pcnormal.cli.options`); a library caller without logging set up gets the message alone on
@@ -29,7 +29,6 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Optional
 
 import torch
 
@@ -42,7 +41,7 @@ __all__ = ["use_cache_folder", "inductor_cache_dir", "graph_key", "graph_cached"
 
 log = logging.getLogger(__name__)
 
-NETWORK_NOTICE = ("compiling the MambaH-Fit network for this CPU (first run here, ~30 s; cached "
+NETWORK_NOTICE = ("compiling the MambaH-Fit network for this CPU (first run here, ~1 min; cached "
                   "for next time)")
 KERNELS_NOTICE = ("building pcnormal's C++ kernels for this CPU (first run here, ~1 min; cached "
                   "for next time)")
@@ -126,29 +125,17 @@ def _sources_digest() -> str:
     return h.hexdigest()
 
 
-def _state_digest(module: torch.nn.Module) -> str:
-    """The module's parameters and buffers, names and values (inductor inlines small constants,
-    so other weights can mean another graph)."""
-    h = hashlib.sha1()
-    for name, t in module.state_dict().items():
-        t = t.detach().cpu()
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}".encode())
-        if t.is_floating_point() and t.dtype != torch.float32:
-            t = t.float()
-        h.update(t.contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
-def graph_key(fast, shape, bf16: bool, state: Optional[str] = None) -> str:
+def graph_key(fast, shape, bf16: bool) -> str:
     """What a compiled graph of the :class:`~pcnormal.fastpath.FastMambaHFit` ``fast`` for input
-    ``shape`` depends on, as one hex digest; ``state``: :func:`_state_digest` of ``fast``
-    (computed when None)."""
+    ``shape`` depends on, as one hex digest. Not the weights: they are the graph's inputs (not
+    frozen into it), and inductor's cache serves a graph compiled for other weights of the same
+    configuration (shipped Ours-L scaled by 1.01: a cache hit, 11.6 s)."""
     from dataclasses import asdict
 
     parts = [torch.__version__, "%d.%d" % sys.version_info[:2], _sources_digest(),
              kernels._cpu_features(), repr(asdict(fast.cfg)), repr(tuple(shape)), repr(bf16),
              repr(fast.use_kernels), repr(fast.fit_chunk), repr(fast.part_precision),
-             repr(fast.op_precision), state if state is not None else _state_digest(fast)]
+             repr(fast.op_precision)]
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()
 
 
