@@ -30,12 +30,12 @@ __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_
            "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES", "MAX_VIEWS", "average_views"]
 
 DEFAULT_BATCH_SIZE = 64
-# compile="auto" compiles only for jobs at least this large. Compiling costs 25-35 s (1 thread;
-# cached in the user cache folder, see pcnormal.fastpath.compiling: a warm cache spares the C++
-# compile of the generated code, not dynamo's tracing and inductor's lowering, 93 s -> 36 s on a
-# loaded 2-core machine) and then saves ~9 ms per query: examples/torus.ply (6,000 queries,
-# Ours-L at N = 448, 1 thread beside a training job) took 131 s compiled, compile included, against
-# 154 s eager, so compiling pays from about 3,500 queries.
+# compile="auto" compiles only for jobs at least this large. Compiling costs about a minute the
+# first time on a machine and 10-13 s after that (the graph comes from inductor's cache in the user
+# cache folder, see pcnormal.fastpath.compiling; shipped Ours-L, 2-core AMD EPYC, session 68), and
+# then saves ~9 ms per query: examples/torus.ply (6,000 queries, Ours-L at N = 448, 1 thread
+# beside a training job) took 131 s compiled, compile included, against 154 s eager. So compiling
+# pays from about 1,200 queries once cached and from about 5,000 the first time.
 COMPILE_MIN_QUERIES = 4_000
 # views > 1 averages the predictions over the first ``views`` sign patterns of the frame's x and
 # y axes (patches.FRAME_FLIPS): test-time augmentation, ``views`` times the network's work.

@@ -58,8 +58,9 @@ JOBS = ("points", "whole-cloud")
 #: ran 43-108 patches/s with bf16 and 43-49 in fp32 on two or one cores), so that the first
 #: prediction errs long.
 DEFAULT_CPU_RATE = {"bf16": 40.0, "fp32": 20.0}
-#: Seconds ``torch.compile`` adds to a compiled CPU job (25-35 s on one thread of the Intel
-#: machine, 56 s on the AVX2 one; inference.COMPILE_MIN_QUERIES).
+#: Seconds ``torch.compile`` adds to a compiled CPU job, the first time on a machine (25-35 s on
+#: one thread of the Intel machine, 56 s on the AVX2 one; about 50 s for "fast" on the AMD EPYC
+#: with bf16); 10-13 s later, from the cache (inference.COMPILE_MIN_QUERIES), so this errs long.
 COMPILE_SECONDS = 45.0
 #: A CPU run whose process got less than this share of its threads' CPU time while the network
 #: ran shared the machine with other work: its rate is not recorded (RateMeter.loaded).
