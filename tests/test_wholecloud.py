@@ -558,16 +558,20 @@ def test_the_bowl_changes_nothing_on_a_plane():
 
 
 def test_the_bowl_scores_are_the_same_on_any_number_of_threads(monkeypatch):
-    """Rows are independent: chunks on two threads give exactly the one-thread answer."""
+    """Rows are independent: chunks on two threads give exactly the one-thread answer (the
+    heights over the candidates' planes and their bowl scores)."""
     rng = np.random.default_rng(3)
     r, c, k = 23, 5, 24
     loc = rng.normal(size=(r, k, 3))
     cands = rng.normal(size=(r, c, 3))
     cands /= np.linalg.norm(cands, axis=2, keepdims=True)
-    hgt = np.einsum("rki,rci->rck", loc, cands)
+    hgt = transfer.heights(loc, cands, workers=1)
+    # the heights over each candidate's plane: offset . normal
+    assert np.allclose(hgt[7, 2], loc[7] @ cands[7, 2], rtol=0, atol=1e-12)
     area = rng.uniform(0.5, 2.0, (r, 1, k))
     tau = rng.uniform(0.2, 1.0, (r, 1))
     one = transfer.curved_scores(hgt, loc, area, tau, workers=1)
     monkeypatch.setattr(transfer, "CURVED_ROWS", 4)                  # six chunks of rows
+    assert np.array_equal(transfer.heights(loc, cands, workers=2), hgt)
     two = transfer.curved_scores(hgt, loc, area, tau, workers=2)
     assert np.array_equal(one, two) and np.isfinite(one).all() and one.max() <= 1.0

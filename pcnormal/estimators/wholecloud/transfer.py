@@ -144,7 +144,27 @@ def curved_scores(hgt: np.ndarray, loc: np.ndarray, area: np.ndarray, tau: np.nd
     def chunk(sl: slice) -> None:
         out[sl] = _curved_chunk(hgt[sl], loc[sl], area[sl], tau[sl], steps)
 
-    slices = list(batch_slices(len(hgt), CURVED_ROWS))
+    _by_rows(chunk, len(hgt), workers)
+    return out
+
+
+def heights(loc: np.ndarray, cands: np.ndarray, workers: int = 1) -> np.ndarray:
+    """(R, C, k) float64 heights of the offsets ``loc`` (R, k, 3) over the planes through the
+    row with normals ``cands`` (R, C, 3); chunks of :data:`CURVED_ROWS` rows on ``workers``
+    threads, the same numbers for any number."""
+    out = np.empty((len(loc), cands.shape[1], loc.shape[1]), np.float64)
+
+    def chunk(sl: slice) -> None:
+        np.einsum("rki,rci->rck", loc[sl], cands[sl], out=out[sl])
+
+    _by_rows(chunk, len(loc), workers)
+    return out
+
+
+def _by_rows(chunk: Callable[[slice], None], n_rows: int, workers: int) -> None:
+    """``chunk(rows)`` for slices of :data:`CURVED_ROWS` rows, on ``workers`` threads (numpy
+    releases the GIL in its loops)."""
+    slices = list(batch_slices(n_rows, CURVED_ROWS))
     threads = min(worker_count(workers), len(slices))
     if threads <= 1:
         for sl in slices:
@@ -152,7 +172,6 @@ def curved_scores(hgt: np.ndarray, loc: np.ndarray, area: np.ndarray, tau: np.nd
     else:
         with ThreadPoolExecutor(max_workers=threads) as pool:
             list(pool.map(chunk, slices))
-    return out
 
 
 def _curved_chunk(hgt, loc, area, tau, steps: int) -> np.ndarray:
@@ -241,7 +260,7 @@ def transfer(index: KNNIndex, rows: np.ndarray, own: np.ndarray, have: np.ndarra
     loc = np.take(cen, index.rank[nb[:, :ki]], axis=0)
     loc -= np.take(cen, index.rank[rows], axis=0)[:, None, :]             # (R, ki, 3)
     tau = np.maximum(np.maximum(d[:, ki - 1:ki] * 0.1, 2.0 * sigma), 1e-300)   # (R, 1)
-    hgt = np.einsum("rki,rci->rck", loc, cands)                            # (R, C, ki)
+    hgt = heights(loc, cands, workers)                                      # (R, C, ki)
     area_of = area_of or areas(index, workers)
     area = area_weights(area_of(nb[:, :ki]))[:, None, :]                # (R, 1, ki)
     # each candidate's score, a bowl allowed (:func:`curved_scores`)
