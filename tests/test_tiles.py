@@ -420,3 +420,41 @@ def test_a_time_budget_is_the_whole_jobs_split_over_the_tiles(box, monkeypatch):
     asked.clear()
     every = estimate_tiled(p, network_rate=len(p) / 60, **kw)
     assert sum(asked) == len(p) and _angle_deg(every, n).max() < 1e-6
+
+
+@pytest.mark.parametrize("frame", ["centre", "base"])
+def test_tiles_find_the_single_view_on_a_sample_as_untiled(frame, monkeypatch):
+    """An object-centred single view whose propagation flips the object against its floor (a
+    ball sunk a little into it: test_orient_view's "ball"): untiled, the view search re-signs
+    the ball; tiled, the sample oriented untiled finds the same view and the guessed parts'
+    points follow it (pcnormal.tiles.view), here from a sample of a third of the points."""
+    from pcnormal.data import scans
+    from pcnormal.orientation.orient import orient
+    from pcnormal.orientation.parts import PartReport
+    from pcnormal.tiles import orient_tiled
+    from pcnormal.tiles import run as tiles_run
+    from pcnormal.tiles import view as tiles_view
+
+    cam = np.array([1.5, -2.0, 1.2])
+    scene = scans.Scene(boxes=[((-4.0, -4.0, -0.2), (4.0, 4.0, 0.0))],
+                        spheres=[((0.0, 0.0, 0.45), 0.5)])
+    p, truth = scans.raycast(scene, cam, scans.camera_rays(np.array([0.0, 0.0, 0.3]) - cam,
+                                                           pixels=(200, 150), fov_deg=(40, 30)))
+    obj = p[:, 2] > 1e-6
+    lo, hi = p[obj].min(axis=0), p[obj].max(axis=0)
+    p = p - ((lo + hi) / 2 if frame == "centre" else np.r_[(lo[:2] + hi[:2]) / 2, -0.02])
+    n = estimate(p, method="pca", k=30)
+
+    def right(o):
+        return float(np.mean(np.einsum("ij,ij->i", o, truth) > 0))
+
+    assert right(orient(p, n, "mst")) >= 0.99
+    monkeypatch.setattr(tiles_view, "VIEW_SAMPLE", len(p) // 3)
+    rep = PartReport()
+    tiled = orient_tiled(p, n, orient="mst", tile_points=len(p) // 6, orient_report=rep)
+    assert right(tiled) >= 0.99
+    assert rep.sensor is None and rep.view is not None and rep.view_flipped > 0.1 * len(p)
+    assert "looks like a single view" in rep.summary()
+    # without the sample's view the tiled rules keep the propagation's flip: the ball inside out
+    monkeypatch.setattr(tiles_run, "follow_sample_view", lambda *a, **k: 0)
+    assert right(orient_tiled(p, n, orient="mst", tile_points=len(p) // 6)) < 0.9

@@ -41,7 +41,9 @@ What is guaranteed
       ``mst``/``outward`` propagate over each tile's region (own points + an orientation halo
       of about :data:`~pcnormal.tiles.run.ORIENT_HALO_K` neighbours' radius), then choose one
       sign per tile component from the overlaps and each part's global sign by the rules of
-      :mod:`pcnormal.orientation.parts` (:mod:`pcnormal.tiles.stitch`). Nothing is exact here: the
+      :mod:`pcnormal.orientation.parts` (:mod:`pcnormal.tiles.stitch`); where a part's rule is a
+      guess, the untiled orientation of a sample decides whether the cloud is one view and the
+      points follow it (:mod:`pcnormal.tiles.view`). Nothing is exact here: the
       tiles' graphs differ from the whole cloud's near their edges; measured on noisy tori and boxes
       in ``tests/test_tiles.py`` (consistency within 0.5 % of the untiled run's).
 
@@ -57,11 +59,13 @@ Stores
     files in chunks into a scratch folder, one pair of files per tile
     (:mod:`pcnormal.tiles.cells`), and writes each input's output in chunks with every
     dimension kept, so no process holds the cloud: the client holds a chunk, a tile in flight
-    per worker, and per-node numbers.
+    per worker, per-node numbers, and where a part's sign is a guess the single view's sample
+    (up to :data:`~pcnormal.tiles.view.VIEW_SAMPLE` points).
 
 Modules: :mod:`~pcnormal.tiles.grid` (tiles, halos), :mod:`~pcnormal.tiles.cells` (stores),
 :mod:`~pcnormal.tiles.tasks` (what a worker does), :mod:`~pcnormal.tiles.stitch` (signs across
-tiles), :mod:`~pcnormal.tiles.engine` (Dask), :mod:`~pcnormal.tiles.run` (the pipeline).
+tiles), :mod:`~pcnormal.tiles.view` (the single view), :mod:`~pcnormal.tiles.engine` (Dask),
+:mod:`~pcnormal.tiles.run` (the pipeline).
 """
 from .engine import missing_dask
 from .grid import DEFAULT_TILE_POINTS, Tile, Tiling, first_halo, make_tiling

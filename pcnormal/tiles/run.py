@@ -17,6 +17,7 @@ from .engine import Engine
 from .grid import DEFAULT_TILE_POINTS, first_halo, sample_of
 from .stitch import Stitcher
 from .tasks import estimate_tile, orient_tile, vote_tile
+from .view import GUESSED_RULES, follow_sample_view
 
 #: the orientation halo: this many neighbours' radius around each tile (the graph's 10-NN and
 #: the boundary test's 32-NN stay complete, and neighbouring tiles share a band to compare)
@@ -362,5 +363,9 @@ def _orient_phase(engine: Engine, cells: Cells, sample, get, put, orient, viewpo
     for t in range(n_tiles):
         ids, pts = cells.own(t)
         put(ids, stitcher.orient(ids, pts, get(ids)))
+    if stitcher.part_rules is not None:     # no sensor for some parts: is the cloud one view?
+        follow_sample_view(cells, get, put, lambda ids: stitcher.part_signs(ids)[1],
+                           np.isin(stitcher.part_rules, GUESSED_RULES), viewpoint=viewpoint,
+                           meta=meta, report=report, workers=threads or -1)
     info.update(orient_halo=float(halo), nodes=int(stitcher.n_nodes),
                 parts=int(stitcher.n_parts))

@@ -63,6 +63,7 @@ class Stitcher:
         self.sensor = sensor
         self.seen = seen
         self.rules = rules
+        self.part_rules: Optional[np.ndarray] = None   # (n_parts,) str: each part's rule
         self.n_nodes = 0
         self.stats: dict = {k: [] for k in _SUMS + _SIGNED + ("facing", "proj_hi", "proj_lo")}
         self.evidence = np.zeros(4)  # orientation.sensor.sensor_evidence, summed over the tiles
@@ -185,6 +186,7 @@ class Stitcher:
             part = np.array(decide_rules(self.sums["size"], self.sums["tested"],
                                          self.sums["hits"], agreement, self.sums["vertical"],
                                          facing, sensor, report, self.evidence, verdict))
+            self.part_rules = part
             vote = outward.copy()
             towards = np.isin(part, ("inward", "sensor"))
             vote[towards] = self.sums["facing_sum"][towards]
