@@ -458,3 +458,16 @@ def test_tiles_find_the_single_view_on_a_sample_as_untiled(frame, monkeypatch):
     # without the sample's view the tiled rules keep the propagation's flip: the ball inside out
     monkeypatch.setattr(tiles_run, "follow_sample_view", lambda *a, **k: 0)
     assert right(orient_tiled(p, n, orient="mst", tile_points=len(p) // 6)) < 0.9
+
+
+def test_the_guessed_parts_of_one_view_follow_the_largest_in_the_report():
+    """As untiled (rule ``view (follows)``): the largest guessed part keeps its rule's name, the
+    other guessed parts are reported as facing the view; parts with a rule of their own stay."""
+    from pcnormal.orientation.parts import PartReport
+    from pcnormal.tiles import view as tiles_view
+
+    rep = PartReport(sizes=[100, 5, 50, 200], rules=["up", "outward (guess)", "sensor",
+                                                     "outward (guess)"])
+    tiles_view._follow_rules(rep, np.array([True, True, False, True]))
+    assert rep.rules == ["view (follows)", "view (follows)", "sensor", "outward (guess)"]
+    assert "facing the single view as the largest part does" in rep.summary()

@@ -82,7 +82,18 @@ def follow_sample_view(cells, get: Callable, put: Callable, part_of: Callable,
             normals[flip] *= -1.0
             put(ids, normals)
             flipped += len(flip)
-    if report is not None and flipped:
-        report.view = seen.view
-        report.view_flipped = flipped
+    if report is not None:
+        report.view, report.view_flipped = seen.view, flipped
+        _follow_rules(report, guessed)
     return flipped
+
+
+def _follow_rules(report: PartReport, guessed: np.ndarray) -> None:
+    """As untiled: the largest guessed part keeps its rule's name, the other guessed parts
+    face the view as it does (``view (follows)``)."""
+    if len(report.rules) != len(guessed) or len(report.sizes) != len(guessed):
+        return
+    anchor = int(np.argmax(np.where(guessed, report.sizes, -1)))
+    for i in np.flatnonzero(guessed):
+        if i != anchor:
+            report.rules[i] = "view (follows)"
