@@ -121,26 +121,26 @@ class InferenceFn:
             pos = torch.from_numpy(pos)
         pos = pos.to(self.device, torch.float32)
         b = pos.shape[0]
-        mb = self.micro_batch
         outs = []
         with self._lock, torch.inference_mode():
             start = 0
             if self._check_pending and b:
                 start = min(b, CHECK_PATCHES)
                 outs.append(self._check_fast(pos[:start]))
-            for s0 in range(start, b, mb):
-                outs.append(self._batch(pos[s0:s0 + mb]))
+            if start < b:
+                outs.append(self._batches(pos[start:]))
         return torch.cat(outs, 0) if outs else pos.new_zeros(0, 3)
 
-    def _batches(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self._batch(x[s0:s0 + self.micro_batch])
-                          for s0 in range(0, x.shape[0], self.micro_batch)], 0)
+    def _batches(self, x: torch.Tensor, step=None) -> torch.Tensor:
+        """``step`` (default :meth:`_batch`) on each micro-batch of ``x``, concatenated."""
+        step = step or self._batch
+        mb = self.micro_batch
+        return torch.cat([step(x[s0:s0 + mb]) for s0 in range(0, x.shape[0], mb)], 0)
 
     def _eager_batches(self, x: torch.Tensor) -> torch.Tensor:
         """``x``'s normals at the current precision without compiling (no padding needed)."""
         with self._autocast():
-            return torch.cat([self.net(x[s0:s0 + self.micro_batch].contiguous())[0].float()
-                              for s0 in range(0, x.shape[0], self.micro_batch)], 0)
+            return self._batches(x, lambda c: self.net(c.contiguous())[0].float())
 
     def _batch(self, x: torch.Tensor) -> torch.Tensor:
         """One micro-batch (≤ micro_batch patches) at the current precision."""
