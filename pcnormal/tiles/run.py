@@ -17,7 +17,7 @@ from .engine import Engine
 from .grid import DEFAULT_TILE_POINTS, first_halo, sample_of
 from .stitch import Stitcher
 from .tasks import estimate_tile, orient_tile, vote_tile
-from .view import GUESSED_RULES, follow_sample_view
+from .view import GUESSED_RULES, ViewSample, follow_sample_view
 
 #: the orientation halo: this many neighbours' radius around each tile (the graph's 10-NN and
 #: the boundary test's 32-NN stay complete, and neighbouring tiles share a band to compare)
@@ -360,12 +360,18 @@ def _orient_phase(engine: Engine, cells: Cells, sample, get, put, orient, viewpo
                              thresholds[:, parts])
         stitcher.add_votes(parts, num, den)
     stitcher.decide(report)
+    # no sensor for some parts: is the cloud one view? (its sample drawn as the tiles are read)
+    guessed = (None if stitcher.part_rules is None
+               else np.isin(stitcher.part_rules, GUESSED_RULES))
+    sample = ViewSample(cells.n) if guessed is not None and guessed.any() else None
     for t in range(n_tiles):
         ids, pts = cells.own(t)
         put(ids, stitcher.orient(ids, pts, get(ids)))
-    if stitcher.part_rules is not None:     # no sensor for some parts: is the cloud one view?
-        follow_sample_view(cells, get, put, lambda ids: stitcher.part_signs(ids)[1],
-                           np.isin(stitcher.part_rules, GUESSED_RULES), viewpoint=viewpoint,
-                           meta=meta, report=report, workers=threads or -1)
+        if sample is not None:
+            sample.add(ids, pts)
+    if sample is not None:
+        follow_sample_view(sample, cells, get, put, lambda ids: stitcher.part_signs(ids)[1],
+                           guessed, viewpoint=viewpoint, meta=meta, report=report,
+                           workers=threads or -1)
     info.update(orient_halo=float(halo), nodes=int(stitcher.n_nodes),
                 parts=int(stitcher.n_parts))

@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from ..orientation.parts import PartReport
 
-__all__ = ["VIEW_SAMPLE", "FOLLOW_K", "GUESSED_RULES", "follow_sample_view"]
+__all__ = ["VIEW_SAMPLE", "FOLLOW_K", "GUESSED_RULES", "ViewSample", "follow_sample_view"]
 
 #: at most this many points of the cloud are oriented untiled: one tile's worth by default (the
 #: memory a tile takes anyway); every point up to that. A sparser sample of a small cloud is
@@ -35,45 +35,52 @@ FOLLOW_K = 4
 GUESSED_RULES = ("up", "outward (guess)")
 
 
-def follow_sample_view(cells, get: Callable, put: Callable, part_of: Callable,
-                       guessed: np.ndarray, *, viewpoint=None, meta=None,
-                       report: Optional[PartReport] = None, workers: int = -1,
-                       seed: int = 0) -> int:
+class ViewSample:
+    """The points drawn for the view search (each with probability ``VIEW_SAMPLE / n_points``),
+    tile by tile as the caller reads them (:meth:`add`), so that no extra pass reads the tiles."""
+
+    def __init__(self, n_points: int, seed: int = 0):
+        self.p = min(1.0, VIEW_SAMPLE / max(1, n_points))
+        self.rng = np.random.default_rng(seed)
+        self.ids: list = []
+        self.pts: list = []
+
+    def add(self, ids: np.ndarray, pts: np.ndarray) -> None:
+        keep = self.rng.random(len(ids)) < self.p
+        self.ids.append(ids[keep])
+        self.pts.append(pts[keep])
+
+
+def follow_sample_view(sample: ViewSample, cells, get: Callable, put: Callable,
+                       part_of: Callable, guessed: np.ndarray, *, viewpoint=None, meta=None,
+                       report: Optional[PartReport] = None, workers: int = -1) -> int:
     """Re-sign the points of the ``guessed`` parts ((n_parts,) bool) to follow the single view
-    the untiled orientation finds on a sample of ``cells`` (``get(ids)``: the oriented normals,
-    ``put(ids, normals)``, ``part_of(ids)``: each point's part); returns the points re-signed
-    (0 where the sample is not one view). ``report`` gets the view and that count."""
+    the untiled orientation finds on ``sample`` (drawn from ``cells``' tiles; ``get(ids)``: the
+    oriented normals, ``put(ids, normals)``, ``part_of(ids)``: each point's part); returns the
+    points re-signed (0 where the sample is not one view). ``report`` gets the view and that
+    count."""
     from ..orientation.orient import orient
 
-    if not np.any(guessed):
+    if not np.any(guessed) or not sample.ids:
         return 0
-    n_tiles = len(cells.tiling.tiles)
-    p = min(1.0, VIEW_SAMPLE / max(1, cells.n))
-    rng = np.random.default_rng(seed)
-    ids_s, pts_s = [], []
-    for t in range(n_tiles):
-        ids, pts = cells.own(t)
-        keep = rng.random(len(ids)) < p
-        ids_s.append(ids[keep])
-        pts_s.append(pts[keep])
-    ids_s = np.concatenate(ids_s)
+    ids_s = np.concatenate(sample.ids)
     if len(ids_s) < 2:
         return 0
-    pts_s = np.concatenate(pts_s)
+    pts_s = np.concatenate(sample.pts)
     seen = PartReport()
     oriented = orient(pts_s, get(ids_s), mode="mst", viewpoint=viewpoint, meta=meta,
                       report=seen, workers=workers)
     if seen.view is None:
         return 0
     tree = cKDTree(pts_s)
+    k = min(FOLLOW_K, len(pts_s))
     flipped = 0
-    for t in range(n_tiles):
+    for t in range(len(cells.tiling.tiles)):
         ids, pts = cells.own(t)
         sel = np.flatnonzero(guessed[part_of(ids)])
         if not len(sel):
             continue
         normals = np.array(get(ids), dtype=np.float64)
-        k = min(FOLLOW_K, len(pts_s))
         _, nb = tree.query(pts[sel], k=k, workers=workers)
         nb = nb.reshape(len(sel), k)
         agree = np.einsum("rki,ri->r", oriented[nb], normals[sel])
