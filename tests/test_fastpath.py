@@ -446,6 +446,12 @@ def test_compiles_and_kernel_builds_are_cached_in_the_user_cache_folder(tmp_path
     build = kernels.build_directory("pcnormal_cpu_kernels_x")
     assert build.parent.parent == tmp_path / "pc" / "torch_extensions"
     assert build.name == "pcnormal_cpu_kernels_x" and torch.__version__ in build.parent.name
+    # one build folder per environment: another torch folder's build command differs, and ninja
+    # rebuilt whenever two environments took turns in one folder
+    assert kernels.build_directory("pcnormal_cpu_kernels_x") == build
+    monkeypatch.setattr(torch, "__file__", str(tmp_path / "other-venv" / "torch" / "__init__.py"))
+    other = kernels.build_directory("pcnormal_cpu_kernels_x")
+    assert other != build and other.parent.parent == build.parent.parent
     # torch's default, set by torch._dynamo's import: ours instead, unless the user had set it
     from torch._inductor.runtime.cache_dir_utils import default_cache_dir
 

@@ -3,19 +3,19 @@
 The kernels live in ``_cpu_kernels.cpp`` next to this file and are compiled on first use with
 ``torch.utils.cpp_extension.load_inline`` (needs a C++ compiler and ninja; the build, ~30-60 s, is
 cached in the user cache folder (``torch_extensions/`` under
-:func:`pcnormal.runtime.cache.cache_dir`) or under ``$TORCH_EXTENSIONS_DIR`` when set
-(:func:`build_directory`), in a folder named for this CPU's instruction set: the build uses
-``-march=native``, so a cache shared between machines, a home directory on a cluster's nodes say,
-must not hand one CPU's binary to another, where AVX-512 code would die of an illegal instruction).
-torch guards a build with a ``lock`` file in that folder and waits, without a time limit, while it
-exists; a build that was killed (Ctrl-C during the first ``pcnormal estimate``, a CI job cancelled)
-leaves it behind, so :func:`load` first removes a lock that no running process holds open
-(:func:`clear_stale_lock`). When the build is not possible, :func:`available` is False,
-:func:`build_error` says why in one line, and callers fall back to the pure-torch implementations;
-the failure is logged once per process as a warning on the ``pcnormal.models.kernels`` logger (one
-line on stderr where logging is not configured; the CLI prints it as ``pcnormal: warning: ...`` and
-not at all with ``--quiet``). Nothing is logged when ``PCNORMAL_NO_CPP_KERNELS`` disables them on
-purpose.
+:func:`pcnormal.runtime.cache.cache_dir`, one folder per Python environment) or under
+``$TORCH_EXTENSIONS_DIR`` when set (:func:`build_directory`), in a folder named for this CPU's
+instruction set: the build uses ``-march=native``, so a cache shared between machines, a home
+directory on a cluster's nodes say, must not hand one CPU's binary to another, where AVX-512 code
+would die of an illegal instruction). torch guards a build with a ``lock`` file in that folder and
+waits, without a time limit, while it exists; a build that was killed (Ctrl-C during the first
+``pcnormal estimate``, a CI job cancelled) leaves it behind, so :func:`load` first removes a lock
+that no running process holds open (:func:`clear_stale_lock`). When the build is not possible,
+:func:`available` is False, :func:`build_error` says why in one line, and callers fall back to the
+pure-torch implementations; the failure is logged once per process as a warning on the
+``pcnormal.models.kernels`` logger (one line on stderr where logging is not configured; the CLI
+prints it as ``pcnormal: warning: ...`` and not at all with ``--quiet``). Nothing is logged when
+``PCNORMAL_NO_CPP_KERNELS`` disables them on purpose.
 
 The source ships as package data (pyproject.toml), and ninja is a dependency of the package:
 torch runs the ``ninja`` executable, which ``pip install`` puts in the environment's ``bin/``,
@@ -252,17 +252,31 @@ def clear_stale_lock(path: Path, *, max_age_s: float = 3600.0, settle_s: float =
 
 def build_directory(name: str) -> Path:
     """Where the extension ``name`` is built and cached: ``$TORCH_EXTENSIONS_DIR/name`` when set
-    (torch's rule), else ``torch_extensions/pyXY_torchV/name`` in the user cache folder
-    (:func:`pcnormal.runtime.cache.cache_dir`; per Python and torch version, which the binary
-    needs)."""
+    (torch's rule), else ``torch_extensions/pyXY_torchV_ENV/name`` in the user cache folder
+    (:func:`pcnormal.runtime.cache.cache_dir`): per Python and torch version, which the binary
+    needs, and per environment (ENV: a digest of :func:`_build_paths`). The build's command
+    names that environment's torch headers and libraries, so two environments sharing one folder
+    (a venv and CI's fresh one, say) made ninja rebuild the kernels, ~40 s with no notice,
+    whenever the other one had built there last."""
+    import hashlib
     import sys
 
     from ..runtime.cache import cache_dir
 
     if os.environ.get("TORCH_EXTENSIONS_DIR"):
         return Path(os.environ["TORCH_EXTENSIONS_DIR"]).expanduser() / name
-    tag = f"py{sys.version_info[0]}{sys.version_info[1]}_torch{torch.__version__}"
+    env = hashlib.sha1(_build_paths().encode()).hexdigest()
+    tag = f"py{sys.version_info[0]}{sys.version_info[1]}_torch{torch.__version__}_{env[:8]}"
     return cache_dir() / "torch_extensions" / tag / name
+
+
+def _build_paths() -> str:
+    """The folders the build's command names: torch's (as torch finds itself: its headers and
+    libraries) and the interpreter's headers."""
+    import sysconfig
+
+    return "\n".join([os.path.abspath(os.path.dirname(torch.__file__)),
+                      sysconfig.get_paths().get("include", "")])
 
 
 def _clear_stale_build_lock(name: str) -> None:
