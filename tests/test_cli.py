@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -189,9 +190,9 @@ def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_
     from pcnormal.estimators.wholecloud import expected_share, settings_for
 
     n = int(expected_share(settings_for("balanced"), 300) * 300)   # the network's share
-    warning = [line for line in res.output.splitlines() if "take about" in line]
-    assert warning == [f"pcnormal: warning: {path}: MambaH-Fit: about {n} network patches for "
-                       f"300 points (--quality balanced) take about {n / 2 / 60:.1f} min at 2.0 "
+    warning = [line for line in res.output.splitlines() if "network patches" in line]
+    assert warning == [f"pcnormal: warning: {path}: MambaH-Fit: up to {n} network patches for "
+                       f"300 points (--quality balanced) take up to {n / 2 / 60:.1f} min at 2.0 "
                        "patches/s (measured on this machine, 1 thread, eager); --quality fast "
                        "takes a fraction of that"]
     after = rates.load()[key.text()]                      # this run's rate merged in
@@ -201,10 +202,10 @@ def test_long_job_warning_uses_the_rate_measured_on_this_machine(tmp_path, rate_
     assert res.exit_code == 0 and res.output == ""        # no warning with --quiet
     rates.record(points, 10 ** 6, 1.0)                    # now fast: nothing to warn about
     res = run("estimate", path, "-o", tmp_path / "f.xyz", *args, "--quality", "exact")
-    assert res.exit_code == 0 and "take about" not in res.output
+    assert res.exit_code == 0 and "network patches" not in res.output
     assert rates.load()[points.text()]["patches"] > 10 ** 6 / 2    # this run's, under points
     res = run("estimate", path, "-o", tmp_path / "b.xyz", "--method", "pca")
-    assert res.exit_code == 0 and "take about" not in res.output
+    assert res.exit_code == 0 and "network patches" not in res.output
 
 
 def test_time_budget_buys_network_points_at_the_stored_rate(tmp_path, rate_cache,
@@ -230,10 +231,15 @@ def test_time_budget_buys_network_points_at_the_stored_rate(tmp_path, rate_cache
                         f"patches/s (measured on this machine, 1 thread, eager), more than the "
                         f"balanced plan's {plan}")
     assert "network at 240 points = 80.0 %" in lines[-1]       # as planned (a 300-point sample)
-    assert not any("take about" in line for line in lines)     # the plan line said the time
+    assert not any("network patches" in line for line in lines)  # the plan line said the time
     res = run("estimate", path, "-o", tmp_path / "s.xyz", *args, "--time-budget", "60")
-    assert res.exit_code == 0 and "the balanced plan; the time budget 60 s buys 120 patches" \
-        in res.output.splitlines()[0]
+    first = res.output.splitlines()[0]
+    assert res.exit_code == 0
+    assert "the balanced plan; the time budget 60 s buys 120 patches" in first
+    # the plan's count is a cap (the refinement runs where neighbours disagree): said so, and kept
+    assert f"the network at up to {plan} of 300 points" in first
+    done = int(re.search(r"network at (\d+) points", res.output.splitlines()[-1]).group(1))
+    assert 0 < done <= plan
     res = run("estimate", path, "-o", tmp_path / "d.xyz", *args)             # default: 3m
     assert "(every point: the --quality exact answer): the time budget 3.0 min buys 360" \
         in res.output.splitlines()[0]
@@ -284,8 +290,8 @@ def test_long_job_warning_threshold_and_text():
                     "balanced runs the network where it matters")
     guess = Rate(DEFAULT_CPU_RATE["fp32"], False)
     text = long_job_message("in.ply", 7200, guess, 1234, 5678, 2, True, "fast", False)
-    assert text == ("in.ply: MambaH-Fit: about 1,234 network patches for 5,678 points "
-                    "(--quality fast) x 2 views take about 120 min (2.0 h) at 20.0 patches/s "
+    assert text == ("in.ply: MambaH-Fit: up to 1,234 network patches for 5,678 points "
+                    "(--quality fast) x 2 views take up to 120 min (2.0 h) at 20.0 patches/s "
                     "(an estimate: no rate measured on this machine yet; `pcnormal info` "
                     "measures one)")
     assert long_job_message("in.ply", None, None, *args[1:]) is None       # a GPU, unmeasured

@@ -373,7 +373,10 @@ def plan_message(input_path, quality, n_points, plan, bought, seconds, rate, vie
     else:
         pct = 100 * n / max(1, n_points)
         where = f"{pct:.1f} %" if pct >= 1 else f"{pct:.2g} %"
-    head = (f"{input_path}: MambaH-Fit {quality}: the network at about {n:,} of {n_points:,} "
+    # the plan's shares are caps (the refinement runs only where neighbours disagree), so its
+    # count is an upper bound; what a budget buys beyond the plan is spent whole
+    near = "up to" if plan >= bought and n < n_points else "about"
+    head = (f"{input_path}: MambaH-Fit {quality}: the network at {near} {n:,} of {n_points:,} "
             f"points ({where})")
     if not seconds:
         return f"{head}: the {quality} plan (no time budget)"
@@ -415,7 +418,8 @@ def long_job_message(input_path, seconds, rate, n_patches, n_query, views, whole
     (:class:`pcnormal.estimators.rates.Rate`), or None at or below :data:`LONG_JOB_SECONDS`."""
     if seconds is None or rate is None or not seconds > LONG_JOB_SECONDS:
         return None
-    what = (f"about {n_patches:,} network patches for {n_query:,} points (--quality {quality})"
+    # whole-cloud: the plan's count, an upper bound (see plan_message)
+    what = (f"up to {n_patches:,} network patches for {n_query:,} points (--quality {quality})"
             if whole else f"{n_patches:,} network patches")
     if views > 1:
         what += f" x {views} views"
@@ -423,6 +427,6 @@ def long_job_message(input_path, seconds, rate, n_patches, n_query, views, whole
     hint = ("; --quality fast takes a fraction of that" if whole and quality != "fast"
             else "; --quality balanced runs the network where it matters"
             if not whole and not has_query else "")
-    return (f"{input_path}: MambaH-Fit: {what} take about "
+    return (f"{input_path}: MambaH-Fit: {what} take {'up to' if whole else 'about'} "
             f"{options.minutes_words(seconds / 60)} at "
             f"{options.rate_words(rate.patches_per_s)} patches/s ({source}){hint}")
