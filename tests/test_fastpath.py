@@ -444,7 +444,7 @@ def test_compiles_and_kernel_builds_are_cached_in_the_user_cache_folder(tmp_path
     assert compiling.use_cache_folder() == tmp_path / "pc" / "inductor"
     assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "pc" / "inductor")
     build = kernels.build_directory("pcnormal_cpu_kernels_x")
-    assert build.parent.parent == tmp_path / "pc" / "torch_extensions"
+    assert build.parent.parent == (tmp_path / "pc" / "torch_extensions").resolve()
     assert build.name == "pcnormal_cpu_kernels_x" and torch.__version__ in build.parent.name
     # one build folder per environment: another torch folder's build command differs, and ninja
     # rebuilt whenever two environments took turns in one folder
@@ -452,6 +452,12 @@ def test_compiles_and_kernel_builds_are_cached_in_the_user_cache_folder(tmp_path
     monkeypatch.setattr(torch, "__file__", str(tmp_path / "other-venv" / "torch" / "__init__.py"))
     other = kernels.build_directory("pcnormal_cpu_kernels_x")
     assert other != build and other.parent.parent == build.parent.parent
+    # and the same folder through a link to the cache (the suite links the user's): the build's
+    # command names the source by its path, and another path rebuilt the kernels
+    (tmp_path / "link").symlink_to(tmp_path / "pc", target_is_directory=True)
+    monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(tmp_path / "link"))
+    assert kernels.build_directory("pcnormal_cpu_kernels_x") == other
+    monkeypatch.setenv("PCNORMAL_CACHE_DIR", str(tmp_path / "pc"))
     # torch's default, set by torch._dynamo's import: ours instead, unless the user had set it
     from torch._inductor.runtime.cache_dir_utils import default_cache_dir
 

@@ -257,7 +257,8 @@ def build_directory(name: str) -> Path:
     needs, and per environment (ENV: a digest of :func:`_build_paths`). The build's command
     names that environment's torch headers and libraries, so two environments sharing one folder
     (a venv and CI's fresh one, say) made ninja rebuild the kernels, ~40 s with no notice,
-    whenever the other one had built there last."""
+    whenever the other one had built there last. The folder's path is resolved, since the
+    command names the source by it (a run through a link to the folder rebuilt too)."""
     import hashlib
     import sys
 
@@ -267,7 +268,9 @@ def build_directory(name: str) -> Path:
         return Path(os.environ["TORCH_EXTENSIONS_DIR"]).expanduser() / name
     env = hashlib.sha1(_build_paths().encode()).hexdigest()
     tag = f"py{sys.version_info[0]}{sys.version_info[1]}_torch{torch.__version__}_{env[:8]}"
-    return cache_dir() / "torch_extensions" / tag / name
+    # resolved: the command names the source by this path, so a link to the folder (the test
+    # suite links the user's) would rebuild it as well
+    return (cache_dir() / "torch_extensions").resolve() / tag / name
 
 
 def _build_paths() -> str:
