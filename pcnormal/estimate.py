@@ -300,18 +300,16 @@ def budget_rate(seconds: Optional[float], views: int = 1, model: Optional[str] =
     (:func:`pcnormal.estimators.rates.lookup`; compiled where the budget buys enough patches for the
     CPU path to compile), else the conservative default; None where there is none (a GPU not
     measured yet, options that do not describe a runnable job)."""
-    from .estimators.inference import COMPILE_MIN_QUERIES
-    from .estimators.rates import default_rate, lookup, network_key
+    from .estimators.rates import default_rate, lookup, network_key, with_compile
 
     key = network_key(device, precision, threads, model, weights, job="whole-cloud")
     if key is None:
         return None
     rate = lookup(key) or default_rate(key)
-    if rate is not None and (seconds or 0) * rate.patches_per_s / max(1, views) \
-            >= COMPILE_MIN_QUERIES and key.machine.startswith("cpu "):
-        from dataclasses import replace
-
-        rate = lookup(replace(key, compiled=True)) or rate
+    if rate is not None:
+        compiled = with_compile(key, (seconds or 0) * rate.patches_per_s / max(1, views))
+        if compiled.compiled:
+            rate = lookup(compiled) or rate
     return rate
 
 

@@ -231,3 +231,87 @@ def test_network_key_fingerprints_the_architecture(tmp_path):
     assert rates.network_key("cpu", "auto", 3, None, c).model != ka.model
     assert rates.network_key("cpu", "auto", 3, None, tmp_path / "none.safetensors") is None
     assert Path(rates.rates_path()).name == "rates.json"
+
+
+@pytest.fixture()
+def inductor(tmp_path, monkeypatch):
+    """An inductor cache folder of the test's own (its marks say what compiled there), and no
+    graph compiled in this process."""
+    from pcnormal.estimators import inference
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    monkeypatch.setattr(inference, "_compiled_here", set())
+    return tmp_path / "inductor"
+
+
+def test_compiling_pays_sooner_once_the_configuration_is_cached(cache, inductor):
+    """Cold: COMPILE_MIN_QUERIES and COMPILE_SECONDS; a configuration compiled with this cache
+    folder before: the cached threshold and load time; compiled in this process: one
+    micro-batch and nothing to add. The rate keys, predictions and the meter follow it."""
+    from pcnormal.estimators import inference
+    from pcnormal.fastpath import compiling
+    from pcnormal.fastpath.runner import DEFAULT_MICRO_BATCH
+
+    k, model = key(), key().model
+    cold, cached = inference.COMPILE_MIN_QUERIES, inference.COMPILE_MIN_QUERIES_CACHED
+    assert DEFAULT_MICRO_BATCH < cached < cold
+    assert inference.compile_min_queries(model, "auto") == cold
+    assert not rates.with_compile(k, cold - 1).compiled and rates.with_compile(k, cold).compiled
+    assert rates.compile_seconds(rates.with_compile(k, cold)) == rates.COMPILE_SECONDS
+    assert rates.with_compile(None, cold) is None
+    gpu = key(machine="cuda NVIDIA Test")
+    assert not rates.with_compile(gpu, 10 ** 6).compiled             # compiling is CPU-only
+    meter = rates.RateMeter(key=k)
+    before = meter.progress(None, cached)           # decided when the call starts: cold here
+
+    compiling.mark_configuration_cached(model, "auto")
+    assert (inductor / "pcnormal-graphs").is_dir()
+    assert inference.compile_min_queries(model, "auto") == cached
+    assert inference.compile_min_queries(model, "fp32") == cold      # another precision's graph
+    assert inference.compile_min_queries("ours N=700 #ffffffff", "auto") == cold
+    assert rates.with_compile(k, cached).compiled and not rates.with_compile(k, cached - 1).compiled
+    assert rates.compile_seconds(rates.with_compile(k, cached)) == rates.COMPILE_SECONDS_CACHED
+    assert rates.compile_seconds(k) == 0.0
+    after = meter.progress(None, cached)
+    inference._compiled_here.add((model, "auto"))
+    assert inference.compile_min_queries(model, "AUTO") == DEFAULT_MICRO_BATCH
+    assert rates.compile_seconds(rates.with_compile(k, DEFAULT_MICRO_BATCH)) == 0.0
+    small = meter.progress(None, DEFAULT_MICRO_BATCH)
+    for tick in (before, after, small):
+        for n in (4, 4, 4):
+            tick(n)
+    streams = meter._streams
+    assert [s["compiled"] for s in streams] == [False, True, True]
+    seconds, rate = rates.predict(rates.with_compile(k, cached), 1000)
+    assert seconds == pytest.approx(1000 / rate.patches_per_s)           # no compile to add
+
+
+def test_a_call_compiles_by_the_shared_rule(inductor, tiny_weights, monkeypatch):
+    """mambahfit_normals decides compile="auto" by will_compile on the model's fingerprint, the
+    one its rate key carries."""
+    import numpy as np
+
+    from pcnormal.data.synthetic import sphere
+    from pcnormal.estimators import inference
+    from pcnormal.fastpath import compiling
+    from pcnormal.models import load_weights
+
+    model = load_weights(tiny_weights)
+    key = rates.network_key("cpu", "auto", 1, None, tiny_weights)
+    assert key.model == inference._fingerprint(model, model.cfg.patch_size)
+    asked = []
+    real = inference._fast_fn
+
+    def spy(m, prec, do_compile):
+        asked.append((prec, do_compile))
+        return real(m, prec, False)                     # run eagerly: the decision is tested
+
+    monkeypatch.setattr(inference, "_fast_fn", spy)
+    monkeypatch.setattr(inference, "COMPILE_MIN_QUERIES_CACHED", 20)
+    points = sphere(200)[0]
+    inference.mambahfit_normals(points, model, np.arange(30), precision="fp32", device="cpu")
+    compiling.mark_configuration_cached(key.model, "fp32")
+    inference.mambahfit_normals(points, model, np.arange(30), precision="fp32", device="cpu")
+    inference.mambahfit_normals(points, model, np.arange(19), precision="fp32", device="cpu")
+    assert asked == [("fp32", False), ("fp32", True), ("fp32", False)]
+    assert (key.model, "fp32") not in inference._compiled_here      # nothing compiled

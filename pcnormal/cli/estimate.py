@@ -296,12 +296,10 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
                                                    time_budget, rate, views), err=True)
     key = None
     if method == "mambahfit":
-        from ..estimators.inference import COMPILE_MIN_QUERIES
-        from ..estimators.rates import network_key
+        from ..estimators.rates import network_key, with_compile
 
-        key = network_key(device, precision, threads, model, weights,
-                          compiled=n_patches >= COMPILE_MIN_QUERIES,
-                          job="whole-cloud" if whole else "points")
+        key = with_compile(network_key(device, precision, threads, model, weights,
+                                       job="whole-cloud" if whole else "points"), n_patches)
         if not by_budget:                   # the budget's time is in the plan line
             _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query,
                           quiet)
@@ -395,7 +393,7 @@ def _rate_meter(key, views):
         return None
     from ..estimators.rates import RateMeter
 
-    return RateMeter(views=views, device_type=key.machine.split(" ", 1)[0])
+    return RateMeter(views=views, device_type=key.machine.split(" ", 1)[0], key=key)
 
 
 def _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query, quiet):

@@ -11,6 +11,7 @@ points, which can turn "auto" precision to its slower arithmetic, :mod:`pcnormal
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import platform
 from importlib import metadata
@@ -137,8 +138,9 @@ def _whole_cloud_rate(model, weights, threads):
 def measure(model=None, weights=None, threads=None, seconds: float = None,
             device: str = "auto") -> dict:
     """Patches/s of MambaH-Fit on a synthetic torus through :func:`pcnormal.estimate` (one
-    query per patch, eager: under :data:`~pcnormal.estimators.inference.COMPILE_MIN_QUERIES` per
-    call), stored in the cache (:mod:`pcnormal.estimators.rates`).
+    query per patch, eager: fewer queries a call than
+    :func:`~pcnormal.estimators.inference.compile_min_queries` asks of a cached graph), stored
+    in the cache (:mod:`pcnormal.estimators.rates`).
 
     A warm-up call loads the model and the kernels and runs the precision check; then timed
     calls in batches of :data:`BENCH_BATCH` run until their measured batches (all but each
@@ -163,7 +165,8 @@ def measure(model=None, weights=None, threads=None, seconds: float = None,
               threads=t, index=index, batch_size=BENCH_BATCH)
     estimate(points, query_indices=order[:BENCH_BATCH], **kw)          # load, build, check
     dev = resolve_device(device)
-    meter = RateMeter(views=1, device_type=dev.type)
+    key = network_key(device, "auto", t, model, weights, device_obj=dev)
+    meter = RateMeter(views=1, device_type=dev.type, key=key)
     start, n_batches = BENCH_BATCH, 3
     for _ in range(4):
         queries = order[start:start + BENCH_BATCH * n_batches]
@@ -178,8 +181,8 @@ def measure(model=None, weights=None, threads=None, seconds: float = None,
             break
         more = (seconds - secs) * patches / secs                  # patches still to time
         n_batches = int(min(64, max(2, round(more / BENCH_BATCH) + 1)))
-    compiled = True in done                  # never, at fewer than COMPILE_MIN_QUERIES a call
-    key = network_key(device, "auto", t, model, weights, compiled=compiled, device_obj=dev)
+    compiled = True in done         # only where this process compiled the network already
+    key = key and dataclasses.replace(key, compiled=compiled)
     stored = key is not None and record(key, patches, secs)
     return {"patches_per_s": round(patches / secs, 2), "patches": int(patches),
             "seconds": round(secs, 3), "compiled": compiled, "threads": t,

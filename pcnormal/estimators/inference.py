@@ -23,20 +23,24 @@ import torch
 
 from ..runtime.device import cpu_has_bf16, resolve_device, resolve_precision
 from ..errors import PcnormalError
-from ..fastpath import make_inference_fn
+from ..fastpath import compiling, make_inference_fn
 from .patches import FRAME_FLIPS, build_index, extract_patches, flip_frames, to_world
 
 __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_bf16",
-           "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES", "MAX_VIEWS", "average_views"]
+           "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES", "COMPILE_MIN_QUERIES_CACHED",
+           "compile_min_queries", "will_compile", "MAX_VIEWS", "average_views"]
 
 DEFAULT_BATCH_SIZE = 64
-# compile="auto" compiles only for jobs at least this large. Compiling costs about a minute the
-# first time on a machine and 10-13 s after that (the graph comes from inductor's cache in the user
-# cache folder, see pcnormal.fastpath.compiling; shipped Ours-L, 2-core AMD EPYC, session 68), and
-# then saves ~9 ms per query: examples/torus.ply (6,000 queries, Ours-L at N = 448, 1 thread
-# beside a training job) took 131 s compiled, compile included, against 154 s eager. So compiling
-# pays from about 1,200 queries once cached and from about 5,000 the first time.
+# compile="auto" compiles only for calls at least this large (will_compile). Compiling costs about
+# a minute the first time on a machine and 10-13 s after that (the graph comes from inductor's
+# cache in the user cache folder, see pcnormal.fastpath.compiling), and then saves ~6 ms per query:
+# shipped Ours-L "fast" on real patches, 2 threads, 2-core AMD EPYC with AVX-512 BF16 (session
+# 69), alternated in one process: eager 41-52 patches/s, compiled 57-72; the first call 2.4 s
+# eager, 11.0 s compiled from the cache. So compiling pays from about 1,500 queries once this
+# configuration is in the cache and from several thousand the first time; a call after one that
+# compiled in this process pays from a micro-batch (the graph is loaded: nothing more to pay).
 COMPILE_MIN_QUERIES = 4_000
+COMPILE_MIN_QUERIES_CACHED = 1_500
 # views > 1 averages the predictions over the first ``views`` sign patterns of the frame's x and
 # y axes (patches.FRAME_FLIPS): test-time augmentation, ``views`` times the network's work.
 MAX_VIEWS = len(FRAME_FLIPS)
@@ -70,8 +74,8 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     progress : called with the number of queries finished after each batch.
     patch_size : N (default: the model config's ``patch_size``).
     fast : use :mod:`pcnormal.fastpath` (default: on the CPU).
-    compile : fast path only: True | False | "auto" (compile when there are at least
-        :data:`COMPILE_MIN_QUERIES` queries). A failed compile falls back to eager silently.
+    compile : fast path only: True | False | "auto" (compile when there are enough queries to pay
+        for it: :func:`will_compile`). A failed compile falls back to eager silently.
     views : 1 (the canonical frame) to :data:`MAX_VIEWS`: also run each patch with its frame's x
         and/or y axis flipped and average the predictions (:func:`average_views`), at ``views``
         times the cost. It pays only with weights trained with ``augment="flips"``; the model
@@ -99,9 +103,10 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
 
     use_fast = (dev.type == "cpu") if fast is None else bool(fast)
     if use_fast:
-        do_compile = (q >= COMPILE_MIN_QUERIES) if compile == "auto" else bool(compile)
         # "auto": the fast path checks "fast" on this model (once per cached function), else "mixed"
         fprec = "auto" if precision is None else str(precision).lower()
+        print_ = _fingerprint(model, n)
+        do_compile = will_compile(print_, fprec, q) if compile == "auto" else bool(compile)
         run = _fast_fn(model, fprec, do_compile)
     else:
         def run(pos):
@@ -132,8 +137,46 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
             out[start:stop] = to_world(_fix_degenerate(pred), patches.rot)
             if progress is not None:
                 progress(stop - start)
+    if use_fast and getattr(run, "compiled", False):
+        _compiled_here.add((print_, fprec))
+        compiling.mark_configuration_cached(print_, fprec)
     norm = np.linalg.norm(out, axis=1, keepdims=True)
     return out / np.where(norm > 0.0, norm, 1.0)
+
+
+# (model fingerprint, precision) pairs whose graph compiled in this process
+_compiled_here: set = set()
+
+
+def compile_min_queries(model: str, precision: str = "auto") -> int:
+    """The fewest queries for which one call of the CPU fast path compiles the network (compile
+    "auto"), for a model of fingerprint ``model`` (:func:`pcnormal.estimators.rates.
+    model_fingerprint`, as :class:`~pcnormal.estimators.rates.RateKey` holds it) at the requested
+    ``precision``: one micro-batch where it compiled in this process already,
+    :data:`COMPILE_MIN_QUERIES_CACHED` where the inductor cache in use holds its graph
+    (:func:`pcnormal.fastpath.compiling.configuration_cached`), else :data:`COMPILE_MIN_QUERIES`.
+    The rate keys (``pcnormal estimate``'s plan, the time budget's rate, the rate meter) ask this
+    too, so that a rate is filed as compiled exactly when the calls it timed compiled."""
+    from ..fastpath.runner import DEFAULT_MICRO_BATCH
+
+    prec = str(precision or "auto").lower()
+    if (model, prec) in _compiled_here:
+        return DEFAULT_MICRO_BATCH
+    if compiling.configuration_cached(model, prec):
+        return COMPILE_MIN_QUERIES_CACHED
+    return COMPILE_MIN_QUERIES
+
+
+def will_compile(model: str, precision: str, queries: int) -> bool:
+    """Whether a call of ``queries`` queries compiles (see :func:`compile_min_queries`)."""
+    return int(queries) >= compile_min_queries(model, precision)
+
+
+def _fingerprint(model, patch_size: int) -> str:
+    """The rate keys' fingerprint of ``model`` run at ``patch_size``."""
+    from .rates import model_fingerprint
+
+    return model_fingerprint({**model.cfg.to_dict(), "patch_size": int(patch_size)})
 
 
 # One prepared fast-path function per (model, precision, compile); rebuilt when the model's

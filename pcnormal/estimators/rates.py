@@ -21,8 +21,8 @@ default where "auto" checks (bf16 hardware), else at their rate.
 
 A rate counts patch-views (``--views 2`` runs each patch twice) from the second progress
 callback of a network call to its last, so it is the steady throughput (patch building included,
-loading, the precision check and compiling not); :data:`COMPILE_SECONDS` is added for a compiled
-job. Each new measurement is merged with the stored one as ``patches = old / 2 + new`` and
+loading, the precision check and compiling not); :func:`compile_seconds` are added for a
+compiled job. Each new measurement is merged with the stored one as ``patches = old / 2 + new`` and
 ``seconds = old / 2 + new`` (recent and long runs weigh most).
 
 The cache is an optimisation only: a missing, unreadable or corrupt file reads as empty, and a
@@ -43,7 +43,8 @@ from typing import Callable, Optional
 
 from ..runtime.cache import cache_dir
 
-__all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS", "JOBS",
+__all__ = ["RateKey", "Rate", "RateMeter", "DEFAULT_CPU_RATE", "COMPILE_SECONDS",
+           "COMPILE_SECONDS_CACHED", "compile_seconds", "with_compile", "JOBS",
            "MIN_CPU_SHARE", "cpu_model", "machine", "model_fingerprint", "network_key",
            "rates_path", "load", "record", "lookup", "predict", "parse_seconds"]
 
@@ -60,8 +61,11 @@ JOBS = ("points", "whole-cloud")
 DEFAULT_CPU_RATE = {"bf16": 40.0, "fp32": 20.0}
 #: Seconds ``torch.compile`` adds to a compiled CPU job, the first time on a machine (25-35 s on
 #: one thread of the Intel machine, 56 s on the AVX2 one; about 50 s for "fast" on the AMD EPYC
-#: with bf16); 10-13 s later, from the cache (inference.COMPILE_MIN_QUERIES), so this errs long.
+#: with bf16), and once the configuration's graph is in the cache (10-13 s on the AMD EPYC,
+#: about 9 s more than an eager first call; :func:`pcnormal.estimators.inference.
+#: compile_min_queries`); nothing where it compiled in this process already.
 COMPILE_SECONDS = 45.0
+COMPILE_SECONDS_CACHED = 12.0
 #: A CPU run whose process got less than this share of its threads' CPU time while the network
 #: ran shared the machine with other work: its rate is not recorded (RateMeter.loaded).
 MIN_CPU_SHARE = 0.7
@@ -311,7 +315,31 @@ def predict(key: RateKey, patches: float) -> tuple[Optional[float], Optional[Rat
     rate = lookup(key) or default_rate(key)
     if rate is None:
         return None, None
-    return patches / rate.patches_per_s + (COMPILE_SECONDS if key.compiled else 0.0), rate
+    return patches / rate.patches_per_s + compile_seconds(key), rate
+
+
+def compile_seconds(key: RateKey) -> float:
+    """What compiling adds to a job of ``key``: 0 for an eager one or where its graph compiled in
+    this process, :data:`COMPILE_SECONDS_CACHED` where the inductor cache holds it, else
+    :data:`COMPILE_SECONDS`."""
+    if not key.compiled:
+        return 0.0
+    from .inference import COMPILE_MIN_QUERIES, COMPILE_MIN_QUERIES_CACHED, compile_min_queries
+
+    least = compile_min_queries(key.model, key.precision)
+    return (COMPILE_SECONDS if least >= COMPILE_MIN_QUERIES
+            else COMPILE_SECONDS_CACHED if least >= COMPILE_MIN_QUERIES_CACHED else 0.0)
+
+
+def with_compile(key: Optional[RateKey], patches: float) -> Optional[RateKey]:
+    """``key`` filed as compiled exactly when a CPU call of ``patches`` patch-views compiles
+    (:func:`pcnormal.estimators.inference.will_compile`); None stays None."""
+    if key is None:
+        return None
+    from .inference import will_compile
+
+    compiled = key.machine.startswith("cpu ") and will_compile(key.model, key.precision, patches)
+    return dataclasses.replace(key, compiled=compiled)
 
 
 _UNITS = {"": 1.0, "s": 1.0, "sec": 1.0, "m": 60.0, "min": 60.0, "h": 3600.0}
@@ -358,16 +386,19 @@ class RateMeter:
 
     def __init__(self, views: int = 1, device_type: str = "cpu",
                  clock: Callable[[], float] = time.perf_counter,
-                 cpu_clock: Callable[[], float] = time.process_time):
+                 cpu_clock: Callable[[], float] = time.process_time,
+                 key: Optional[RateKey] = None):
         self.views = int(views)
         self.device_type = device_type
+        self.key = key          # the job's: whether a call compiles depends on its model
         self._clock = clock
         self._cpu_clock = cpu_clock
         self._streams: list[dict] = []
 
     def progress(self, inner: Optional[ProgressFn], total: int) -> ProgressFn:
         """A progress callable for one network call over ``total`` queries."""
-        s = {"total": int(total), "n": 0, "t0": None, "t1": None, "c0": None, "c1": None}
+        s = {"total": int(total), "n": 0, "t0": None, "t1": None, "c0": None, "c1": None,
+             "compiled": self._compiles(int(total))}
         self._streams.append(s)
 
         def tick(n: int) -> None:
@@ -387,15 +418,25 @@ class RateMeter:
             return self.progress(inner, total) if name in self.NETWORK_PHASES else inner
         return phase
 
+    def _compiles(self, total: int) -> bool:
+        """Whether the network call over ``total`` queries now starting compiles: decided as
+        the call decides it (:func:`pcnormal.estimators.inference.will_compile`), before it
+        runs, since a call that compiles makes later ones cheaper to compile."""
+        if self.device_type != "cpu":
+            return False
+        from .inference import COMPILE_MIN_QUERIES, will_compile
+
+        if self.key is None:
+            return total >= COMPILE_MIN_QUERIES
+        return will_compile(self.key.model, self.key.precision, total)
+
     def samples(self) -> dict[bool, tuple[float, float]]:
         """``{compiled: (patch-views, seconds)}`` over the measured calls."""
-        from .inference import COMPILE_MIN_QUERIES
-
         out: dict[bool, tuple[float, float]] = {}
         for s in self._streams:
             if s["t0"] is None or s["n"] == 0:
                 continue
-            compiled = self.device_type == "cpu" and s["total"] >= COMPILE_MIN_QUERIES
+            compiled = s["compiled"]
             p, t = out.get(compiled, (0.0, 0.0))
             out[compiled] = (p + s["n"] * self.views, t + s["t1"] - s["t0"])
         return out

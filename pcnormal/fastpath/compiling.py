@@ -36,7 +36,8 @@ from ..runtime.cache import cache_dir
 from ..models import kernels
 
 __all__ = ["use_cache_folder", "inductor_cache_dir", "graph_key", "graph_cached",
-           "mark_graph_cached", "kernels_will_build", "notice", "NETWORK_NOTICE",
+           "mark_graph_cached", "configuration_cached", "mark_configuration_cached",
+           "kernels_will_build", "notice", "NETWORK_NOTICE",
            "KERNELS_NOTICE"]
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,8 @@ NETWORK_NOTICE = ("compiling the MambaH-Fit network for this CPU (first run here
                   "for next time)")
 KERNELS_NOTICE = ("building pcnormal's C++ kernels for this CPU (first run here, ~1 min; cached "
                   "for next time)")
-_MARKS = "pcnormal-graphs"      # in the inductor folder: one empty file per graph compiled there
+# in the inductor folder: one empty file per graph compiled there, and per model configuration
+_MARKS = "pcnormal-graphs"
 _said: set = set()
 # TORCHINDUCTOR_CACHE_DIR as this module found it, if torch._dynamo had not set it yet
 _USER_INDUCTOR_DIR = (None if "torch._dynamo" in sys.modules
@@ -151,6 +153,33 @@ def mark_graph_cached(key: str) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         (folder / key).touch()
     except OSError:
+        pass
+
+
+def _configuration_key(model: str, precision: str) -> str:
+    """A model configuration's (:func:`pcnormal.estimators.rates.model_fingerprint`) graphs at a
+    requested precision on this torch, Python, CPU and pcnormal sources: coarser than
+    :func:`graph_key` (no shapes, nor the fast path's settings), for deciding before a run
+    whether compiling will be cheap."""
+    parts = ["configuration", torch.__version__, "%d.%d" % sys.version_info[:2],
+             _sources_digest(), kernels._cpu_features(), str(model), str(precision).lower()]
+    return "cfg-" + hashlib.sha1("\n".join(parts).encode()).hexdigest()
+
+
+def configuration_cached(model: str, precision: str) -> bool:
+    """Whether a graph of the model configuration ``model`` at the requested ``precision``
+    compiled with the inductor folder now in use (:func:`mark_configuration_cached`)."""
+    try:
+        return (inductor_cache_dir() / _MARKS / _configuration_key(model, precision)).is_file()
+    except Exception:  # noqa: BLE001 - unknown: take the cache as cold
+        return False
+
+
+def mark_configuration_cached(model: str, precision: str) -> None:
+    """Record that a graph of ``model`` at ``precision`` compiled here; never fails."""
+    try:
+        mark_graph_cached(_configuration_key(model, precision))
+    except Exception:  # noqa: BLE001 - best effort
         pass
 
 
