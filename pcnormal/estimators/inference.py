@@ -150,7 +150,7 @@ _compiled_here: set = set()
 
 def compile_min_queries(model: str, precision: str = "auto") -> int:
     """The fewest queries for which one call of the CPU fast path compiles the network (compile
-    "auto"), for a model of fingerprint ``model`` (:func:`pcnormal.estimators.rates.
+    "auto"), for a model of fingerprint ``model`` (:func:`pcnormal.models.config.
     model_fingerprint`, as :class:`~pcnormal.estimators.rates.RateKey` holds it) at the requested
     ``precision``: one micro-batch where it compiled in this process already,
     :data:`COMPILE_MIN_QUERIES_CACHED` where the inductor cache in use holds its graph
@@ -174,7 +174,7 @@ def will_compile(model: str, precision: str, queries: int) -> bool:
 
 def _fingerprint(model, patch_size: int) -> str:
     """The rate keys' fingerprint of ``model`` run at ``patch_size``."""
-    from .rates import model_fingerprint
+    from ..models.config import model_fingerprint
 
     return model_fingerprint({**model.cfg.to_dict(), "patch_size": int(patch_size)})
 

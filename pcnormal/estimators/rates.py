@@ -31,7 +31,6 @@ failure to write is ignored, so the cache can never stop a run.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -76,9 +75,13 @@ MIN_SAMPLE_PATCHES = 32
 MIN_SAMPLE_SECONDS = 2.0
 #: The instruction-set flags that change the network's arithmetic (bf16, vector width).
 KEY_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "amx_int8")
-#: Model config fields that decide its cost (the loss and initialisation fields do not).
-_ARCH_FIELDS = ("variant", "patch_size", "knn", "fusion", "d_model", "n_blocks", "d_state",
-                "d_conv", "expand", "dt_rank")
+
+
+def model_fingerprint(config: dict) -> str:
+    """:func:`pcnormal.models.config.model_fingerprint` (imported when asked: it brings torch)."""
+    from ..models.config import model_fingerprint as fingerprint
+
+    return fingerprint(config)
 
 
 def cpu_model() -> str:
@@ -108,14 +111,6 @@ def machine(device_type: str = "cpu", device_name: Optional[str] = None) -> str:
     if device_type != "cpu":
         return f"{device_type} {device_name or 'unknown'}"
     return f"cpu {platform.machine()} {cpu_model()} [{' '.join(key_flags())}]"
-
-
-def model_fingerprint(config: dict) -> str:
-    """``VARIANT N=PATCH_SIZE #HASH`` for a weights file's config: files of the same architecture
-    (a user's own training of Ours-L, say) share their rates."""
-    arch = {f: config.get(f) for f in _ARCH_FIELDS}
-    digest = hashlib.sha1(json.dumps(arch, sort_keys=True, default=str).encode()).hexdigest()
-    return f"{config.get('variant')} N={config.get('patch_size')} #{digest[:8]}"
 
 
 @dataclass(frozen=True)

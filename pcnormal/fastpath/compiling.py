@@ -157,7 +157,7 @@ def mark_graph_cached(key: str) -> None:
 
 
 def _configuration_key(model: str, precision: str) -> str:
-    """A model configuration's (:func:`pcnormal.estimators.rates.model_fingerprint`) graphs at a
+    """A model configuration's (:func:`pcnormal.models.config.model_fingerprint`) graphs at a
     requested precision on this torch, Python, CPU and pcnormal sources: coarser than
     :func:`graph_key` (no shapes, nor the fast path's settings), for deciding before a run
     whether compiling will be cheap."""

@@ -14,11 +14,14 @@ global-shift layers go N -> N/2 -> N/4 -> N/4 and the M = N/4 nearest points bec
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Dict, Union
 
-__all__ = ["MambaHFitConfig", "PRESETS", "VARIANTS", "UnknownConfigFields", "preset"]
+__all__ = ["MambaHFitConfig", "PRESETS", "VARIANTS", "UnknownConfigFields", "preset",
+           "model_fingerprint"]
 
 VARIANTS = ("ours", "ours-l")
 FUSIONS = ("ahff", "max")
@@ -117,3 +120,19 @@ def preset(variant: str, **overrides: Any) -> MambaHFitConfig:
     kw = dict(PRESETS[key])
     kw.update(overrides)
     return MambaHFitConfig(**kw)
+
+
+#: The config fields that decide the network's cost (the loss and initialisation fields do not).
+ARCH_FIELDS = ("variant", "patch_size", "knn", "fusion", "d_model", "n_blocks", "d_state",
+               "d_conv", "expand", "dt_rank")
+
+
+def model_fingerprint(config: Dict[str, Any]) -> str:
+    """``VARIANT N=PATCH_SIZE #HASH`` for a config (a weights file's, or
+    :meth:`MambaHFitConfig.to_dict`): models of the same architecture (a user's own training of
+    Ours-L, say) share it, and with it their measured rates and compiled graphs (see
+    :mod:`pcnormal.estimators.rates`, :func:`pcnormal.estimators.inference.compile_min_queries`).
+    """
+    arch = {f: config.get(f) for f in ARCH_FIELDS}
+    digest = hashlib.sha1(json.dumps(arch, sort_keys=True, default=str).encode()).hexdigest()
+    return f"{config.get('variant')} N={config.get('patch_size')} #{digest[:8]}"
