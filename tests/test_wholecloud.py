@@ -346,6 +346,25 @@ def test_below_the_plans_cost_a_budget_changes_nothing():
     assert np.array_equal(np.sort(o0.all_asked), np.sort(o1.all_asked))
 
 
+def test_the_largest_network_call_is_what_decides_compiling():
+    """largest_call: the plan's main call, not its total (calibration and refinement are calls
+    of their own, and compiling is decided per call); a time budget's top-up where larger."""
+    from pcnormal.estimators.inference import COMPILE_MIN_QUERIES
+
+    for quality in ("balanced", "fast"):
+        settings = wc.settings_for(quality)
+        pts, nrm = box(20000, seed=5)
+        _, _, oracle = run(pts, nrm, settings)
+        calls = [len(a) for a in oracle.asked]
+        assert len(calls) >= 2 and max(calls) <= wc.largest_call(settings, 20000)
+        assert wc.largest_call(settings, 20000) < wc.plan_patches(settings, 20000)
+    fast = wc.settings_for("fast")                  # a 175k-point depth frame at --quality fast:
+    assert wc.largest_call(fast, 175_178) < COMPILE_MIN_QUERIES <= wc.plan_patches(fast, 175_178)
+    balanced = wc.settings_for("balanced")
+    main = wc.largest_call(balanced, 5000)
+    assert wc.largest_call(balanced, 5000, bought=10 ** 6) == 5000 - main > main
+
+
 @pytest.mark.parametrize("n, tolerance", [(3000, 0.001), (20000, 0.03)])
 def test_network_points_follow_budget_times_rate(monkeypatch, n, tolerance):
     """Through :func:`pcnormal.estimate` with an injected rate (nothing timed): the network runs

@@ -268,7 +268,8 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
                   weights, device, batch_size, precision, views, threads, quiet,
                   tiled=None, time_budget=None) -> None:
     from ..orientation.parts import PartReport
-    from ..estimators.wholecloud import WholeCloudReport, budget_patches, plan_patches, settings_for
+    from ..estimators.wholecloud import (WholeCloudReport, budget_patches, largest_call,
+                                         plan_patches, settings_for)
 
     cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
     query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
@@ -279,6 +280,7 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
 
     whole = method == "mambahfit" and query is None and quality != "exact"
     n_patches = n_query
+    n_call = n_query                        # the largest network call: it decides compiling
     rate_per_s = None
     by_budget = False
     if whole:
@@ -290,6 +292,7 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
         rate_per_s = None if rate is None else rate.patches_per_s
         bought = budget_patches(time_budget, rate_per_s, views)
         n_patches = min(n_query, max(plan, bought))
+        n_call = largest_call(settings_for(quality), n_query, bought)
         by_budget = bought > plan
         if not quiet:
             click.echo("pcnormal: " + plan_message(input_path, quality, n_query, plan, bought,
@@ -299,7 +302,7 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
         from ..estimators.rates import network_key, with_compile
 
         key = with_compile(network_key(device, precision, threads, model, weights,
-                                       job="whole-cloud" if whole else "points"), n_patches)
+                                       job="whole-cloud" if whole else "points"), n_call)
         if not by_budget:                   # the budget's time is in the plan line
             _warn_if_long(input_path, key, n_patches, n_query, views, whole, quality, query,
                           quiet)

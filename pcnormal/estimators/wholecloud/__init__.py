@@ -69,7 +69,8 @@ The package, one step per module, in the order the data flows (:mod:`.pipeline` 
 refinement test), :mod:`.budget` (shares, time budget), :mod:`.transfer`, :mod:`.faceplanes`.
 """
 
-from .budget import budget_patches, expected_share, plan_patches, shares, with_budget
+from .budget import (budget_patches, expected_share, largest_call, plan_patches, shares,
+                     with_budget)
 from .calibration import CALIBRATION
 from .multiscale import NOISE_LIMITED_K, SCALES, multiscale_pca
 from .pipeline import whole_cloud_normals
@@ -78,6 +79,6 @@ from .settings import (DEFAULT_TIME_BUDGET, QUALITIES, REF_POINTS, Settings, Who
 from .widefit import WideFit
 
 __all__ = ["QUALITIES", "Settings", "WholeCloudReport", "settings_for", "whole_cloud_normals",
-           "DEFAULT_TIME_BUDGET", "budget_patches", "plan_patches", "with_budget", "shares",
-           "expected_share", "SCALES", "NOISE_LIMITED_K", "CALIBRATION", "REF_POINTS",
+           "DEFAULT_TIME_BUDGET", "budget_patches", "plan_patches", "largest_call", "with_budget",
+           "shares", "expected_share", "SCALES", "NOISE_LIMITED_K", "CALIBRATION", "REF_POINTS",
            "multiscale_pca", "WideFit"]

@@ -39,6 +39,17 @@ def plan_patches(settings: Settings, n_points: int) -> int:
     return int(expected_share(plain, n_points) * n_points)
 
 
+def largest_call(settings: Settings, n_points: int, bought: int = 0) -> int:
+    """The most patches one network call of the run is expected to take: the plan's main call
+    (the score's budget and the seeds; calibration and refinement are calls of their own), or
+    the time budget's top-up beyond it where that is more. Whether the run compiles the network
+    is decided per call (:func:`pcnormal.estimators.inference.will_compile`), so this, not the
+    run's total, says which rate the run goes at."""
+    b, s, _ = shares(settings, n_points)
+    main = min(n_points, int((b + s) * n_points))
+    return max(main, min(n_points, int(bought)) - main)
+
+
 def budget_patches(seconds: Optional[float], patches_per_s: Optional[float],
                    views: int = 1) -> int:
     """Network patches that ``seconds`` of network time buy at ``patches_per_s`` patch-views
