@@ -327,7 +327,8 @@ def compile_seconds(key: RateKey) -> float:
 
 
 def with_compile(key: Optional[RateKey], patches: float) -> Optional[RateKey]:
-    """``key`` filed as compiled exactly when a CPU call of ``patches`` patch-views compiles
+    """``key`` filed as compiled exactly when a CPU call over ``patches`` queries (patches, not
+    patch-views: views do not change what compiles) compiles
     (:func:`pcnormal.estimators.inference.will_compile`); None stays None."""
     if key is None:
         return None
