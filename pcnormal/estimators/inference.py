@@ -31,12 +31,12 @@ __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_
            "compile_min_queries", "will_compile", "MAX_VIEWS", "average_views"]
 
 DEFAULT_BATCH_SIZE = 64
-# compile="auto" compiles only for calls at least this large (will_compile). Compiling costs about
-# a minute the first time on a machine and 10-13 s after that (the graph comes from inductor's
-# cache in the user cache folder, see pcnormal.fastpath.compiling), and then saves ~6 ms per query:
-# shipped Ours-L "fast" on real patches, 2 threads, 2-core AMD EPYC with AVX-512 BF16 (session
-# 69), alternated in one process: eager 41-52 patches/s, compiled 57-72; the first call 2.4 s
-# eager, 11.0 s compiled from the cache. So compiling pays from about 1,500 queries once this
+# compile="auto" compiles only for calls at least this large (will_compile). Compiling costs about a
+# minute the first time on a machine and 10-13 s after that (the graph comes from inductor's cache
+# in the user cache folder, see pcnormal.fastpath.compiling), and then saves ~6 ms per query:
+# shipped Ours-L "fast" on examples/torus patches, 2 threads, 2-core AMD EPYC with AVX-512 BF16
+# (session 69), alternated in one process: eager 41-52 patches/s, compiled 57-72; the first call
+# 2.4 s eager, 11.0 s compiled from the cache. So compiling pays from about 1,500 queries once this
 # configuration is in the cache and from several thousand the first time; a call after one that
 # compiled in this process pays from a micro-batch (the graph is loaded: nothing more to pay).
 COMPILE_MIN_QUERIES = 4_000
