@@ -35,3 +35,14 @@ def tiny_weights(tmp_path):
     torch.manual_seed(0)
     return save_weights(build_model("ours-l", patch_size=64, n_blocks=1),
                         tmp_path / "tiny.safetensors")
+
+
+@pytest.fixture(autouse=True)
+def no_graph_compiled_yet(monkeypatch):
+    """Each test starts with no network graph compiled in its process as far as the compile rule
+    knows (``inference.compile_min_queries``): otherwise a test that compiled a model would let
+    later tests in the same worker compile the same configuration from one micro-batch, and what
+    they run and report would depend on the order of the tests."""
+    from pcnormal.estimators import inference
+
+    monkeypatch.setattr(inference, "_compiled_here", set())
