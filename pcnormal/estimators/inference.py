@@ -28,7 +28,7 @@ from .patches import FRAME_FLIPS, build_index, extract_patches, flip_frames, to_
 
 __all__ = ["mambahfit_normals", "resolve_device", "resolve_precision", "cpu_has_bf16",
            "DEFAULT_BATCH_SIZE", "COMPILE_MIN_QUERIES", "COMPILE_MIN_QUERIES_CACHED",
-           "compile_min_queries", "will_compile", "MAX_VIEWS", "average_views"]
+           "compile_min_queries", "compile_state", "will_compile", "MAX_VIEWS", "average_views"]
 
 DEFAULT_BATCH_SIZE = 64
 # compile="auto" compiles only for calls at least this large (will_compile). Compiling costs about a
@@ -105,8 +105,8 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
     if use_fast:
         # "auto": the fast path checks "fast" on this model (once per cached function), else "mixed"
         fprec = "auto" if precision is None else str(precision).lower()
-        print_ = _fingerprint(model, n)
-        do_compile = will_compile(print_, fprec, q) if compile == "auto" else bool(compile)
+        fingerprint = _fingerprint(model, n)
+        do_compile = will_compile(fingerprint, fprec, q) if compile == "auto" else bool(compile)
         run = _fast_fn(model, fprec, do_compile)
     else:
         def run(pos):
@@ -137,9 +137,9 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
             out[start:stop] = to_world(_fix_degenerate(pred), patches.rot)
             if progress is not None:
                 progress(stop - start)
-    if use_fast and getattr(run, "compiled", False):
-        _compiled_here.add((print_, fprec))
-        compiling.mark_configuration_cached(print_, fprec)
+    if use_fast and getattr(run, "compiled", False) and (fingerprint, fprec) not in _compiled_here:
+        _compiled_here.add((fingerprint, fprec))                 # once: the mark is a file
+        compiling.mark_configuration_cached(fingerprint, fprec)
     norm = np.linalg.norm(out, axis=1, keepdims=True)
     return out / np.where(norm > 0.0, norm, 1.0)
 
@@ -148,7 +148,7 @@ def mambahfit_normals(points: np.ndarray, model: torch.nn.Module,
 _compiled_here: set = set()
 
 
-def compile_min_queries(model: str, precision: str = "auto") -> int:
+def compile_min_queries(model: Optional[str], precision: str = "auto") -> int:
     """The fewest queries for which one call of the CPU fast path compiles the network (compile
     "auto"), for a model of fingerprint ``model`` (:func:`pcnormal.models.config.
     model_fingerprint`, as :class:`~pcnormal.estimators.rates.RateKey` holds it) at the requested
@@ -159,15 +159,24 @@ def compile_min_queries(model: str, precision: str = "auto") -> int:
     too, so that a rate is filed as compiled exactly when the calls it timed compiled."""
     from ..fastpath.runner import DEFAULT_MICRO_BATCH
 
+    return {"process": DEFAULT_MICRO_BATCH, "cached": COMPILE_MIN_QUERIES_CACHED,
+            "cold": COMPILE_MIN_QUERIES}[compile_state(model, precision)]
+
+
+def compile_state(model: Optional[str], precision: str = "auto") -> str:
+    """Where the graph of fingerprint ``model`` at ``precision`` stands: "process" (compiled in
+    this process), "cached" (its configuration's mark in the inductor folder in use) or "cold"
+    (also for no model known). :func:`compile_min_queries` and
+    :func:`pcnormal.estimators.rates.compile_seconds` read it."""
     prec = str(precision or "auto").lower()
+    if model is None:
+        return "cold"
     if (model, prec) in _compiled_here:
-        return DEFAULT_MICRO_BATCH
-    if compiling.configuration_cached(model, prec):
-        return COMPILE_MIN_QUERIES_CACHED
-    return COMPILE_MIN_QUERIES
+        return "process"
+    return "cached" if compiling.configuration_cached(model, prec) else "cold"
 
 
-def will_compile(model: str, precision: str, queries: int) -> bool:
+def will_compile(model: Optional[str], precision: str, queries: int) -> bool:
     """Whether a call of ``queries`` queries compiles (see :func:`compile_min_queries`)."""
     return int(queries) >= compile_min_queries(model, precision)
 

@@ -319,11 +319,10 @@ def compile_seconds(key: RateKey) -> float:
     :data:`COMPILE_SECONDS`."""
     if not key.compiled:
         return 0.0
-    from .inference import COMPILE_MIN_QUERIES, COMPILE_MIN_QUERIES_CACHED, compile_min_queries
+    from .inference import compile_state
 
-    least = compile_min_queries(key.model, key.precision)
-    return (COMPILE_SECONDS if least >= COMPILE_MIN_QUERIES
-            else COMPILE_SECONDS_CACHED if least >= COMPILE_MIN_QUERIES_CACHED else 0.0)
+    return {"process": 0.0, "cached": COMPILE_SECONDS_CACHED,
+            "cold": COMPILE_SECONDS}[compile_state(key.model, key.precision)]
 
 
 def with_compile(key: Optional[RateKey], patches: float) -> Optional[RateKey]:
@@ -420,11 +419,10 @@ class RateMeter:
         runs, since a call that compiles makes later ones cheaper to compile."""
         if self.device_type != "cpu":
             return False
-        from .inference import COMPILE_MIN_QUERIES, will_compile
+        from .inference import will_compile
 
-        if self.key is None:
-            return total >= COMPILE_MIN_QUERIES
-        return will_compile(self.key.model, self.key.precision, total)
+        key = self.key                  # none: the model is unknown, so the cold rule
+        return will_compile(key and key.model, key.precision if key else "auto", total)
 
     def samples(self) -> dict[bool, tuple[float, float]]:
         """``{compiled: (patch-views, seconds)}`` over the measured calls."""

@@ -24,6 +24,7 @@ stderr (Python's last-resort handler).
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import logging
 import os
@@ -115,8 +116,10 @@ def inductor_cache_dir() -> Path:
 # ------------------------------------------------------------------------------------------------
 # Will this compile? (a graph marked in the inductor folder compiled there before)
 # ------------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=1)
 def _sources_digest() -> str:
-    """The fast path's and the network's sources: what the traced graph is made of."""
+    """The fast path's and the network's sources: what the traced graph is made of (read once
+    per process: the compile rule asks for it at every network call)."""
     h = hashlib.sha1()
     here = Path(__file__).resolve().parent
     for path in sorted(list(here.glob("*.py")) + list((here.parent / "models").glob("*.py"))):
@@ -176,11 +179,9 @@ def configuration_cached(model: str, precision: str) -> bool:
 
 
 def mark_configuration_cached(model: str, precision: str) -> None:
-    """Record that a graph of ``model`` at ``precision`` compiled here; never fails."""
-    try:
-        mark_graph_cached(_configuration_key(model, precision))
-    except Exception:  # noqa: BLE001 - best effort
-        pass
+    """Record that a graph of ``model`` at ``precision`` compiled here; never fails (as
+    :func:`mark_graph_cached`)."""
+    mark_graph_cached(_configuration_key(model, precision))
 
 
 def kernels_will_build() -> bool:
