@@ -139,6 +139,53 @@ def test_drop_invalid_skips_non_finite_points(tmp_path):
     assert len(io.read(tmp_path / "c_normals.xyz")) == 500
 
 
+def depth_frame(path: Path, width=40, height=30, seed=0):
+    """An organised PCD frame of the plane z = 3 + x / 2 seen by a camera at the origin, a
+    quarter of its pixels empty (NaN); returns the path, the empty mask and the true normal."""
+    u, v = np.meshgrid(np.linspace(-0.5, 0.5, width), np.linspace(-0.4, 0.4, height))
+    z = 3 / (1 - u / 2)                          # the ray (u, v, 1) meets the plane there
+    points = np.column_stack([(u * z).ravel(), (v * z).ravel(), z.ravel()])
+    empty = np.random.default_rng(seed).random(len(points)) < 0.25
+    points[empty] = np.nan
+    io.write(io.PointCloud(points, fmt="pcd", meta={"pcd_organised": (width, height)}), None,
+             path)
+    normal = np.array([0.5, 0.0, -1.0]) / np.sqrt(1.25)        # facing the camera
+    return path, empty, normal
+
+
+def test_an_organised_frame_keeps_its_empty_pixels(tmp_path):
+    src, empty, normal = depth_frame(tmp_path / "frame.pcd")
+    res = run("estimate", src, "--method", "pca", "-k", "20", "--orient", "mst")
+    assert res.exit_code == 0, res.output
+    assert f"organised 40 x 30 frame: its {empty.sum():,} empty pixels" in res.output
+    out = io.read(tmp_path / "frame_normals.pcd", keep_frame=True)
+    assert out.frame == (40, 30) and len(out) == 1200          # the layout, pixel for pixel
+    np.testing.assert_array_equal(io.finite_rows(out), ~empty)
+    assert np.isnan(out.normals[empty]).all()
+    assert np.degrees(np.arccos(np.clip(out.normals[~empty] @ normal, -1, 1))).max() < 1.0
+    # a PLY output cannot hold the layout: the finite points only, in the frame's order
+    res = run("estimate", src, "--method", "pca", "-k", "20", "--orient", "mst", "-o",
+              tmp_path / "frame.ply")
+    assert res.exit_code == 0 and "left out of the PLY output" in res.output
+    flat = io.read(tmp_path / "frame.ply")
+    np.testing.assert_array_equal(flat.points, out.points[~empty])
+    np.testing.assert_allclose(flat.normals, out.normals[~empty], atol=1e-6)
+    # query indices are the file's: an empty pixel's row comes back with a NaN normal
+    query = [int(np.flatnonzero(empty)[0]), int(np.flatnonzero(~empty)[5])]
+    (tmp_path / "q.pidx").write_text("\n".join(map(str, query)) + "\n")
+    res = run("estimate", src, "--method", "pca", "-k", "20", "--query-indices",
+              tmp_path / "q.pidx", "-o", tmp_path / "q.xyz", "--quiet")
+    assert res.exit_code == 0 and res.output == ""
+    rows = np.loadtxt(tmp_path / "q.xyz")
+    assert rows.shape == (2, 6) and np.isnan(rows[0]).all()
+    assert abs(rows[1, 3:] @ normal) > 0.9998
+    # tiles cannot keep the layout: a one-line error naming the way out
+    res = run("estimate", src, "--method", "pca", "--tile-points", "500", "-o",
+              tmp_path / "t.pcd")
+    assert res.exit_code == 1 and "organised 40 x 30 frame" in res.output
+    assert "--drop-invalid" in res.output and not (tmp_path / "t.pcd").exists()
+
+
 def test_unknown_extension_and_same_file(tmp_path, sphere_xyz):
     path, _ = sphere_xyz
     weird = tmp_path / "cloud.abc"

@@ -485,6 +485,15 @@ def test_pcd_binary_compressed_as_pcl_writes_it(tmp_path):
     np.testing.assert_array_equal(raw_bytes(cloud.properties), raw_bytes(keep))
     np.testing.assert_array_equal(cloud.points,
                                   np.column_stack([keep[c].astype(np.float64) for c in "xyz"]))
+    # keep_frame: the frame whole, empty pixels and all, and finite_rows tells them apart
+    frame = pio.read(f, keep_frame=True)
+    assert frame.frame == (width, height) and len(frame) == width * height
+    np.testing.assert_array_equal(pio.finite_rows(frame), ~invalid)
+    np.testing.assert_array_equal(raw_bytes(frame.properties), raw_bytes(arr))
+    assert pio.finite_rows(cloud) is None
+    # an unorganised cloud with the same points is still an error with keep_frame
+    flat = make_pcd(tmp_path / "flat.pcd", arr, fields)
+    expect_error(lambda: pio.read(flat, keep_frame=True), flat, "non-finite", "--drop-invalid")
 
 
 def test_pcd_binary_compressed_without_lzf_module(tmp_path, monkeypatch):

@@ -5,6 +5,7 @@ import time
 from pathlib import Path
 
 import click
+import numpy as np
 
 from .. import io
 from ..estimators.classical import DEFAULT_PCA_K
@@ -54,7 +55,9 @@ LONG_JOB_SECONDS = 60.0
 @click.option("--format", "output_format", type=click.Choice(FORMATS), default=None,
               help="Output format (required when --output is -) [default: from the extension].")
 @click.option("--drop-invalid", is_flag=True,
-              help="Skip points with non-finite coordinates instead of failing.")
+              help="Skip points with non-finite coordinates instead of failing. An organised "
+                   "PCD frame's empty pixels (NaN points) need no flag: a PCD output keeps the "
+                   "frame with NaN normals there, other formats leave them out.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--quality", type=click.Choice(QUALITIES), default=None,
               help="MambaH-Fit on a whole cloud: balanced runs the network at the points where "
@@ -271,8 +274,13 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
     from ..estimators.wholecloud import (WholeCloudReport, budget_patches, largest_call,
                                          plan_patches, settings_for)
 
-    cloud = io.read(input_path, input_format, drop_invalid=drop_invalid)
+    cloud = io.read(input_path, input_format, drop_invalid=drop_invalid, keep_frame=True)
     query = None if query_indices is None else io.read_indices(query_indices, len(cloud))
+    frame = _EmptyPixels.of(cloud, query, input_path, output, output_format, quiet)
+    if frame is not None:
+        cloud, query = frame.points, frame.query
+        if query is not None and len(query) == 0:
+            raise InputError(f"{query_indices}: every index is an empty pixel of {input_path}")
     n_query = len(cloud) if query is None else len(query)
     if k is not None and k > len(cloud):
         options.warn(f"{input_path}: {len(cloud)} points, fewer than k = {k}; using all of them",
@@ -347,6 +355,8 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
     if meter is not None:
         meter.record(key)                   # this machine's rate, for the next prediction
     result = cloud if query is None else cloud.take(query)
+    if frame is not None:
+        result, normals = frame.written(normals)
     io.write(result, normals, output, output_format, overwrite=overwrite)
     if output != "-" and not quiet:
         how = method
@@ -362,6 +372,58 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
             click.echo(f"pcnormal: orient {orient}: {parts.summary()}", err=True)
         click.echo(f"wrote {n_query} normals ({how}, orient {orient}) to {output} in "
                    f"{seconds:.1f} s", err=True)
+
+
+class _EmptyPixels:
+    """An organised PCD frame with empty pixels (non-finite points, PCL's mark of no return),
+    read with ``io.read(keep_frame=True)``: the network and the fits see its finite points
+    only. A PCD output keeps the frame's layout, with NaN normals at the empty pixels (as PCL
+    writes them); any other format cannot hold the layout, and they are left out, as
+    ``--drop-invalid`` would."""
+
+    def __init__(self, frame, finite, query, keep_layout):
+        self.frame, self.finite, self.file_query = frame, finite, query
+        self.keep_layout = keep_layout
+        self.points = frame.take(finite)
+        self.query = None
+        if query is not None:                   # the file's indices -> the finite points'
+            self.query = (np.cumsum(finite) - 1)[query[finite[query]]]
+
+    @classmethod
+    def of(cls, cloud, query, input_path, output, output_format, quiet):
+        """None unless ``cloud`` is an organised frame with empty pixels; says what happens to
+        them on stderr (not with ``quiet``)."""
+        finite = io.finite_rows(cloud) if cloud.frame is not None else None
+        if finite is None:
+            return None
+        n_empty = int(len(finite) - np.count_nonzero(finite))
+        if n_empty == len(finite):
+            raise InputError(f"{input_path}: all {n_empty} points have non-finite coordinates")
+        kind = io.FORMATS.get(output_format) if output_format else \
+            io.format_from_extension(output)
+        keep = kind == "pcd"
+        if not quiet:
+            w, h = cloud.frame
+            rest = f"; normals at the other {len(finite) - n_empty:,}"
+            fate = ("get NaN normals where a query index names one" if query is not None else
+                    "get NaN normals, the layout kept (as PCL writes them)" + rest if keep else
+                    f"are left out of the {str(kind).upper()} output, which cannot keep the "
+                    f"layout" + rest)
+            click.echo(f"pcnormal: {input_path}: an organised {w} x {h} frame: its {n_empty:,} "
+                       f"empty pixels (NaN points) {fate}", err=True)
+        return cls(cloud, finite, query, keep)
+
+    def written(self, normals):
+        """The cloud to write and its normals, from the normals of the finite (query) points.
+        With query indices, every query row is written, in their order (NaN normals at empty
+        pixels)."""
+        if self.file_query is None and not self.keep_layout:
+            return self.points, normals
+        rows = self.finite if self.file_query is None else self.finite[self.file_query]
+        out = self.frame if self.file_query is None else self.frame.take(self.file_query)
+        full = np.full((len(out), 3), np.nan)
+        full[rows] = normals
+        return out, full
 
 
 def plan_message(input_path, quality, n_points, plan, bought, seconds, rate, views) -> str:

@@ -45,8 +45,9 @@ Conventions:
   properties (which PCD cannot hold) are dropped with a warning.
 - Every problem with a file raises :class:`~pcnormal.errors.InputError` with a one-line message
   that starts with the file name. Non-finite coordinates are an error unless ``drop_invalid=True``,
-  which removes those points with all their properties. Duplicate points and degenerate geometry
-  are not I/O errors.
+  which removes those points with all their properties, or ``keep_frame=True`` for an organised
+  PCD frame, whose empty pixels (NaN points, PCL's convention) are then kept. Duplicate points
+  and degenerate geometry are not I/O errors.
 - Writes are atomic: the data goes to a temporary file in the target folder, which is renamed
   over the target only once it is complete and is removed on any error. An existing file is only
   replaced with ``overwrite=True``, and never the file the cloud was read from
@@ -61,7 +62,8 @@ from __future__ import annotations
 from .cloud import PointCloud
 from .files import check_not_same
 from .files import _umask  # noqa: F401 - models.weights imports it from here
-from .formats import FORMATS, default_output_path, format_from_extension, read, write
+from .formats import (FORMATS, default_output_path, finite_rows, format_from_extension, read,
+                      write)
 from .indices import read_indices
 from .pcd import lzf_decompress
 from .stream import Source, open_source, write_like
@@ -72,6 +74,7 @@ __all__ = [
     "write",
     "default_output_path",
     "format_from_extension",
+    "finite_rows",
     "check_not_same",
     "read_indices",
     "lzf_decompress",

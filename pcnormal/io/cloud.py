@@ -109,6 +109,12 @@ class PointCloud:
     def __len__(self) -> int:
         return int(self.points.shape[0])
 
+    @property
+    def frame(self) -> Optional[tuple[int, int]]:
+        """``(width, height)`` of an organised PCD cloud (a depth camera's pixel grid, row by
+        row), else None."""
+        return self.meta.get("pcd_organised") if self.fmt == "pcd" else None
+
     def take(self, idx: np.ndarray) -> "PointCloud":
         """The points at ``idx`` (integer indices or a boolean mask), in ``idx`` order.
 

@@ -157,8 +157,13 @@ def _one_line(err: BaseException) -> str:
     return text if len(text) <= 160 else text[:157] + "..."
 
 
-def _non_finite(name: str, n_bad: int, first: int) -> InputError:
-    """The error for points with non-finite coordinates (without ``--drop-invalid``)."""
+def _non_finite(name: str, n_bad: int, first: int, frame=None) -> InputError:
+    """The error for points with non-finite coordinates (without ``--drop-invalid``); for an
+    organised frame (``(width, height)``) its empty pixels, which an untiled run keeps."""
+    if frame is not None:
+        return InputError(f"{name}: an organised {frame[0]} x {frame[1]} frame with {n_bad} "
+                          f"empty pixels (non-finite points), which only an untiled run keeps; "
+                          f"--drop-invalid leaves them out")
     noun = "point has" if n_bad == 1 else "points have"
     return InputError(f"{name}: {n_bad} {noun} non-finite coordinates (first at index "
                       f"{first}); --drop-invalid skips them")

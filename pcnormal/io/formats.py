@@ -54,7 +54,8 @@ def _resolve_format(path, fmt: Optional[str], name: str, *, reading: bool) -> st
     return _EXTENSIONS[suffix]
 
 
-def read(path: PathLike, fmt: Optional[str] = None, *, drop_invalid: bool = False) -> PointCloud:
+def read(path: PathLike, fmt: Optional[str] = None, *, drop_invalid: bool = False,
+         keep_frame: bool = False) -> PointCloud:
     """Read a point cloud.
 
     Parameters
@@ -65,6 +66,10 @@ def read(path: PathLike, fmt: Optional[str] = None, *, drop_invalid: bool = Fals
         Overrides the format the extension implies.
     drop_invalid : bool
         Remove points with non-finite coordinates (with all their properties) instead of failing.
+    keep_frame : bool
+        Without ``drop_invalid``: an organised PCD cloud (:attr:`PointCloud.frame`) is returned
+        whole, its non-finite points (the pixels where a depth camera had no return, NaN by
+        PCL's convention) kept, instead of failing; :func:`finite_rows` tells them apart.
 
     Raises
     ------
@@ -72,7 +77,15 @@ def read(path: PathLike, fmt: Optional[str] = None, *, drop_invalid: bool = Fals
         For any problem with the file; the one-line message names the file and the problem.
     """
     cloud, name = _read_unchecked(path, fmt)
+    if keep_frame and not drop_invalid and cloud.frame is not None:
+        return cloud
     return _check_finite(cloud, name, drop_invalid)
+
+
+def finite_rows(cloud: PointCloud) -> Optional[np.ndarray]:
+    """The boolean mask of the points with finite coordinates, or None when every one is."""
+    finite = np.isfinite(cloud.points).all(axis=1)
+    return None if finite.all() else finite
 
 
 def _read_unchecked(path: PathLike, fmt: Optional[str] = None) -> tuple[PointCloud, str]:
@@ -111,7 +124,7 @@ def _check_finite(cloud: PointCloud, name: str, drop_invalid: bool) -> PointClou
         return cloud
     first = int(np.flatnonzero(~finite)[0])
     if not drop_invalid:
-        raise _non_finite(name, n_bad, first)
+        raise _non_finite(name, n_bad, first, cloud.frame)
     if n_bad == len(cloud):
         raise InputError(f"{name}: all {n_bad} points have non-finite coordinates")
     return cloud.take(np.flatnonzero(finite))
