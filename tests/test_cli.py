@@ -139,6 +139,71 @@ def test_drop_invalid_skips_non_finite_points(tmp_path):
     assert len(io.read(tmp_path / "c_normals.xyz")) == 500
 
 
+def write_mesh(path: Path, vertices, faces) -> Path:
+    from plyfile import PlyData, PlyElement
+
+    v = np.array([tuple(x) for x in vertices], dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    f = np.empty(len(faces), dtype=[("vertex_indices", "O")])
+    f["vertex_indices"] = [np.asarray(x, dtype=np.int32) for x in faces]
+    PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(f, "face")]).write(str(path))
+    return path
+
+
+def cad_cube(m=10):
+    """A unit cube meshed as CAD exports do: each face a fan from its centre to its border, so
+    that most vertices lie on the edges."""
+    index, vertices, faces = {}, [], []
+
+    def vertex(p):
+        key = tuple(np.round(p, 9))
+        if key not in index:
+            index[key] = len(vertices)
+            vertices.append(p)
+        return index[key]
+
+    t = np.linspace(0, 1, m + 1)
+    for axis in range(3):
+        for side in (0.0, 1.0):
+            u, w = [a for a in range(3) if a != axis]
+            ring = [(a, 0) for a in t[:-1]] + [(1, b) for b in t[:-1]] + \
+                [(a, 1) for a in t[::-1][:-1]] + [(0, b) for b in t[::-1][:-1]]
+            points = []
+            for a, b in ring + [(0.5, 0.5)]:
+                p = np.zeros(3)
+                p[axis], p[u], p[w] = side, a, b
+                points.append(vertex(p))
+            centre = points.pop()
+            faces += [[centre, points[i], points[(i + 1) % len(points)]]
+                      for i in range(len(points))]
+    return np.array(vertices), faces
+
+
+def test_a_mesh_input_says_how_far_its_normals_lie_from_its_faces(tmp_path):
+    from pcnormal.data.synthetic import sphere
+
+    cube = write_mesh(tmp_path / "cube.ply", *cad_cube())
+    res = run("estimate", cube, "--method", "pca", "-k", "20")
+    assert res.exit_code == 0, res.output
+    line = next(x for x in res.output.splitlines() if "a mesh" in x)
+    assert "its 122 vertices" in line and "its 240 faces kept, unused" in line
+    assert float(re.search(r"a median ([0-9.]+) deg", line).group(1)) > 20
+    assert "faces' own normals describe this mesh better" in line
+    assert len(io.ply_faces(io.read(tmp_path / "cube_normals.ply"))) == 240   # kept
+    # a smooth ball meshed through 2,000 random points: a small figure and no advice
+    points, _ = sphere(2000, seed=1)
+    from scipy.spatial import ConvexHull
+    ball = write_mesh(tmp_path / "ball.ply", points, ConvexHull(points).simplices)
+    res = run("estimate", ball, "--method", "pca", "-k", "20")
+    line = next(x for x in res.output.splitlines() if "a mesh" in x)
+    assert float(re.search(r"a median ([0-9.]+) deg", line).group(1)) < 3
+    assert "describe this mesh better" not in line
+    assert "a mesh" not in run("estimate", ball, "--method", "pca", "-o",
+                               tmp_path / "q.ply", "--quiet").output
+    # a point cloud says nothing of the kind
+    write_xyz(tmp_path / "pts.xyz", points)
+    assert "a mesh" not in run("estimate", tmp_path / "pts.xyz", "--method", "pca").output
+
+
 def depth_frame(path: Path, width=40, height=30, seed=0):
     """An organised PCD frame of the plane z = 3 + x / 2 seen by a camera at the origin, a
     quarter of its pixels empty (NaN); returns the path, the empty mask and the true normal."""

@@ -220,6 +220,25 @@ def test_cube_normals_stay_sharp_and_sphere_smooth(mesh_dir):
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 3.0     # smooth, close to exact
 
 
+def test_face_agreement_takes_the_nearest_face_of_each_vertex():
+    faces = [np.asarray(q) for q in CUBE_QUADS]           # quads: fanned into triangles
+    axis = np.sign(CUBE_V - 1.0) * np.array([1.0, 0, 0])  # each corner's own x face, outward
+    np.testing.assert_allclose(ms.face_agreement(CUBE_V, faces, axis), 0.0, atol=1e-6)
+    np.testing.assert_allclose(ms.face_agreement(CUBE_V, faces, -axis), 0.0, atol=1e-6)
+    tilt = np.radians(10.0)                               # 10 deg from x towards z: 80 from z
+    turned = np.tile([np.cos(tilt), 0.0, np.sin(tilt)], (8, 1))
+    np.testing.assert_allclose(ms.face_agreement(CUBE_V, faces, turned), 10.0, atol=1e-6)
+    diagonal = np.tile([1.0, 1.0, 1.0], (8, 1)) / np.sqrt(3)
+    np.testing.assert_allclose(ms.face_agreement(CUBE_V, faces, diagonal),
+                               np.degrees(np.arccos(1 / np.sqrt(3))), atol=1e-6)
+    # a lone vertex, a face naming a vertex that is not there and a degenerate one count nowhere
+    more = np.vstack([CUBE_V, [[5.0, 5.0, 5.0]]])
+    broken = faces + [np.array([0, 1, 99]), np.array([8, 8, 8])]
+    got = ms.face_agreement(more, broken, np.vstack([turned, [[0.0, 0.0, 1.0]]]))
+    np.testing.assert_allclose(got, 10.0, atol=1e-6)
+    assert len(got) == 8 and len(ms.face_agreement(CUBE_V, [], axis)) == 0
+
+
 def test_make_dataset_layout(mesh_dir, tmp_path):
     out = tmp_path / "out"
     calls = []

@@ -354,6 +354,10 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
     seconds = time.perf_counter() - t0
     if meter is not None:
         meter.record(key)                   # this machine's rate, for the next prediction
+    polygons = io.ply_faces(cloud) if query is None and tiled is None else None
+    if polygons is not None and not quiet:
+        click.echo("pcnormal: " + mesh_message(input_path, cloud.points, polygons, normals),
+                   err=True)
     result = cloud if query is None else cloud.take(query)
     if frame is not None:
         result, normals = frame.written(normals)
@@ -372,6 +376,33 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
             click.echo(f"pcnormal: orient {orient}: {parts.summary()}", err=True)
         click.echo(f"wrote {n_query} normals ({how}, orient {orient}) to {output} in "
                    f"{seconds:.1f} s", err=True)
+
+
+#: A mesh input whose estimated normals lie a median more than this many degrees from its own
+#: faces' gets told that the faces describe it better. PCA k = 20 at the vertices of the dev
+#: meshes: 0.0-4.9 on 7 of 10 (above: the CAD meshes 12.6 and 12.9, the 12-vertex icosahedron
+#: 54.6); of the training meshes 27 of 61 at most 5 (above: coarse or uneven meshes, up to 90
+#: where the 20 neighbours span several sheets).
+MESH_DISAGREES_DEG = 5.0
+
+
+def mesh_message(input_path, vertices, polygons, normals) -> str:
+    """The line for a PLY mesh input: its faces are kept but not used, and how far the
+    estimated normals lie from them (:func:`pcnormal.data.meshes.face_agreement`)."""
+    from ..data.meshes import face_agreement
+
+    off = face_agreement(vertices, polygons, normals)
+    line = (f"{input_path}: a mesh: normals from its {len(vertices):,} vertices as points "
+            f"(its {len(polygons):,} faces kept, unused)")
+    if len(off) == 0:
+        return line
+    median = float(np.median(off))
+    line += (f", a median {median:.1f} deg off the faces' (90 % within "
+             f"{np.percentile(off, 90):.1f})")
+    if median > MESH_DISAGREES_DEG:
+        line += (": too few or too unevenly spread vertices for a point estimator; the faces' "
+                 "own normals describe this mesh better")
+    return line
 
 
 class _EmptyPixels:

@@ -145,6 +145,34 @@ def _fan_triangulate(polygons: Sequence) -> np.ndarray:
     return np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
 
 
+def face_agreement(vertices: np.ndarray, polygons: Sequence,
+                   normals: np.ndarray) -> np.ndarray:
+    """How far each vertex's ``normals`` row lies from the mesh's own surface: the sign-free
+    angle in degrees to the nearest normal among the vertex's faces (so a vertex on a sharp
+    edge agrees with either face), for the vertices that some non-degenerate face uses.
+
+    ``polygons`` are vertex index arrays (a PLY ``face`` element's), fan-triangulated; faces
+    naming a vertex that does not exist are left out."""
+    n = len(vertices)
+    if len(polygons) == 0:
+        return np.zeros(0)
+    sizes = np.fromiter(map(len, polygons), np.int64, len(polygons))
+    if (sizes == 3).all():
+        faces = np.vstack(polygons).astype(np.int64)
+    else:
+        faces = _fan_triangulate([p for p, k in zip(polygons, sizes) if k >= 3])
+    faces = faces[((faces >= 0) & (faces < n)).all(axis=1)]
+    cross = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                     vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    area2 = np.linalg.norm(cross, axis=1)
+    faces, face_n = faces[area2 > 0], cross[area2 > 0] / area2[area2 > 0, None]
+    best = np.full(n, -1.0)
+    for corner in range(3):
+        cos = np.abs(np.einsum("ij,ij->i", normals[faces[:, corner]], face_n))
+        np.maximum.at(best, faces[:, corner], cos)
+    return np.degrees(np.arccos(np.clip(best[best >= 0], 0.0, 1.0)))
+
+
 def normalisation(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre (bounding-box centre) and bounding-box diagonal of the vertices the faces use."""
     used = vertices[np.unique(faces)]

@@ -66,6 +66,7 @@ from .formats import (FORMATS, default_output_path, finite_rows, format_from_ext
                       write)
 from .indices import read_indices
 from .pcd import lzf_decompress
+from .ply import ply_faces
 from .stream import Source, open_source, write_like
 
 __all__ = [
@@ -78,6 +79,7 @@ __all__ = [
     "check_not_same",
     "read_indices",
     "lzf_decompress",
+    "ply_faces",
     "open_source",
     "Source",
     "write_like",

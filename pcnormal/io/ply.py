@@ -69,6 +69,20 @@ def _read_ply(f: BinaryIO, name: str) -> PointCloud:
     return PointCloud(points, _normals_from(props), props, "ply", None, meta)
 
 
+def ply_faces(cloud: PointCloud) -> Optional[list]:
+    """The polygons (vertex index arrays) of a PLY cloud's ``face`` element, or None where it
+    has none (a point cloud)."""
+    if cloud.fmt != "ply":
+        return None
+    for element in cloud.meta.get("ply_elements", []):
+        if element is not None and element.name == "face" and element.count > 0:
+            names = element.data.dtype.names or ()
+            prop = next((p for p in ("vertex_indices", "vertex_index") if p in names), None)
+            if prop is not None:
+                return list(element.data[prop])
+    return None
+
+
 def _write_ply(cloud: PointCloud, normals: Optional[np.ndarray], f: BinaryIO, binary: bool) -> None:
     import plyfile
 
