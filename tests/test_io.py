@@ -341,6 +341,71 @@ def test_xyz_with_normals_and_commas(tmp_path):
     assert len(out.read_text().splitlines()[0].split()) == 6
 
 
+def write_text(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_text_columns_beyond_xyz_are_kept_and_only_unit_triples_are_normals(tmp_path):
+    pts = rng().normal(size=(20, 3))
+    nrm = unit(rng().normal(size=(20, 3)))
+    rgb = rng().integers(0, 256, size=(20, 3))
+    level = rng().random(20)
+
+    def table(*cols, sep=" "):
+        return "\n".join(sep.join(map(repr, row)) for row in
+                         zip(*[c.tolist() for c in np.column_stack(cols).T])) + "\n"
+
+    # x y z r g b: colours, not normals; a new normal is appended and the colours stay
+    src = write_text(tmp_path / "rgb.xyz", table(pts, rgb))
+    cloud = pio.read(src)
+    assert cloud.normals is None
+    assert cloud.properties.dtype.names == ("x", "y", "z", "column_4", "column_5", "column_6")
+    new = unit(rng().normal(size=(20, 3)))
+    pio.write(cloud, new, tmp_path / "out.xyz")
+    back = np.loadtxt(tmp_path / "out.xyz")
+    np.testing.assert_array_equal(back[:, :6], np.column_stack([pts, rgb]))
+    np.testing.assert_allclose(back[:, 6:], new, atol=1e-8)
+    # x y z intensity r g b nx ny nz: the unit triple is found wherever it is, replaced in place
+    src = write_text(tmp_path / "nine.txt", table(pts, level, rgb, nrm))
+    cloud = pio.read(src)
+    np.testing.assert_array_equal(cloud.normals, nrm)
+    pio.write(cloud, new, tmp_path / "nine_out.txt")
+    back = np.loadtxt(tmp_path / "nine_out.txt")
+    assert back.shape == (20, 10)
+    np.testing.assert_array_equal(back[:, :7], np.column_stack([pts, level, rgb]))
+    np.testing.assert_allclose(back[:, 7:], new, atol=1e-8)
+    # a CloudCompare header names the columns wherever they are; commas and header come back
+    text = "//Intensity,X,Y,Z,R,G,B\n" + table(level, pts, rgb, sep=",")
+    cloud = pio.read(write_text(tmp_path / "cc.csv", text))
+    np.testing.assert_array_equal(cloud.points, pts)
+    names = cloud.properties.dtype.names
+    assert names == ("Intensity", "x", "y", "z", "red", "green", "blue")
+    assert cloud.properties["red"].dtype == np.uint8
+    pio.write(cloud, new, tmp_path / "cc_out.csv")
+    lines = (tmp_path / "cc_out.csv").read_text().splitlines()
+    assert lines[0] == "//Intensity,X,Y,Z,R,G,B,nx,ny,nz" and len(lines) == 21
+    assert pio.read(tmp_path / "cc_out.csv").normals is not None
+    # ... and a PLY output holds them as properties, colour as PLY's uchar red green blue
+    pio.write(cloud, new, tmp_path / "cc.ply")
+    ply = plyfile.PlyData.read(str(tmp_path / "cc.ply"))["vertex"].data
+    np.testing.assert_array_equal(ply["Intensity"], level)
+    np.testing.assert_array_equal(np.column_stack([ply[c] for c in ("red", "green", "blue")]),
+                                  rgb)
+    # PTS: the count line is skipped and written back
+    src = write_text(tmp_path / "s.pts", "20\n" + table(pts, np.round(level * 100), rgb))
+    cloud = pio.read(src)
+    np.testing.assert_array_equal(cloud.points, pts)
+    assert cloud.properties["column_4"].dtype == np.int32
+    pio.write(cloud, new, tmp_path / "s_out.pts")
+    lines = (tmp_path / "s_out.pts").read_text().splitlines()
+    assert lines[0] == "20" and len(lines[1].split()) == 10
+    # plain x y z nx ny nz (with commas) still has no properties and writes spaces
+    cloud = pio.read(write_text(tmp_path / "plain.txt", table(pts, nrm, sep=",")))
+    assert cloud.properties is None
+    np.testing.assert_array_equal(cloud.normals, nrm)
+
+
 # --------------------------------------------------------------------------------------------
 # Far from the origin (UTM-sized coordinates)
 # --------------------------------------------------------------------------------------------
@@ -670,7 +735,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
     cloud = source_cloud(tmp_path, "xyz")
     before = set(os.listdir(tmp_path))
 
-    def broken(cloud, normals, f):
+    def broken(cloud, normals, f, *rest):
         f.write(b"partial data")
         raise RuntimeError("disk on fire")
 
@@ -691,7 +756,7 @@ def test_write_os_error_becomes_input_error_and_cleans_up(tmp_path, monkeypatch)
     cloud = source_cloud(tmp_path, "xyz")
     before = set(os.listdir(tmp_path))
 
-    def broken(cloud, normals, f):
+    def broken(cloud, normals, f, *rest):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(pio.formats, "_write_xyz", broken)
@@ -900,12 +965,15 @@ def test_ply_without_xyz_or_vertex(tmp_path):
 
 
 def test_wrong_column_count(tmp_path):
-    f = tmp_path / "four.xyz"
-    f.write_text("# c\n1 2 3 4\n5 6 7 8\n")
-    expect_error(lambda: pio.read(f), f, "line 2 has 4 columns", "expected 3")
+    f = tmp_path / "two.xyz"
+    f.write_text("# c\n1 2\n5 6\n")
+    expect_error(lambda: pio.read(f), f, "line 2 has 2 columns", "at least 3")
     g = tmp_path / "mixed.xyz"
     g.write_text("1 2 3\n4 5 6\n\n7 8\n")
     expect_error(lambda: pio.read(g), g, "line 4 has 2 columns, expected 3")
+    h = tmp_path / "header.csv"
+    h.write_text("x,y,z,i\n1,2,3,4\n1,2,3\n")
+    expect_error(lambda: pio.read(h), h, "line 3 has 3 columns, expected 4")
     arr = pcd_points(3)
     h = make_pcd(tmp_path / "cols.pcd", arr, encoding="ascii")
     lines = h.read_text().splitlines()
@@ -1002,8 +1070,10 @@ def test_garbage_input(tmp_path):
     f.write_text("1 2 3\n4 five 6\n")
     expect_error(lambda: pio.read(f), f, "line 2", "'five' is not a number")
     g = tmp_path / "header.txt"
-    g.write_text("x y z\n1 2 3\n")
-    expect_error(lambda: pio.read(g), g, "line 1")
+    g.write_text("x y z\n1 2 3\n4 y 6\n")
+    expect_error(lambda: pio.read(g), g, "line 3", "'y' is not a number")
+    expect_error(lambda: pio.read(write_text(tmp_path / "only.txt", "x y z\n")),
+                 tmp_path / "only.txt", "no points")
     noise = bytes(rng().integers(0, 256, 500).astype(np.uint8))
     for ext, fragment in (("ply", "not a valid PLY"), ("pcd", "PCD"), ("xyz", "line")):
         h = tmp_path / f"noise.{ext}"

@@ -7,11 +7,15 @@ Formats (chosen from the file extension, case-insensitive; an explicit ``fmt`` o
   ``nx ny nz`` (or ``normal_x normal_y normal_z``). Every vertex property (colours, intensity,
   labels, list properties), every other element (``face``, ``edge``, ...), comments and obj_info
   are kept and written back.
-- **XYZ/TXT** (``.xyz``, ``.txt``, ``.xyzn``): one point per line, columns ``x y z`` or
-  ``x y z nx ny nz``, separated by whitespace (or by commas, when the first data line has one).
-  ``#`` starts a comment; blank lines are skipped. Every data line must have the same number of
-  columns. Writing gives ``x y z nx ny nz`` (``x y z`` without normals); other properties are lost,
-  as the format has no place for them.
+- **XYZ/TXT/CSV/ASC/PTS** (``.xyz``, ``.txt``, ``.xyzn``, ``.csv``, ``.asc``, ``.pts``): one
+  point per line, separated by whitespace (or by commas, when the first data line has one):
+  ``x y z`` and any other columns, named by a header line (CloudCompare's ``//X,Y,Z,...``) or,
+  without one, ``x y z`` first and the normals the first three later columns of unit length on
+  every row (:mod:`pcnormal.io.xyz`); a PTS count line is skipped. ``#`` starts a comment; blank
+  lines are skipped. Every data line must have the same number of columns. Writing gives
+  ``x y z nx ny nz`` (``x y z`` without normals), or for a text source with a header or more
+  columns every column back in its place with its header; other formats' properties are not
+  written to text.
 - **PCD** (``.pcd``): PCL's format, ``DATA ascii``, ``binary`` and ``binary_compressed`` (LZF,
   decompressed by liblzf through python-neo-lzf; fields stored column by column). Normals are
   read from ``normal_x normal_y normal_z``; padding fields ``_`` are dropped. Writing gives binary

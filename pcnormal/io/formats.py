@@ -24,8 +24,8 @@ from .xyz import _read_xyz, _write_xyz
 #: Format names accepted as ``fmt``, mapped to the reader/writer that handles them.
 FORMATS = {"ply": "ply", "xyz": "xyz", "txt": "xyz", "xyzn": "xyz", "pcd": "pcd", "las": "las",
            "laz": "laz"}
-_EXTENSIONS = {".ply": "ply", ".xyz": "xyz", ".txt": "xyz", ".xyzn": "xyz", ".pcd": "pcd",
-               ".las": "las", ".laz": "laz"}
+_EXTENSIONS = {".ply": "ply", ".xyz": "xyz", ".txt": "xyz", ".xyzn": "xyz", ".csv": "xyz",
+               ".asc": "xyz", ".pts": "xyz", ".pcd": "pcd", ".las": "las", ".laz": "laz"}
 _CANONICAL_EXT = {"ply": ".ply", "xyz": ".xyz", "pcd": ".pcd", "las": ".las", "laz": ".laz"}
 
 
@@ -171,8 +171,8 @@ def write(
               "laz": _write_las}[kind]
 
     def emit(f):
-        if kind == "xyz":
-            writer(cloud, normals, f)
+        if kind == "xyz":               # commas for a .csv, else the text source's separator
+            writer(cloud, normals, f, "," if name.lower().endswith(".csv") else None)
         elif kind in ("las", "laz"):     # its checks raise before a byte is written
             writer(_las_output(cloud, normals, name), f, kind == "laz", name)
         else:

@@ -253,7 +253,7 @@ def _pcd_output_columns(cloud: PointCloud, normals: Optional[np.ndarray]):
     if props is None:
         columns = [(c, cloud.points[:, i]) for i, c in enumerate("xyz")]
     else:
-        colour = _pack_ply_colour(props) if cloud.fmt == "ply" else None
+        colour = _pack_ply_colour(props) if cloud.fmt in ("ply", "xyz") else None
         dropped = []
         for fname in props.dtype.names:
             col = props[fname]

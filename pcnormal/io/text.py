@@ -75,14 +75,14 @@ def _locate_table_error(lines, name, delimiter, ncols, line_offset, err) -> Inpu
     return InputError(f"{name}: cannot parse numbers ({_one_line(err)})")
 
 
-def _format_text_rows(columns) -> Iterator[bytes]:
+def _format_text_rows(columns, sep: str = " ") -> Iterator[bytes]:
     """Yield encoded text rows, in chunks, for columns of (values (P,), kind) with kind
     ``"f8"`` (shortest round-trip repr), ``"f4"`` (%.9g), ``"int"`` or ``"list"`` (an object
-    array of 1-d arrays, written PLY-style as ``len v0 v1 ...``)."""
+    array of 1-d arrays, written PLY-style as ``len v0 v1 ...``), separated by ``sep``."""
     if not columns:
         return
     n = len(columns[0][0])
-    fmt = " ".join({"f8": "%r", "f4": "%.9g", "int": "%d", "list": "%s"}[k] for _, k in columns)
+    fmt = sep.join({"f8": "%r", "f4": "%.9g", "int": "%d", "list": "%s"}[k] for _, k in columns)
     for start in range(0, n, _TEXT_CHUNK_ROWS):
         stop = min(n, start + _TEXT_CHUNK_ROWS)
         block = [_text_column(v[start:stop], k) for v, k in columns]
