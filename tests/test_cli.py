@@ -678,6 +678,22 @@ def test_several_inputs_into_a_folder_or_beside_each(tmp_path):
     assert (tmp_path / "x" / "a_normals.xyz").is_file() and (tmp_path / "b_normals.xyz").is_file()
 
 
+def test_one_input_into_an_existing_folder(tmp_path):
+    points, gt = sphere(800, seed=4)
+    src = write_xyz(tmp_path / "a.xyz", points)
+    (tmp_path / "out").mkdir()
+    res = run("estimate", src, "--method", "pca", "-k", "20", "-o", tmp_path / "out", "--quiet")
+    assert res.exit_code == 0, res.output
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["a_normals.xyz"]
+    assert len(io.read(tmp_path / "out" / "a_normals.xyz")) == 800
+    res = run("estimate", src, "--method", "pca", "-o", f"{tmp_path / 'none'}/", "--quiet")
+    assert res.exit_code == 1 and "output folder does not exist" in res.stderr
+    assert not (tmp_path / "none").exists()
+    res = run("estimate", "-", "--input-format", "xyz", "--method", "pca", "-o",
+              tmp_path / "out", input=src.read_text())
+    assert res.exit_code == 1 and "needs an output file name" in res.stderr
+
+
 def test_several_inputs_are_checked_before_any_work(tmp_path):
     pa = write_xyz(tmp_path / "a.xyz", sphere(500, seed=4)[0])
     pb = write_xyz(tmp_path / "b.xyz", sphere(500, seed=5)[0])

@@ -1,6 +1,7 @@
 """``pcnormal estimate``: read a cloud, estimate (and orient) normals, write the result."""
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -27,8 +28,8 @@ LONG_JOB_SECONDS = 60.0
 @click.argument("inputs", metavar="INPUT...", type=str, nargs=-1, required=True)
 @click.option("-o", "--output", type=str, default=None,
               help="Output file, or - for stdout [default: INPUT's folder, NAME_normals.EXT]. "
-                   "The format follows the extension unless --format is given. With several "
-                   "INPUTs, an existing folder that receives NAME_normals.EXT for each.")
+                   "The format follows the extension unless --format is given. An existing "
+                   "folder receives NAME_normals.EXT for each INPUT (needed with several).")
 @click.option("--method", type=click.Choice(METHODS), default=None,
               help="Estimator [default: mambahfit with the shipped Ours-L weights, or with "
                    "--model/--weights; pca, with a warning, where those weights are not found].")
@@ -194,7 +195,16 @@ def _output_paths(inputs, output, output_format) -> list:
     each input or in the folder -o."""
     if len(inputs) == 1:
         inp = inputs[0]
-        return [output if output is not None else str(io.default_output_path(inp, output_format))]
+        if output is None:
+            return [str(io.default_output_path(inp, output_format))]
+        if output != "-" and (Path(output).is_dir() or output.endswith(("/", os.sep))):
+            if not Path(output).is_dir():
+                raise InputError(f"{output}: output folder does not exist")
+            if inp == "-":
+                raise InputError(f"{output}: a folder; reading standard input needs an output "
+                                 f"file name")
+            return [str(Path(output) / io.default_output_path(inp, output_format).name)]
+        return [output]
     if output is not None and (Path(output).is_file() or (
             not Path(output).exists() and io.format_from_extension(output) is not None)):
         raise InputError(f"{output}: with several INPUTs, -o must be a folder")
