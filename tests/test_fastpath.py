@@ -475,6 +475,30 @@ def test_compiles_and_kernel_builds_are_cached_in_the_user_cache_folder(tmp_path
     assert kernels.build_directory("k") == tmp_path / "ext" / "k"
 
 
+def test_a_new_environment_removes_the_builds_of_environments_that_are_gone(tmp_path):
+    root = tmp_path / "torch_extensions"
+    gone, alive, legacy, busy = (root / n for n in ("py311_a", "py311_b", "py311", "py311_c"))
+    for folder, torch_folder in ((gone, tmp_path / "deleted-venv"), (alive, tmp_path),
+                                 (busy, tmp_path / "deleted-too"), (legacy, None)):
+        (folder / "pcnormal_cpu_kernels_x").mkdir(parents=True)
+        (folder / "pcnormal_cpu_kernels_x" / "x.so").write_bytes(b"\0" * 64)
+        if torch_folder is not None:
+            (folder / kernels.ENVIRONMENT_RECORD).write_text(f"{torch_folder}\n/usr/include\n")
+    with open(busy / "pcnormal_cpu_kernels_x" / "lock", "w"):     # a build holds it open
+        mine = root / "py311_new"
+        (mine / "pcnormal_cpu_kernels_x").mkdir(parents=True)
+        kernels.record_environment(mine)
+        assert sorted(p.name for p in root.iterdir()) == ["py311", "py311_b", "py311_c",
+                                                          "py311_new"]
+    record = (mine / kernels.ENVIRONMENT_RECORD).read_text().splitlines()
+    assert record[0] == os.path.abspath(os.path.dirname(torch.__file__))
+    kernels.record_environment(mine)             # recorded already: nothing else is looked at
+    assert (busy / "pcnormal_cpu_kernels_x" / "x.so").exists()
+    (mine / kernels.ENVIRONMENT_RECORD).unlink()
+    kernels.record_environment(mine)             # the lock is no longer held: now it goes
+    assert sorted(p.name for p in root.iterdir()) == ["py311", "py311_b", "py311_new"]
+
+
 def _compile_notices(caplog):
     from pcnormal.fastpath import compiling
 

@@ -131,6 +131,8 @@ def _build():
         raise FileNotFoundError(f"{_SRC} is missing (an incomplete install of pcnormal)")
     folder = build_directory(extension_name())
     folder.mkdir(parents=True, exist_ok=True)
+    if not os.environ.get("TORCH_EXTENSIONS_DIR"):
+        record_environment(folder.parent)
     _clear_stale_build_lock(extension_name())
     src = _SRC.read_text(encoding="utf-8")
     buf = io.StringIO()
@@ -258,7 +260,9 @@ def build_directory(name: str) -> Path:
     names that environment's torch headers and libraries, so two environments sharing one folder
     (a venv and CI's fresh one, say) made ninja rebuild the kernels, ~40 s with no notice,
     whenever the other one had built there last. The folder's path is resolved, since the
-    command names the source by it (a run through a link to the folder rebuilt too)."""
+    command names the source by it (a run through a link to the folder rebuilt too); a new
+    environment's first build removes those of environments that are gone
+    (:func:`record_environment`)."""
     import hashlib
     import sys
 
@@ -271,6 +275,36 @@ def build_directory(name: str) -> Path:
     # resolved: the command names the source by this path, so a link to the folder (the test
     # suite links the user's) would rebuild it as well
     return (cache_dir() / "torch_extensions").resolve() / tag / name
+
+
+#: The file in each environment's build folder that names its torch folder and headers.
+ENVIRONMENT_RECORD = "environment.txt"
+
+
+def record_environment(env_folder: Path) -> None:
+    """Name this environment's paths (:func:`_build_paths`) in its build folder, once; the
+    first time, remove the build folders beside it whose environment's torch folder is gone (a
+    deleted venv, a CI run's temporary one: about 1 MB each, left behind otherwise). Folders
+    without a record (older pcnormal versions build there) and builds in progress stay."""
+    record = env_folder / ENVIRONMENT_RECORD
+    if record.is_file():
+        return
+    try:
+        record.write_text(_build_paths() + "\n", encoding="utf-8")
+    except OSError:
+        return
+    for other in env_folder.parent.iterdir():
+        if other == env_folder or not other.is_dir():
+            continue
+        try:
+            torch_folder = (other / ENVIRONMENT_RECORD).read_text(encoding="utf-8").split("\n")[0]
+        except OSError:
+            continue
+        if not torch_folder or os.path.isdir(torch_folder):
+            continue
+        if any(not clear_stale_lock(lock) for lock in other.glob("*/lock")):
+            continue                        # a build holds it
+        shutil.rmtree(other, ignore_errors=True)
 
 
 def _build_paths() -> str:
