@@ -59,7 +59,7 @@ def _read_xyz(data: bytes, name: str) -> PointCloud:
     delimiter = "," if "," in head else None
     tokens = _tokens(head, delimiter)
     header = None
-    skip = first
+    skip = 0                                    # lines before the table
     if not all(_is_number(t) for t in tokens):
         header = [t.strip().strip('"').strip("'") for t in tokens]
         slashes = header[0].startswith("//")
@@ -70,7 +70,8 @@ def _read_xyz(data: bytes, name: str) -> PointCloud:
     rest = lines[skip:]
     if _first_data_line(rest) is None:
         raise InputError(f"{name}: no points (only a header, comments or blank lines)")
-    table = _parse_table("\n".join(rest), rest, name, delimiter=delimiter,
+    table = _parse_table(text if skip == 0 else "\n".join(rest), rest, name,
+                         delimiter=delimiter,
                          ncols=None if header is None else len(header), line_offset=skip)
     ncols = table.shape[1]
     if ncols < 3:
@@ -81,7 +82,7 @@ def _read_xyz(data: bytes, name: str) -> PointCloud:
     normals = None if normal_cols is None else np.ascontiguousarray(table[:, normal_cols])
     meta = {"xyz_header": header, "xyz_delimiter": delimiter,
             "xyz_header_slashes": header is not None and slashes,
-            "xyz_count_line": skip > first and header is None}
+            "xyz_count_line": skip > 0 and header is None}
     plain = ncols == 3 or (ncols == 6 and normal_cols == [3, 4, 5])
     props = None if plain and header is None else _properties(table, names)
     return PointCloud(points, normals, props, "xyz", None, meta)
