@@ -678,6 +678,25 @@ def test_several_inputs_into_a_folder_or_beside_each(tmp_path):
     assert (tmp_path / "x" / "a_normals.xyz").is_file() and (tmp_path / "b_normals.xyz").is_file()
 
 
+def test_a_cloud_with_no_surface_is_warned_of(tmp_path):
+    t = np.linspace(0, 1, 50)[:, None]
+    clouds = {"line": np.hstack([t, 2 * t, 3 - t]), "dot": np.ones((5, 3)),
+              "plane": np.hstack([t, t ** 2, 0 * t])}
+    for name, points in clouds.items():
+        res = run("estimate", write_xyz(tmp_path / f"{name}.xyz", points), "--method", "pca",
+                  "-k", "10")
+        assert res.exit_code == 0, res.output
+        warned = [x for x in res.stderr.splitlines() if "no surface" in x]
+        if name == "plane":                         # a curve in a plane: a surface, locally
+            assert warned == []
+        else:
+            where = "on one line" if name == "line" else "at one position"
+            assert len(warned) == 1 and f"every point lies {where}" in warned[0]
+    res = run("estimate", tmp_path / "line.xyz", "--method", "pca", "--quiet", "-o",
+              tmp_path / "q.xyz")
+    assert res.exit_code == 0 and res.output == ""
+
+
 def test_one_input_into_an_existing_folder(tmp_path):
     points, gt = sphere(800, seed=4)
     src = write_xyz(tmp_path / "a.xyz", points)

@@ -292,6 +292,9 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
         if query is not None and len(query) == 0:
             raise InputError(f"{query_indices}: every index is an empty pixel of {input_path}")
     n_query = len(cloud) if query is None else len(query)
+    flat = no_surface_message(input_path, cloud.points)
+    if flat is not None:
+        options.warn(flat, quiet)
     if k is not None and k > len(cloud):
         options.warn(f"{input_path}: {len(cloud)} points, fewer than k = {k}; using all of them",
                      quiet)
@@ -386,6 +389,21 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
             click.echo(f"pcnormal: orient {orient}: {parts.summary()}", err=True)
         click.echo(f"wrote {n_query} normals ({how}, orient {orient}) to {output} in "
                    f"{seconds:.1f} s", err=True)
+
+
+def no_surface_message(input_path, points) -> "str | None":
+    """The warning for a cloud with no surface to have normals: fewer than three distinct
+    positions, or every point on one line (the covariance's middle eigenvalue vanishing, to
+    rounding, beside the largest); None otherwise."""
+    if len(points) >= 3:
+        centred = points - points.mean(axis=0)
+        ev = np.linalg.eigvalsh(centred.T @ centred)          # ascending
+        if ev[1] > 1e-10 * ev[2]:
+            return None
+    where = "at one position" if len(points) < 2 or not np.ptp(points, axis=0).any() else \
+        "on one line"
+    return (f"{input_path}: every point lies {where}: there is no surface, and the normals "
+            f"written are arbitrary")
 
 
 #: A mesh input whose estimated normals lie a median more than this many degrees from its own
