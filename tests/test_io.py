@@ -936,6 +936,26 @@ def test_empty_file(tmp_path, ext):
     expect_error(lambda: pio.read(f), f, "empty file")
 
 
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no named pipes here")
+def test_a_named_pipe_is_read_although_its_size_is_zero(tmp_path):
+    # a shell's <(...) is such a pipe: its st_size is 0 whatever it will carry
+    import threading
+
+    fifo = tmp_path / "cloud.xyz"
+    for payload, error in ((b"1 2 3\n4 5 6\n7 8 10\n", None), (b"", "empty file")):
+        os.mkfifo(fifo)
+        writer = threading.Thread(target=fifo.write_bytes, args=(payload,))
+        writer.start()
+        try:
+            if error is None:
+                np.testing.assert_array_equal(pio.read(fifo).points[2], [7, 8, 10])
+            else:
+                expect_error(lambda: pio.read(fifo), fifo, error)
+        finally:
+            writer.join(timeout=10)
+            fifo.unlink()
+
+
 def test_text_without_points(tmp_path):
     f = tmp_path / "c.xyz"
     f.write_text("# only a comment\n\n   \n")

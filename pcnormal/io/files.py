@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import io as _io
 import os
+import stat
 import sys
 import tempfile
 from pathlib import Path
@@ -52,7 +53,8 @@ def _open_input(path) -> tuple[BinaryIO, str, Optional[Path]]:
     except OSError as e:
         raise InputError(f"{name}: cannot read file ({e.strerror or e})") from None
     try:
-        size = os.fstat(f.fileno()).st_size
+        st = os.fstat(f.fileno())
+        size = st.st_size if stat.S_ISREG(st.st_mode) else None   # a pipe's size says nothing
     except OSError:
         size = None
     if size == 0:
