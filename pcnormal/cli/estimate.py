@@ -292,9 +292,9 @@ def _estimate_one(input_path, output, method, *, k, order, query_indices, orient
         if query is not None and len(query) == 0:
             raise InputError(f"{query_indices}: every index is an empty pixel of {input_path}")
     n_query = len(cloud) if query is None else len(query)
-    flat = no_surface_message(input_path, cloud.points)
-    if flat is not None:
-        options.warn(flat, quiet)
+    degenerate = no_surface_message(input_path, cloud.points)
+    if degenerate is not None:
+        options.warn(degenerate, quiet)
     if k is not None and k > len(cloud):
         options.warn(f"{input_path}: {len(cloud)} points, fewer than k = {k}; using all of them",
                      quiet)

@@ -14,8 +14,15 @@ def no_surface_message(input_path, points) -> "str | None":
     positions, or every point on one line (the covariance's middle eigenvalue vanishing, to
     rounding, beside the largest); None otherwise."""
     if len(points) >= 3:
-        centred = points - points.mean(axis=0)
-        ev = np.linalg.eigvalsh(centred.T @ centred)          # ascending
+        # second moments about the first point, a million rows at a time (no copy of a large
+        # cloud; far-off coordinates, UTM say, keep their precision)
+        origin, total, moments = points[0], np.zeros(3), np.zeros((3, 3))
+        for start in range(0, len(points), 1 << 20):
+            part = points[start:start + (1 << 20)] - origin
+            total += part.sum(axis=0)
+            moments += part.T @ part
+        mean = total / len(points)
+        ev = np.linalg.eigvalsh(moments / len(points) - np.outer(mean, mean))   # ascending
         if ev[1] > 1e-10 * ev[2]:
             return None
     where = "at one position" if len(points) < 2 or not np.ptp(points, axis=0).any() else \

@@ -118,10 +118,10 @@ def _read_unchecked(path: PathLike, fmt: Optional[str] = None) -> tuple[PointClo
 
 
 def _check_finite(cloud: PointCloud, name: str, drop_invalid: bool) -> PointCloud:
-    finite = np.isfinite(cloud.points).all(axis=1)
-    n_bad = int(len(finite) - np.count_nonzero(finite))
-    if n_bad == 0:
+    finite = finite_rows(cloud)
+    if finite is None:
         return cloud
+    n_bad = int(len(finite) - np.count_nonzero(finite))
     first = int(np.flatnonzero(~finite)[0])
     if not drop_invalid:
         raise _non_finite(name, n_bad, first, cloud.frame)

@@ -58,7 +58,7 @@ def _read_xyz(data: bytes, name: str) -> PointCloud:
     head = lines[first].split("#", 1)[0]
     delimiter = "," if "," in head else None
     tokens = _tokens(head, delimiter)
-    header = None
+    header, slashes = None, False
     skip = 0                                    # lines before the table
     if not all(_is_number(t) for t in tokens):
         header = [t.strip().strip('"').strip("'") for t in tokens]
@@ -81,7 +81,7 @@ def _read_xyz(data: bytes, name: str) -> PointCloud:
     points = np.ascontiguousarray(table[:, coords])
     normals = None if normal_cols is None else np.ascontiguousarray(table[:, normal_cols])
     meta = {"xyz_header": header, "xyz_delimiter": delimiter,
-            "xyz_header_slashes": header is not None and slashes,
+            "xyz_header_slashes": slashes,
             "xyz_count_line": skip > 0 and header is None}
     plain = ncols == 3 or (ncols == 6 and normal_cols == [3, 4, 5])
     props = None if plain and header is None else _properties(table, names)
